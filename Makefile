@@ -1,0 +1,40 @@
+# Two commands do everything: `make cosim` (the main job) and `make test`.
+# Each target bootstraps the virtual environment at .venv from pyproject.toml and is
+# idempotent: nothing is reinstalled or rebuilt while its inputs are unchanged.
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+SHENZHEN_DATA_DIR ?= ../shared/data/shenzhen
+export SHENZHEN_DATA_DIR
+NET    := build/shenzhen/shenzhen.net.xml.gz
+
+.PHONY: cosim test net lint clean venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@touch $@
+
+$(NET): $(STAMP) $(wildcard sumo_net/*.py) $(wildcard $(SHENZHEN_DATA_DIR)/*.mat)
+	$(PY) -m sumo_net build
+
+net: $(NET)
+	$(PY) -m sumo_net check
+
+cosim: $(NET)
+	$(PY) -m sumo_net check
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(PY) -m ruff check sumo_net cosim planner analysis tests
+
+clean:
+	rm -rf build runs .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -not -path './$(VENV)/*' -exec rm -rf {} +

@@ -1,0 +1,41 @@
+"""Locate SUMO's executables inside the ``eclipse-sumo`` wheel (no system SUMO, no SUMO_HOME)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from pathlib import Path
+
+
+class SumoNotFoundError(RuntimeError):
+    """The ``eclipse-sumo`` wheel (or one of its executables) is not installed."""
+
+
+def sumo_home() -> Path:
+    """The SUMO installation that ships inside the ``eclipse-sumo`` wheel.
+
+    Found from the package's location without importing it: importing ``sumo`` rewrites
+    PROJ_LIB/PROJ_DATA, which would point pyproj at SUMO's copy of the PROJ database.
+    """
+    spec = importlib.util.find_spec("sumo")
+    if spec is None or spec.origin is None:
+        raise SumoNotFoundError(
+            "the 'eclipse-sumo' package is not installed; run `make test` or "
+            "`pip install -e .` to install the project's dependencies"
+        )
+    return Path(spec.origin).parent
+
+
+def sumo_binary(name: str) -> str:
+    """Absolute path of a SUMO executable (``sumo``, ``netconvert``, ``duarouter``, ...)."""
+    path = sumo_home() / "bin" / name
+    if not path.exists():
+        raise SumoNotFoundError(f"SUMO executable {name!r} not found at {path}")
+    return str(path)
+
+
+def sumo_env() -> dict[str, str]:
+    """Environment for SUMO subprocesses: SUMO_HOME pointing at the wheel."""
+    env = dict(os.environ)
+    env["SUMO_HOME"] = str(sumo_home())
+    return env

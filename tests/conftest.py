@@ -1,0 +1,72 @@
+"""Shared fixtures: tiny node/link data sets and the real Shenzhen network (built once)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.io
+
+from sumo_net.data import data_dir
+
+
+def write_provenance(directory: Path, names: list[str]) -> None:
+    """A PROVENANCE.md whose table lists the sha256 of each named file in ``directory``."""
+    rows = ["| file | sha256 | origin |", "| --- | --- | --- |"]
+    for name in names:
+        digest = hashlib.sha256((directory / name).read_bytes()).hexdigest()
+        rows.append(f"| {name} | {digest} | test fixture {name} |")
+    (directory / "PROVENANCE.md").write_text("\n".join(rows) + "\n")
+
+
+# Five nodes near Futian in Gauss-Krüger zone 38 (northing, easting with the zone prefix),
+# plus one node no link uses. Links: a square 1-2-3-4 of 200 m sides and a 150 m spur 3-5.
+TINY_NODES = np.array([
+    [2494000.0, 38507000.0],
+    [2494000.0, 38507200.0],
+    [2494200.0, 38507200.0],
+    [2494200.0, 38507000.0],
+    [2494350.0, 38507200.0],
+    [2499000.0, 38509000.0],  # unused
+])
+TINY_LINKS = np.array([
+    [1, 2, 200.0, 49001],
+    [2, 3, 200.0, 49002],
+    [3, 4, 200.0, 49003],
+    [4, 1, 200.0, 49002],
+    [3, 5, 150.0, 49003],
+])
+
+
+def write_dataset(directory: Path, nodes=TINY_NODES, links=TINY_LINKS) -> Path:
+    """Write NODES.mat, LINKS.mat and a matching PROVENANCE.md into ``directory``."""
+    directory.mkdir(parents=True, exist_ok=True)
+    scipy.io.savemat(directory / "NODES.mat", {"Node": nodes})
+    scipy.io.savemat(directory / "LINKS.mat", {"Link_1": links})
+    write_provenance(directory, ["NODES.mat", "LINKS.mat"])
+    return directory
+
+
+@pytest.fixture
+def tiny_data(tmp_path: Path) -> Path:
+    return write_dataset(tmp_path / "data")
+
+
+@pytest.fixture(scope="session")
+def shenzhen_data() -> Path:
+    directory = data_dir()
+    if not (directory / "NODES.mat").is_file():
+        pytest.skip(f"Shenzhen data not found at {directory} (set SHENZHEN_DATA_DIR)")
+    return directory
+
+
+@pytest.fixture(scope="session")
+def shenzhen_build(shenzhen_data: Path, tmp_path_factory) -> Path:
+    """The real Shenzhen network built once per test session into a temporary folder."""
+    from sumo_net.build import build_network
+
+    out = tmp_path_factory.mktemp("shenzhen") / "net"
+    build_network(shenzhen_data, out)
+    return out
