@@ -1,0 +1,106 @@
+"""Command line of the co-simulation.
+
+  python -m cosim run        one run of a scenario (progress bar, outputs in runs/<run_id>/)
+  python -m cosim compare    the paper's comparison: proposed, shortest, noshare, noshare +20 %
+  python -m cosim fit-mfd    fit the MFD of the `mfd` travel-time mode from a run's network.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from cosim.scenario import DEFAULT_SCENARIO, ScenarioError, load_scenario
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=DEFAULT_SCENARIO,
+                   help="scenario TOML (default: scenarios/shenzhen.toml)")
+    p.add_argument("--policy", choices=["proposed", "shortest", "noshare"])
+    p.add_argument("--seed", type=int)
+    p.add_argument("--duration", type=float, metavar="SECONDS", help="simulated time")
+    p.add_argument("--fleet", type=int, metavar="N", help="number of taxis")
+    p.add_argument("--net", type=Path, metavar="PATH", help="a SUMO network file")
+    p.add_argument("--travel-time", choices=["measured", "mfd"], help="travel-time mode")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any scenario field, e.g. --set matching.alpha=1.3 (repeatable)")
+    p.add_argument("--out", type=Path, default=None, help="runs folder (default: runs/)")
+
+
+def _overrides(args) -> list[str]:
+    out = list(args.set)
+    for opt, field in (("policy", "policy"), ("seed", "seed"), ("duration", "duration_s"),
+                       ("fleet", "fleet.size"), ("net", "net"),
+                       ("travel_time", "travel_time.mode")):
+        v = getattr(args, opt, None)
+        if v is not None:
+            out.append(f"{field}={v}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m cosim", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run one scenario")
+    _scenario_args(r)
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c = sub.add_parser("compare", help="the paper's four runs in parallel, then the table")
+    _scenario_args(c)
+    c.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    f = sub.add_parser("fit-mfd", help="fit v = v_free (1 - n / n_jam) to a run's network.csv")
+    f.add_argument("run_dir", type=Path)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        if args.command == "fit-mfd":
+            return _fit_mfd(args.run_dir)
+        scenario = load_scenario(args.config, _overrides(args))
+    except (ScenarioError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from cosim.run import DEFAULT_RUNS
+
+    out = args.out or DEFAULT_RUNS
+    if args.command == "run":
+        from cosim.run import run
+
+        result = run(scenario, out, progress=not args.no_progress)
+        print(f"{result.status}: {result.run_dir}")
+        s = result.summary
+        print(f"answer rate {s['answer_rate_pct']:.1f} %  avg wait {s['avg_wait_s']:.1f} s  "
+              f"shared orders {s['shared_orders']}  shared {s['shared_km']:.1f} km  "
+              f"empty {s['empty_km']:.1f} km  ({s['requests']} requests)")
+        return 0 if result.status == "complete" else 1
+    from cosim.compare import compare
+
+    return compare(scenario, out, workers=args.workers)
+
+
+def _fit_mfd(run_dir: Path) -> int:
+    import pandas as pd
+
+    from cosim.traveltime import fit_mfd
+
+    path = run_dir / "network.csv"
+    if not path.is_file():
+        print(f"error: {path} not found", file=sys.stderr)
+        return 2
+    df = pd.read_csv(path)
+    fit = fit_mfd(df["accumulation_veh"].to_numpy(), df["space_mean_speed_mps"].to_numpy())
+    print(json.dumps({"mfd_free_speed_mps": round(fit.free_speed_mps, 3),
+                      "mfd_jam_accumulation": round(fit.jam_accumulation, 1),
+                      "r2": round(fit.r2, 3), "samples": fit.samples, "run": str(run_dir)}))
+    print("# paste into the scenario's [travel_time] table:")
+    print(f"mfd_free_speed_mps = {fit.free_speed_mps:.3f}")
+    print(f"mfd_jam_accumulation = {fit.jam_accumulation:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

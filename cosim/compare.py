@@ -1,0 +1,97 @@
+"""The paper's comparison (``make cosim``): four runs in parallel processes, then the table.
+
+proposed, shortest, noshare (fleet as in the scenario) and noshare with a 20 % larger fleet,
+same seed and demand. Each run is its own process (libsumo allows one simulation per process).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from cosim.scenario import Policy, Scenario
+
+#: Table I of the paper (one run each): answer rate %, av. wait s, shared orders, shared km,
+#: empty km.
+PAPER_TABLE = {
+    "proposed": (81.4, 151.3, 656, 865.6, 1772.8),
+    "shortest": (80.0, 153.8, 614, 771.9, 1845.1),
+    "noshare": (72.2, 162.3, 0, None, 1917.0),
+    "noshare +20%": (80.4, 148.8, 0, None, 3026.3),
+}
+METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
+
+
+def comparison_scenarios(base: Scenario) -> dict[str, Scenario]:
+    """The four runs of the paper's Table I."""
+    bigger = dataclasses.replace(base.fleet, size=int(math.ceil(base.fleet.size * 1.2)))
+    return {
+        "proposed": dataclasses.replace(base, policy=Policy.PROPOSED),
+        "shortest": dataclasses.replace(base, policy=Policy.SHORTEST),
+        "noshare": dataclasses.replace(base, policy=Policy.NOSHARE),
+        "noshare +20%": dataclasses.replace(base, policy=Policy.NOSHARE, fleet=bigger),
+    }
+
+
+def _run_one(scenario: Scenario, out: Path):
+    import logging
+
+    from cosim.run import run
+
+    logging.basicConfig(level=logging.WARNING)
+    result = run(scenario, out, progress=False)
+    return result.run_dir, result.status, result.summary
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """Ours beside the paper's, one line each."""
+    head = (f"{'policy':<14}{'':>6}{'answer %':>10}{'wait s':>9}{'shared':>8}"
+            f"{'shared km':>11}{'empty km':>10}")
+    lines = [head, "-" * len(head)]
+    for name, summary in rows.items():
+        ours = [summary.get(m) for m in METRICS]
+        paper = PAPER_TABLE.get(name)
+        for label, vals in (("ours", ours), ("paper", paper)):
+            if vals is None:
+                continue
+            cells = []
+            for v, w, fmt in zip(vals, (10, 9, 8, 11, 10), (".1f", ".1f", "d", ".1f", ".1f"),
+                                 strict=True):
+                cells.append(f"{'–':>{w}}" if v is None or v != v else f"{v:>{w}{fmt}}")
+            lines.append(f"{name if label == 'ours' else '':<14}{label:>6}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def compare(base: Scenario, out: Path, workers: int = 2) -> int:
+    """Run the four scenarios, print the table; non-zero exit if a run did not complete."""
+    scenarios = comparison_scenarios(base)
+    results: dict[str, tuple] = {}
+    t0 = time.perf_counter()
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = {pool.submit(_run_one, s, out): name for name, s in scenarios.items()}
+        for fut in as_completed(futures):
+            name = futures[fut]
+            try:
+                results[name] = fut.result()
+            except Exception as exc:  # a crashed worker must not hide the other runs
+                results[name] = (None, f"crashed: {exc}", {})
+            run_dir, status, _ = results[name]
+            print(f"[{time.perf_counter() - t0:7.0f} s] {name}: {status} {run_dir or ''}",
+                  flush=True)
+    ordered = {n: results[n][2] for n in scenarios if results[n][2]}
+    print()
+    print(format_table(ordered))
+    print()
+    for name in scenarios:
+        run_dir, status, _ = results[name]
+        print(f"{name:<14} {status:<12} {run_dir or ''}")
+    bad = [n for n in scenarios if results[n][1] != "complete"]
+    if bad:
+        print(f"not complete: {', '.join(bad)}", file=sys.stderr)
+    return 1 if bad else 0

@@ -1,0 +1,560 @@
+"""The ride-pooling controller: FCFS matching, capacity-2 pooling, en-route planning.
+
+One call of :meth:`Controller.step` does, in this order:
+
+1. read state      taxi positions, odometers, who boarded and who arrived (SUMO snapshot);
+2. inject          requests whose time has come become SUMO persons with a taxi ride;
+3. match (FCFS)    each waiting request, oldest first: nearest empty taxi (by travel time)
+                   within T_w, else the nearest partially occupied taxi that keeps both riders
+                   within α × their shortest distance, else it waits; after T_m it cancels;
+4. plan            every taxi that just picked up its first passenger gets its route to that
+                   passenger's destination (planner for ``proposed``, shortest path otherwise);
+5. apply           dispatches and routes go to SUMO (a refused route falls back to the
+                   shortest path and the refusal is recorded);
+6. advance SUMO    one step;
+7. record          distances by occupancy every step, network and edge figures every interval.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from cosim.records import CsvLog
+from cosim.routing import RoadGraph
+from cosim.scenario import Policy, Scenario
+from cosim.traveltime import TravelTimes
+from cosim.world import SumoWorld, TaxiSnapshot
+from sumo_net.network import Network
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Request:
+    """A passenger request: when, from which junction/edge to which, and whether they share."""
+
+    id: str
+    time_s: float
+    origin: int
+    destination: int
+    origin_edge: int
+    destination_edge: int
+    shares: bool = True
+
+
+class TripStatus(StrEnum):
+    """Where a request is in its life; the last four are final states."""
+
+    PENDING = "pending"  #: not yet issued
+    WAITING = "waiting"  #: in the matching pool
+    ASSIGNED = "assigned"  #: matched, taxi on its way
+    RIDING = "riding"  #: aboard
+    COMPLETED = "completed"  #: dropped off
+    CANCELLED = "cancelled"  #: nobody took it within T_m
+    WAITING_AT_END = "waiting_at_end"  #: still in the pool when the run ended
+    ASSIGNED_AT_END = "assigned_at_end"  #: matched, not yet picked up at the end
+    RIDING_AT_END = "riding_at_end"  #: aboard when the run ended
+
+
+@dataclass
+class Trip:
+    """What happened to one request."""
+
+    request: Request
+    status: TripStatus = TripStatus.PENDING
+    reservation: str = ""
+    depart_pos_m: float = 0.0
+    arrival_pos_m: float = 0.0
+    taxi: int = -1
+    match_time_s: float = float("nan")
+    pickup_time_s: float = float("nan")
+    dropoff_time_s: float = float("nan")
+    odometer_pickup_m: float = float("nan")
+    odometer_dropoff_m: float = float("nan")
+    direct_m: float = float("nan")
+    shared: bool = False
+
+
+@dataclass
+class TaxiState:
+    """The controller's view of one taxi."""
+
+    id: str
+    aboard: list[int] = field(default_factory=list)  # trip indices
+    to_pick: list[int] = field(default_factory=list)
+    pooled: bool = False  # a second rider joined during the current occupied spell
+    planned_route: list[int] = field(default_factory=list)  # SUMO route of the current plan
+    dispatch_order: list[str] = field(default_factory=list)  # reservations, in stop order
+    km_by_occupancy: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def is_empty(self) -> bool:
+        return not self.aboard and not self.to_pick
+
+    @property
+    def is_partial(self) -> bool:
+        """One rider aboard, nobody to fetch, not yet pooled: can take a second rider."""
+        return len(self.aboard) == 1 and not self.to_pick and not self.pooled
+
+    @property
+    def is_dropping_last(self) -> bool:
+        return len(self.aboard) == 1 and not self.to_pick and self.pooled
+
+
+@dataclass
+class StepCounters:
+    """Running totals the records and the summary read."""
+
+    teleports: int = 0
+    max_aboard: int = 0
+    refused_routes: int = 0
+    plan_times_ms: list[float] = field(default_factory=list)
+
+
+class Controller:
+    """Drives a :class:`SumoWorld` with the scenario's policy."""
+
+    def __init__(self, scenario: Scenario, net: Network, graph: RoadGraph, world: SumoWorld,
+                 requests: list[Request], rates_at, planner, logs: dict[str, CsvLog],
+                 rng: np.random.Generator):
+        self.s = scenario
+        self.net = net
+        self.graph = graph
+        self.world = world
+        self.rates_at = rates_at  # time_s -> csr matrix of λ (requests/s), for the planner
+        self.planner = planner
+        self.logs = logs
+        self.rng = rng
+        self.trips = [Trip(r) for r in sorted(requests, key=lambda r: r.time_s)]
+        self._next_trip = 0
+        self._by_person: dict[str, int] = {}
+        self.pool: deque[int] = deque()
+        self.taxis: list[TaxiState] = []
+        self.counters = StepCounters()
+        self.tt = TravelTimes(scenario.travel_time, net.edge_length_m, net.edge_speed_mps)
+        self._rev_time = graph.reverse_time_graph(self.tt.edge_time_s)
+        self._rev_version = self.tt.version
+        self._last_odometer = np.zeros(0)
+        self._interval_n = np.zeros(net.n_edges)
+        self._interval_nv = np.zeros(net.n_edges)
+        self._interval_samples = 0
+        self._last_sample: tuple[float, float] = (0.0, float("nan"))  # accumulation, speed
+        self._next_sample_s = 0.0
+        self._next_record_s = scenario.record_interval_s
+        self._just_picked: list[int] = []
+
+    # -- set-up ----------------------------------------------------------------------------
+    def add_fleet(self, edges: list[int] | None = None) -> None:
+        """Insert the fleet: on the given edges (at their start), or on edges of at least 20 m
+        drawn uniformly at random, at a random position."""
+        if edges is None:
+            candidates = np.flatnonzero(self.net.edge_length_m >= 20.0)
+            starts = self.rng.choice(candidates, size=self.s.fleet.size, replace=True)
+            pos = "random"
+        else:
+            starts, pos = edges, "0"
+        for k, e in enumerate(starts):
+            taxi_id = f"taxi{k}"
+            self.world.add_taxi(taxi_id, str(self.net.edge_ids[e]), pos)
+            self.taxis.append(TaxiState(taxi_id))
+        self._last_odometer = np.zeros(len(self.taxis))
+
+    # -- the step --------------------------------------------------------------------------
+    def step(self) -> None:
+        """One control step; see the module docstring for the order."""
+        now = self.world.time_s
+        snap = self._read_state(now)
+        self._inject(now)
+        self._match(now, snap)
+        self._plan(now, snap)
+        self.world.step()
+        self._record(self.world.time_s)
+
+    # 1. read state -------------------------------------------------------------------------
+    def _read_state(self, now: float) -> TaxiSnapshot:
+        snap = self.world.taxis()
+        self._account_distance(snap)
+        self.counters.max_aboard = max(self.counters.max_aboard, int(snap.persons.max(initial=0)))
+        arrived = set(self.world.arrived_passengers())
+        for k, taxi in enumerate(self.taxis):
+            if taxi.is_empty:
+                continue
+            riders = set(self.world.riders(taxi.id))
+            for t in list(taxi.to_pick):
+                trip = self.trips[t]
+                if trip.request.id in riders or trip.request.id in arrived:
+                    self._picked_up(k, t, now, snap.odometer_m[k])
+            for t in list(taxi.aboard):
+                trip = self.trips[t]
+                if trip.request.id not in riders:
+                    self._dropped_off(k, t, now, snap.odometer_m[k])
+        for person, res in self.world.new_reservations().items():
+            t = self._by_person.get(person)
+            if t is not None:
+                self.trips[t].reservation = res
+        return snap
+
+    def _account_distance(self, snap: TaxiSnapshot) -> None:
+        """Distance since the last step, booked to the occupancy the taxi had during it."""
+        delta = snap.odometer_m - self._last_odometer
+        self._last_odometer = snap.odometer_m.copy()
+        for k, taxi in enumerate(self.taxis):
+            taxi.km_by_occupancy[min(len(taxi.aboard), 2)] += delta[k] / 1000.0
+
+    def _picked_up(self, k: int, t: int, now: float, odometer: float) -> None:
+        taxi, trip = self.taxis[k], self.trips[t]
+        taxi.to_pick.remove(t)
+        taxi.dispatch_order.remove(trip.reservation)  # its first occurrence: the pickup
+        first = not taxi.aboard
+        taxi.aboard.append(t)
+        trip.status = TripStatus.RIDING
+        trip.pickup_time_s = now
+        trip.odometer_pickup_m = odometer
+        if len(taxi.aboard) == 2:
+            for other in taxi.aboard:
+                self.trips[other].shared = True
+        if first:
+            self._just_picked.append(k)
+
+    def _dropped_off(self, k: int, t: int, now: float, odometer: float) -> None:
+        taxi, trip = self.taxis[k], self.trips[t]
+        taxi.aboard.remove(t)
+        if trip.reservation in taxi.dispatch_order:
+            taxi.dispatch_order.remove(trip.reservation)
+        trip.status = TripStatus.COMPLETED
+        trip.dropoff_time_s = now
+        trip.odometer_dropoff_m = odometer
+        if taxi.is_empty:
+            taxi.pooled = False
+            taxi.planned_route = []
+        self._write_request(trip)
+
+    # 2. inject -----------------------------------------------------------------------------
+    def _inject(self, now: float) -> None:
+        trips = self.trips
+        while self._next_trip < len(trips) and trips[self._next_trip].request.time_s <= now:
+            t = self._next_trip
+            self._next_trip += 1
+            trip = self.trips[t]
+            r = trip.request
+            o, d = r.origin_edge, r.destination_edge
+            trip.depart_pos_m = 0.5 * self.net.edge_length_m[o]
+            trip.arrival_pos_m = 0.5 * self.net.edge_length_m[d]
+            trip.direct_m = self.graph.ride_length(o, trip.depart_pos_m, d, trip.arrival_pos_m)
+            self.world.add_passenger(r.id, str(self.net.edge_ids[o]), trip.depart_pos_m,
+                                     str(self.net.edge_ids[d]), trip.arrival_pos_m)
+            self._by_person[r.id] = t
+            trip.status = TripStatus.WAITING
+            self.pool.append(t)
+
+    # 3. match ------------------------------------------------------------------------------
+    def _position(self, k: int, snap: TaxiSnapshot) -> tuple[int, float]:
+        """(edge index, position) of taxi k; on a junction, the start of the edge it enters."""
+        road = snap.road[k]
+        if road in self.net.edge_index:
+            return self.net.edge_index[road], float(snap.lane_pos_m[k])
+        route = self.world.route(self.taxis[k].id)
+        ri = int(snap.route_index[k])
+        nxt = route[min(ri + 1, len(route) - 1)]
+        return self.net.edge_index[nxt], 0.0
+
+    def _route_prefix(self, k: int, snap: TaxiSnapshot) -> list[int]:
+        """Edges a new route must start with: the edge behind the junction the taxi is on."""
+        if snap.road[k] in self.net.edge_index:
+            return []
+        route = self.world.route(self.taxis[k].id)
+        ri = int(snap.route_index[k])
+        return [self.net.edge_index[route[ri]]] if ri + 1 < len(route) else []
+
+    def _match(self, now: float, snap: TaxiSnapshot) -> None:
+        if self._rev_version != self.tt.version:
+            self._rev_time = self.graph.reverse_time_graph(self.tt.edge_time_s)
+            self._rev_version = self.tt.version
+        still_waiting: deque[int] = deque()
+        empty = [k for k, tx in enumerate(self.taxis) if tx.is_empty]
+        while self.pool:
+            t = self.pool.popleft()
+            trip = self.trips[t]
+            if now - trip.request.time_s >= self.s.matching.max_pool_s:
+                self._cancel(trip)
+                continue
+            if not trip.reservation:
+                still_waiting.append(t)
+                continue
+            k = self._nearest_taxi(trip, snap, empty)
+            if k is not None:
+                empty.remove(k)
+                self._assign_empty(k, t, now, snap)
+                continue
+            if trip.request.shares and self.s.policy is not Policy.NOSHARE \
+                    and self.s.fleet.capacity >= 2:
+                pooled = self._pool_with_partial(t, now, snap)
+                if pooled:
+                    continue
+            still_waiting.append(t)
+        self.pool = still_waiting
+
+    def _etas(self, trip: Trip, snap: TaxiSnapshot, candidates: list[int]) -> np.ndarray:
+        """Seconds for each candidate taxi to reach the trip's pickup position."""
+        o = trip.request.origin_edge
+        to_end = self.graph.times_to(o, self._rev_time)
+        v = self.tt.edge_speed_mps
+        back = (self.net.edge_length_m[o] - trip.depart_pos_m) / v[o]
+        etas = np.empty(len(candidates))
+        for i, k in enumerate(candidates):
+            e, pos = self._position(k, snap)
+            if e == o and pos <= trip.depart_pos_m:
+                etas[i] = (trip.depart_pos_m - pos) / v[o]
+            else:
+                etas[i] = (self.net.edge_length_m[e] - pos) / v[e] + to_end[e] - back
+        return etas
+
+    def _nearest_taxi(self, trip: Trip, snap: TaxiSnapshot, empty: list[int]) -> int | None:
+        if not empty:
+            return None
+        etas = self._etas(trip, snap, empty)
+        i = int(np.argmin(etas))
+        return empty[i] if etas[i] <= self.s.matching.max_wait_s else None
+
+    def _assign_empty(self, k: int, t: int, now: float, snap: TaxiSnapshot) -> None:
+        taxi, trip = self.taxis[k], self.trips[t]
+        trip.status, trip.taxi, trip.match_time_s = TripStatus.ASSIGNED, k, now
+        taxi.to_pick.append(t)
+        taxi.dispatch_order = [trip.reservation, trip.reservation]
+        self.world.dispatch(taxi.id, taxi.dispatch_order)
+        self._apply_route(k, snap, [self._position(k, snap), self._pickup(trip),
+                                    self._dropoff(trip)])
+
+    def _pool_with_partial(self, t: int, now: float, snap: TaxiSnapshot) -> bool:
+        """Nearest partial taxi for which both riders stay within α; dispatch it. True if found."""
+        trip = self.trips[t]
+        partial = [k for k, tx in enumerate(self.taxis) if tx.is_partial
+                   and self.trips[tx.aboard[0]].request.shares]
+        if not partial:
+            return False
+        etas = self._etas(trip, snap, partial)
+        alpha = self.s.matching.alpha
+        for i in np.argsort(etas):
+            k = partial[i]
+            order = self._pooling_order(k, trip, snap, alpha)
+            if order is None:
+                continue
+            taxi = self.taxis[k]
+            a = self.trips[taxi.aboard[0]]
+            trip.status, trip.taxi, trip.match_time_s = TripStatus.ASSIGNED, k, now
+            taxi.to_pick.append(t)
+            taxi.pooled = True
+            first, second = (a, trip) if order == "A" else (trip, a)
+            taxi.dispatch_order = [trip.reservation, first.reservation, second.reservation]
+            self.world.dispatch(taxi.id, taxi.dispatch_order)
+            self._apply_route(k, snap, [self._position(k, snap), self._pickup(trip),
+                                        self._dropoff(first), self._dropoff(second)])
+            return True
+        return False
+
+    def _pooling_order(self, k: int, b: Trip, snap: TaxiSnapshot, alpha: float) -> str | None:
+        """'A' (drop the rider aboard first) or 'B', the shorter order, if both stay within α."""
+        a = self.trips[self.taxis[k].aboard[0]]
+        g = self.graph
+        e, pos = self._position(k, snap)
+        ob, pb = b.request.origin_edge, b.depart_pos_m
+        da, pa = a.request.destination_edge, a.arrival_pos_m
+        db, pdb = b.request.destination_edge, b.arrival_pos_m
+        done_a = snap.odometer_m[k] - a.odometer_pickup_m
+        to_b = g.ride_length(e, pos, ob, pb)
+        b_to_da, b_to_db = g.ride_length(ob, pb, da, pa), g.ride_length(ob, pb, db, pdb)
+        da_to_db, db_to_da = g.ride_length(da, pa, db, pdb), g.ride_length(db, pdb, da, pa)
+        if b_to_da + da_to_db <= b_to_db + db_to_da:
+            order, ride_a, ride_b = "A", done_a + to_b + b_to_da, b_to_da + da_to_db
+        else:
+            order, ride_a, ride_b = "B", done_a + to_b + b_to_db + db_to_da, b_to_db
+        if ride_a <= alpha * a.direct_m and ride_b <= alpha * b.direct_m:
+            return order
+        return None
+
+    @staticmethod
+    def _pickup(trip: Trip) -> tuple[int, float]:
+        return trip.request.origin_edge, trip.depart_pos_m
+
+    @staticmethod
+    def _dropoff(trip: Trip) -> tuple[int, float]:
+        return trip.request.destination_edge, trip.arrival_pos_m
+
+    def _cancel(self, trip: Trip) -> None:
+        trip.status = TripStatus.CANCELLED
+        self.world.remove_passenger(trip.request.id)
+        self._write_request(trip)
+
+    # 4. plan -------------------------------------------------------------------------------
+    def _plan(self, now: float, snap: TaxiSnapshot) -> None:
+        picked, self._just_picked = self._just_picked, []
+        for k in picked:
+            taxi = self.taxis[k]
+            if len(taxi.aboard) != 1 or taxi.to_pick:
+                continue  # already pooled while fetching: the pooled route stands
+            trip = self.trips[taxi.aboard[0]]
+            e, pos = self._position(k, snap)
+            dest = trip.request.destination_edge
+            if e == dest and pos <= trip.arrival_pos_m:
+                continue  # drop-off ahead on this very edge
+            t0 = time.perf_counter()
+            if self.s.policy is Policy.PROPOSED:
+                plan = self.planner.plan(e, dest, self.rates_at(now), self._fleet_snapshot(k, snap),
+                                         self.tt.edge_time_s, self.tt.network_speed_mps)
+                edges = list(plan.edges)
+                row = {"backend": plan.backend, "status": plan.status.value, "J": plan.J,
+                       "objective": plan.objective, "length_m": plan.length_m,
+                       "shortest_length_m": plan.shortest_length_m,
+                       "probabilities_ms": plan.timings.probabilities_ms,
+                       "solve_ms": plan.timings.solve_ms}
+            else:
+                edges = self.graph.path_through([self._position(k, snap), self._dropoff(trip)])
+                length = float(self.net.edge_length_m[edges].sum())
+                row = {"backend": "shortest", "status": "shortest", "J": "", "objective": "",
+                       "length_m": length, "shortest_length_m": length,
+                       "probabilities_ms": 0.0, "solve_ms": 0.0}
+            plan_ms = (time.perf_counter() - t0) * 1000.0
+            self.counters.plan_times_ms.append(plan_ms)
+            refusal = self._apply_route(k, snap, edges, planned=True)
+            self.logs["plans"].write({
+                "time_s": now, "taxi": taxi.id, "request_id": trip.request.id,
+                "policy": self.s.policy.value, "plan_time_ms": plan_ms, **row,
+                "edges": " ".join(self.net.edge_ids[edges]),
+                "applied": refusal is None, "refusal": refusal or ""})
+
+    def _fleet_snapshot(self, k_self: int, snap: TaxiSnapshot):
+        from planner import FleetSnapshot
+
+        xy = self.net.junction_xy
+        empty, drop, routes = [], [], []
+        for k, taxi in enumerate(self.taxis):
+            if k == k_self:
+                continue
+            e, _ = self._position(k, snap)
+            if taxi.is_empty:
+                empty.append(xy[self.net.edge_to[e]])
+            elif taxi.is_dropping_last:
+                d = self.trips[taxi.aboard[0]].request.destination_edge
+                drop.append(xy[self.net.edge_from[d]])
+            elif taxi.is_partial and taxi.planned_route:
+                idx = min(int(snap.route_index[k]), len(taxi.planned_route) - 1)
+                routes.append(np.asarray(taxi.planned_route[idx:], dtype=int))
+        return FleetSnapshot(empty_xy=np.array(empty).reshape(-1, 2),
+                             drop_xy=np.array(drop).reshape(-1, 2), partial_routes=routes)
+
+    # 5. apply ------------------------------------------------------------------------------
+    def _apply_route(self, k: int, snap: TaxiSnapshot, points_or_route: list,
+                     planned: bool = False) -> str | None:
+        """Give taxi k a route: a full edge list (``planned``) or the shortest path through
+        (edge, position) points. SUMO must keep every stop of the taxi's dispatch on it; a
+        refused route falls back to the shortest path, or to SUMO's own dispatch route.
+        Returns the refusal, if any."""
+        taxi = self.taxis[k]
+        prefix = self._route_prefix(k, snap)
+        if planned:
+            route = list(points_or_route)
+        else:
+            route = self.graph.path_through(points_or_route)
+        stops = self.world.stop_count(taxi.id)
+        refusal = self.world.set_route(taxi.id, self._ids(prefix + route))
+        if refusal is None and self.world.stop_count(taxi.id) < stops:
+            refusal = "the route skips a stop of the dispatch"
+        if refusal is not None:
+            self.counters.refused_routes += 1
+            log.info("SUMO refused the route of %s: %s", taxi.id, refusal)
+            self.world.dispatch(taxi.id, taxi.dispatch_order)  # restores stops, SUMO's route
+            route = []
+            if planned:
+                fallback = self.graph.path_through([self._position(k, snap),
+                                                    self._dropoff(self.trips[taxi.aboard[0]])])
+                if self.world.set_route(taxi.id, self._ids(prefix + fallback)) is None \
+                        and self.world.stop_count(taxi.id) >= stops:
+                    route = fallback
+                else:
+                    self.world.dispatch(taxi.id, taxi.dispatch_order)
+        taxi.planned_route = prefix + route if planned else []
+        return refusal
+
+    def _ids(self, edges: list[int]) -> list[str]:
+        return [str(self.net.edge_ids[e]) for e in edges]
+
+    # 7. record -----------------------------------------------------------------------------
+    def _record(self, now: float) -> None:
+        if now + 1e-9 >= self._next_sample_s:
+            self._next_sample_s += self.s.travel_time.sample_period_s
+            sample = self.world.sample_edges()
+            acc = self.world.vehicles_in_network()
+            self.tt.update(now, sample.vehicles, sample.mean_speed_mps, acc)
+            self._interval_n += sample.vehicles
+            self._interval_nv += sample.vehicles * sample.mean_speed_mps
+            self._interval_samples += 1
+            total = sample.vehicles.sum()
+            speed = float((sample.vehicles * sample.mean_speed_mps).sum() / total) if total \
+                else float("nan")
+            self._last_sample = (acc, speed)
+        if now + 1e-9 >= self._next_record_s:
+            self._next_record_s += self.s.record_interval_s
+            self.write_interval(now)
+
+    def write_interval(self, now: float) -> None:
+        """One row of network.csv and the interval's per-edge speeds."""
+        n, nv, m = self._interval_n, self._interval_nv, max(self._interval_samples, 1)
+        seen = np.flatnonzero(n > 0)
+        self.logs["edge_speeds"].write_many([
+            {"time_s": now, "edge": self.net.edge_ids[e], "vehicles_mean": n[e] / m,
+             "speed_mps": nv[e] / n[e]} for e in seen])
+        total_n = n.sum()
+        km = np.sum([tx.km_by_occupancy for tx in self.taxis], axis=0)
+        occ = [sum(1 for tx in self.taxis if len(tx.aboard) == i) for i in (0, 1, 2)]
+        done = sum(1 for tr in self.trips if tr.status is TripStatus.COMPLETED)
+        cancelled = sum(1 for tr in self.trips if tr.status is TripStatus.CANCELLED)
+        self.logs["network"].write({
+            "time_s": now, "accumulation_veh": self._last_sample[0],
+            "space_mean_speed_mps": float(nv.sum() / total_n) if total_n else float("nan"),
+            "planner_speed_mps": self.tt.network_speed_mps,
+            "mfd_speed_mps": self.tt.mfd_speed(self._last_sample[0]),
+            "teleports_total": self.world.teleports,
+            "taxis_empty": occ[0], "taxis_one_aboard": occ[1], "taxis_two_aboard": occ[2],
+            "requests_waiting": len(self.pool), "requests_total": self._next_trip,
+            "completed_total": done, "cancelled_total": cancelled,
+            "taxi_km_empty": km[0], "taxi_km_one": km[1], "taxi_km_two": km[2]})
+        self._interval_n = np.zeros(self.net.n_edges)
+        self._interval_nv = np.zeros(self.net.n_edges)
+        self._interval_samples = 0
+
+    def _write_request(self, trip: Trip) -> None:
+        r = trip.request
+        ride = trip.odometer_dropoff_m - trip.odometer_pickup_m
+        self.logs["requests"].write({
+            "request_id": r.id, "request_time_s": r.time_s,
+            "origin_junction": self.net.junction_ids[r.origin],
+            "destination_junction": self.net.junction_ids[r.destination],
+            "origin_edge": self.net.edge_ids[r.origin_edge],
+            "destination_edge": self.net.edge_ids[r.destination_edge],
+            "shares": r.shares, "status": trip.status.value,
+            "taxi": self.taxis[trip.taxi].id if trip.taxi >= 0 else "",
+            "match_time_s": trip.match_time_s, "pickup_time_s": trip.pickup_time_s,
+            "dropoff_time_s": trip.dropoff_time_s,
+            "wait_s": trip.pickup_time_s - r.time_s, "shared": trip.shared,
+            "ride_distance_m": ride, "direct_distance_m": trip.direct_m,
+            "detour_ratio": ride / trip.direct_m if trip.direct_m > 0 else float("nan")})
+
+    def finish(self) -> None:
+        """Book the last step's distance; write the requests still open with their end state."""
+        try:
+            self._account_distance(self.world.taxis())
+        except Exception as exc:  # the world may be the reason the run stopped
+            log.warning("could not read the final taxi state: %s", exc)
+        ends = {TripStatus.WAITING: TripStatus.WAITING_AT_END,
+                TripStatus.ASSIGNED: TripStatus.ASSIGNED_AT_END,
+                TripStatus.RIDING: TripStatus.RIDING_AT_END}
+        for trip in self.trips[:self._next_trip]:
+            if trip.status in ends:
+                trip.status = ends[trip.status]
+                self._write_request(trip)

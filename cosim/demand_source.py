@@ -1,0 +1,109 @@
+"""What a run needs from the demand model: the request stream, λ for the planner, route files.
+
+Three sources, chosen by the scenario: the Shenzhen λ estimated from the taxi records (default),
+a user's trip CSV replayed (``demand.trips_csv``), or uniform synthetic OD demand over the
+network's junctions (``demand.synthetic_uniform``, for networks without data).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from cosim.controller import Request
+from cosim.scenario import Scenario
+from sumo_net.network import Network
+
+MIN_STOP_EDGE_M = 10.0  # a pickup/drop-off edge shorter than this is avoided where possible
+
+
+@dataclass(frozen=True)
+class DemandInputs:
+    requests: list[Request]
+    rates_at: Callable[[float], sp.csr_matrix]  # simulation time (s) -> λ (requests/s)
+    route_files: list[Path]
+
+
+def stop_edges(net: Network, origins: np.ndarray, destinations: np.ndarray,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A pickup edge leaving each origin junction and a drop-off edge entering each destination.
+
+    Drawn uniformly among the junction's edges of at least 10 m (all of them if none is); the
+    drop-off edge differs from the pickup edge whenever the destination has another way in.
+    """
+    out_edges: dict[int, list[int]] = {}
+    in_edges: dict[int, list[int]] = {}
+    for e in range(net.n_edges):
+        out_edges.setdefault(int(net.edge_from[e]), []).append(e)
+        in_edges.setdefault(int(net.edge_to[e]), []).append(e)
+
+    def pick(cands: list[int], avoid: int = -1) -> int:
+        long = [e for e in cands if net.edge_length_m[e] >= MIN_STOP_EDGE_M and e != avoid]
+        pool = long or [e for e in cands if e != avoid] or cands
+        return int(pool[rng.integers(len(pool))])
+
+    o_edges = np.empty(len(origins), dtype=int)
+    d_edges = np.empty(len(destinations), dtype=int)
+    for k, (i, j) in enumerate(zip(origins, destinations, strict=True)):
+        if int(i) not in out_edges or int(j) not in in_edges:
+            raise ValueError(f"junction {net.junction_ids[i]} or {net.junction_ids[j]} has no "
+                             "edge for a pickup or drop-off")
+        o_edges[k] = pick(out_edges[int(i)])
+        d_edges[k] = pick(in_edges[int(j)], avoid=o_edges[k])
+    return o_edges, d_edges
+
+
+def make_requests(net: Network, times_s: np.ndarray, origins: np.ndarray,
+                  destinations: np.ndarray, shares: np.ndarray,
+                  rng: np.random.Generator) -> list[Request]:
+    """Requests with pickup and drop-off edges for sampled (time, origin, destination) rows."""
+    o_edges, d_edges = stop_edges(net, origins, destinations, rng)
+    return [Request(f"r{k}", float(t), int(i), int(j), int(oe), int(de), bool(s))
+            for k, (t, i, j, oe, de, s) in enumerate(zip(times_s, origins, destinations, o_edges,
+                                                         d_edges, shares, strict=True))]
+
+
+def uniform_demand(net: Network, scenario: Scenario, rng: np.random.Generator) -> DemandInputs:
+    """Poisson requests with uniform OD over all junction pairs, at the schedule's hourly totals."""
+    n = net.n_junctions
+    if n < 2:
+        raise ValueError("uniform synthetic demand needs a network with at least 2 junctions")
+    per_hour = scenario.demand.requests_per_hour
+    times = []
+    for h, rate in enumerate(per_hour):
+        start = 3600.0 * h
+        if start >= scenario.duration_s:
+            break
+        end = min(start + 3600.0, scenario.duration_s)
+        k = rng.poisson(rate * (end - start) / 3600.0)
+        times.append(np.sort(rng.uniform(start, end, size=k)))
+    times_s = np.concatenate(times) if times else np.zeros(0)
+    origins = rng.integers(n, size=len(times_s))
+    destinations = (origins + rng.integers(1, n, size=len(times_s))) % n  # never the origin
+    shares = rng.random(len(times_s)) < scenario.demand.share_probability
+    requests = make_requests(net, times_s, origins, destinations, shares, rng)
+
+    cache: dict[int, sp.csr_matrix] = {}
+
+    def rates_at(t: float) -> sp.csr_matrix:
+        h = min(int(t // 3600), len(per_hour) - 1)
+        if h not in cache:
+            per_pair = per_hour[h] / 3600.0 / (n * (n - 1))
+            dense = np.full((n, n), per_pair)
+            np.fill_diagonal(dense, 0.0)
+            cache[h] = sp.csr_matrix(dense)
+        return cache[h]
+
+    return DemandInputs(requests, rates_at, [])
+
+
+def prepare_demand(scenario: Scenario, net: Network, net_path: Path, run_dir: Path,
+                   rng: np.random.Generator) -> DemandInputs:
+    """The run's demand, from the source the scenario names."""
+    if scenario.demand.synthetic_uniform:
+        return uniform_demand(net, scenario, rng)
+    raise NotImplementedError("Shenzhen demand: pending")

@@ -1,0 +1,62 @@
+"""Append-only CSV records of a run, with fixed columns (units in the names).
+
+Each writer flushes after every row so an interrupted run leaves complete rows on disk.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+REQUEST_COLUMNS = [
+    "request_id", "request_time_s", "origin_junction", "destination_junction", "origin_edge",
+    "destination_edge", "shares", "status", "taxi", "match_time_s", "pickup_time_s",
+    "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "direct_distance_m",
+    "detour_ratio",
+]
+PLAN_COLUMNS = [
+    "time_s", "taxi", "request_id", "policy", "backend", "status", "plan_time_ms",
+    "probabilities_ms", "solve_ms", "J", "objective", "length_m", "shortest_length_m",
+    "edges", "applied", "refusal",
+]
+NETWORK_COLUMNS = [
+    "time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps", "mfd_speed_mps",
+    "teleports_total", "taxis_empty", "taxis_one_aboard", "taxis_two_aboard",
+    "requests_waiting", "requests_total", "completed_total", "cancelled_total",
+    "taxi_km_empty", "taxi_km_one", "taxi_km_two",
+]
+EDGE_SPEED_COLUMNS = ["time_s", "edge", "vehicles_mean", "speed_mps"]
+TAXI_DISTANCE_COLUMNS = ["taxi", "km_empty", "km_one_aboard", "km_two_aboard", "km_total",
+                         "odometer_km"]
+
+
+class CsvLog:
+    """One CSV file with a fixed header, appended row by row."""
+
+    def __init__(self, path: Path, columns: list[str]):
+        self.path = path
+        self.columns = columns
+        self._file = path.open("w", newline="", encoding="utf-8")
+        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="raise")
+        self._writer.writeheader()
+        self._file.flush()
+
+    def write(self, row: dict) -> None:
+        self._writer.writerow({k: _fmt(v) for k, v in row.items()})
+        self._file.flush()
+
+    def write_many(self, rows: list[dict]) -> None:
+        self._writer.writerows({k: _fmt(v) for k, v in r.items()} for r in rows)
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "" if v != v else f"{v:.6g}" if abs(v) < 1e15 else repr(v)
+    if v is None:
+        return ""
+    return v

@@ -1,0 +1,96 @@
+"""Shortest paths on the edge graph (SUMO connections), by length and by travel time.
+
+Distances are edge-to-edge: ``dist[a, b]`` is the length driven from the *end* of edge ``a`` to
+the *end* of edge ``b`` through allowed connections, internal (junction) lanes included, so it
+matches SUMO's odometer. ``dist[a, a] = 0``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from sumo_net.network import Network
+
+
+class RoadGraph:
+    """Edge-graph distances and paths of one network."""
+
+    def __init__(self, net: Network):
+        self.net = net
+        self.n = net.n_edges
+        self.arc_length_m = net.edge_length_m[net.conn_to] + net.conn_length_m
+        self._length_graph = self._graph(self.arc_length_m)
+        self._reverse_length = self._length_graph.T.tocsr()
+        # all-pairs lengths once per run: 4k edges -> 65 MB as float32, ~2 s
+        self.dist_m = dijkstra(self._length_graph, directed=True).astype(np.float32)
+
+    def _graph(self, weights: np.ndarray) -> sp.csr_matrix:
+        # an explicit zero would mean "no arc" to csgraph; keep arcs strictly positive
+        w = np.maximum(weights, 1e-3)
+        return sp.csr_matrix((w, (self.net.conn_from, self.net.conn_to)), shape=(self.n, self.n))
+
+    def length(self, a: int, b: int) -> float:
+        """Metres from the end of edge ``a`` to the end of edge ``b``."""
+        return float(self.dist_m[a, b])
+
+    def ride_length(self, a: int, pos_a: float, b: int, pos_b: float) -> float:
+        """Metres from position ``pos_a`` on edge ``a`` to position ``pos_b`` on edge ``b``."""
+        if a == b and pos_b >= pos_a:
+            return pos_b - pos_a
+        la, lb = self.net.edge_length_m[a], self.net.edge_length_m[b]
+        return float((la - pos_a) + self.dist_m[a, b] - (lb - pos_b))
+
+    def shortest_path(self, a: int, b: int) -> list[int]:
+        """Edges of the shortest path by length from edge ``a`` to edge ``b`` (both included)."""
+        if a == b:
+            return [a]
+        _, pred = dijkstra(self._length_graph, directed=True, indices=a,
+                           return_predecessors=True)
+        if pred[b] < 0:
+            raise ValueError(f"edge {self.net.edge_ids[b]} is unreachable from "
+                             f"{self.net.edge_ids[a]}")
+        path = [b]
+        while path[-1] != a:
+            path.append(int(pred[path[-1]]))
+        return path[::-1]
+
+    def loop(self, a: int) -> list[int]:
+        """Shortest way from edge ``a`` back onto ``a`` (``a`` at both ends)."""
+        succ = self.net.successors_of(a)
+        if len(succ) == 0:
+            raise ValueError(f"edge {self.net.edge_ids[a]} has no successor")
+        via = min(succ, key=lambda s: self.arc_length_m[self._arc(a, s)] + self.dist_m[s, a])
+        return [a] + self.shortest_path(int(via), a)
+
+    def _arc(self, a: int, b: int) -> int:
+        return int(np.flatnonzero((self.net.conn_from == a) & (self.net.conn_to == b))[0])
+
+    def path_through(self, points: list[tuple[int, float]]) -> list[int]:
+        """Shortest route from the first (edge, position) through the others in order.
+
+        A point on the current edge but behind the current position needs a loop round the
+        block; a point ahead on the same edge needs nothing more.
+        """
+        route = [points[0][0]]
+        pos = points[0][1]
+        for edge, p in points[1:]:
+            if edge == route[-1]:
+                if p + 1e-6 < pos:
+                    route += self.loop(edge)[1:]
+            else:
+                route += self.shortest_path(route[-1], edge)[1:]
+            pos = p
+        return route
+
+    def reverse_time_graph(self, edge_time_s: np.ndarray) -> sp.csr_matrix:
+        """Transposed edge graph weighted by travel time (for :meth:`times_to`)."""
+        t = edge_time_s[self.net.conn_to] + self.net.conn_length_m / np.maximum(
+            self.net.edge_speed_mps[self.net.conn_to], 1.0)
+        return self._graph(t).T.tocsr()
+
+    @staticmethod
+    def times_to(target: int, reverse_time_graph: sp.csr_matrix) -> np.ndarray:
+        """Seconds from the end of every edge to the end of ``target``."""
+        return dijkstra(reverse_time_graph, directed=True, indices=target)

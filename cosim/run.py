@@ -1,0 +1,263 @@
+"""One co-simulation run: set up files, drive SUMO with the controller, write the outputs.
+
+Outputs in ``runs/<run_id>/`` (written as the run goes): ``scenario.toml`` (resolved),
+``requests.csv``, ``plans.csv``, ``network.csv``, ``edge_speeds.csv``, ``taxi_distance.csv``
+and ``summary.json`` whose ``status`` is ``running`` until the run ends as ``complete``,
+``interrupted`` (Ctrl-C / SIGTERM), ``failed`` (an exception) or ``check_failed`` (an end-of-run
+invariant did not hold; the failed checks are listed).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim import records
+from cosim.controller import Controller, Trip, TripStatus
+from cosim.records import CsvLog
+from cosim.routing import RoadGraph
+from cosim.scenario import PROJECT_ROOT, Policy, Scenario, scenario_to_dict, scenario_to_toml
+from cosim.world import SumoWorld, sumo_command, taxi_additional_xml
+from sumo_net.network import Network, load_network
+
+log = logging.getLogger(__name__)
+
+DEFAULT_NET = PROJECT_ROOT / "build" / "shenzhen" / "shenzhen.net.xml.gz"
+DEFAULT_RUNS = PROJECT_ROOT / "runs"
+
+
+class RunInterrupted(Exception):
+    """SIGTERM arrived; the run stops and keeps what it has written."""
+
+
+@dataclass(frozen=True)
+class RunResult:
+    run_dir: Path
+    status: str
+    summary: dict
+
+
+def resolve_net(scenario: Scenario) -> Path:
+    """The scenario's network file; the Shenzhen build (built on demand) by default."""
+    if scenario.net:
+        path = Path(scenario.net)
+        if not path.is_file():
+            raise FileNotFoundError(f"network file {path} not found (scenario field net)")
+        return path
+    if not DEFAULT_NET.is_file():
+        from sumo_net.build import build_network
+
+        log.info("building the Shenzhen network into %s", DEFAULT_NET.parent)
+        build_network(out_dir=DEFAULT_NET.parent)
+    return DEFAULT_NET
+
+
+def _on_sigterm(signum, frame):
+    raise RunInterrupted()
+
+
+def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> dict:
+    """The paper's five metrics and the counts behind them."""
+    issued = [t for t in trips if t.status is not TripStatus.PENDING]
+    done = [t for t in issued if t.status is TripStatus.COMPLETED]
+    waits = [t.pickup_time_s - t.request.time_s for t in issued if np.isfinite(t.pickup_time_s)]
+    km = np.sum([tx.km_by_occupancy for tx in controller.taxis], axis=0)
+    shared_done = [t for t in done if t.shared]
+    detours = [(t.odometer_dropoff_m - t.odometer_pickup_m) / t.direct_m for t in shared_done
+               if t.direct_m > 0]
+    counts = {s.value: sum(1 for t in issued if t.status is s) for s in TripStatus
+              if s is not TripStatus.PENDING}
+    plan_ms = np.array(controller.counters.plan_times_ms)
+    completed_wait = [t.pickup_time_s - t.request.time_s for t in done]
+    return {
+        "answer_rate_pct": 100.0 * len(done) / len(issued) if issued else float("nan"),
+        "avg_wait_s": float(np.sum(completed_wait) / len(done)) if done else float("nan"),
+        "shared_orders": sum(1 for t in issued if t.shared),
+        "shared_km": float(km[2]),
+        "empty_km": float(km[0]),
+        "one_aboard_km": float(km[1]),
+        "requests": len(issued),
+        "completed": len(done),
+        "picked_up": len(waits),
+        "status_counts": counts,
+        "cancelled": counts.get("cancelled", 0),
+        "shared_completed": len(shared_done),
+        "mean_detour_ratio_shared": float(np.mean(detours)) if detours else float("nan"),
+        "vehicle_km_per_served": float(km.sum() / len(done)) if done else float("nan"),
+        "plans": int(len(plan_ms)),
+        "plan_ms_p50": float(np.percentile(plan_ms, 50)) if len(plan_ms) else float("nan"),
+        "plan_ms_p95": float(np.percentile(plan_ms, 95)) if len(plan_ms) else float("nan"),
+        "refused_routes": controller.counters.refused_routes,
+        "teleports": controller.world.teleports,
+        "policy": scenario.policy.value,
+        "fleet": scenario.fleet.size,
+        "seed": scenario.seed,
+    }
+
+
+def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
+    """End-of-run invariants; returns the failed ones (name → what went wrong)."""
+    failed: dict[str, str] = {}
+    final = {TripStatus.COMPLETED, TripStatus.CANCELLED, TripStatus.WAITING_AT_END,
+             TripStatus.ASSIGNED_AT_END, TripStatus.RIDING_AT_END}
+    issued = controller.trips[:controller._next_trip]
+    open_ = [t.request.id for t in issued if t.status not in final]
+    if open_:
+        failed["request_states"] = f"{len(open_)} requests without a final state, e.g. {open_[0]}"
+    if controller.counters.max_aboard > scenario.fleet.capacity:
+        failed["capacity"] = (f"{controller.counters.max_aboard} riders aboard one taxi, "
+                              f"capacity {scenario.fleet.capacity}")
+    alpha, tol = scenario.matching.alpha, scenario.matching.ride_tolerance_m
+    over = [t.request.id for t in controller.trips if t.status is TripStatus.COMPLETED and t.shared
+            and t.odometer_dropoff_m - t.odometer_pickup_m > alpha * t.direct_m + tol]
+    if over:
+        failed["detour"] = (f"{len(over)} shared riders rode more than α × direct + {tol:g} m, "
+                            f"e.g. {over[0]}")
+    snap = controller.world.taxis()  # raises if a taxi vanished
+    for k, tx in enumerate(controller.taxis):
+        if abs(tx.km_by_occupancy.sum() - snap.odometer_m[k] / 1000.0) > 1e-6:
+            failed["distance"] = (f"{tx.id}: distances by occupancy add to "
+                                  f"{tx.km_by_occupancy.sum():.4f} km, odometer "
+                                  f"{snap.odometer_m[k] / 1000:.4f} km")
+            break
+    return failed
+
+
+def open_run(scenario: Scenario, net_path: Path, net: Network, demand, run_dir: Path,
+             rng: np.random.Generator) -> Controller:
+    """Write the run's header files, start SUMO and return a controller ready to step."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "scenario.toml").write_text(scenario_to_toml(scenario))
+    _write_json(run_dir / "summary.json", {"status": "running",
+                                           "scenario": scenario_to_dict(scenario)})
+    graph = RoadGraph(net)
+    planner = None
+    if scenario.policy is Policy.PROPOSED:
+        from planner import PlannerParams, RoutePlanner
+
+        p = scenario.planner
+        planner = RoutePlanner(net, PlannerParams(
+            zeta=p.zeta, eta=p.eta, alpha=scenario.matching.alpha,
+            wait_s=scenario.matching.max_wait_s, objective=p.objective, backend=p.backend,
+            time_limit_s=p.time_limit_s))
+    (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
+        scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
+        scenario.fleet.dropoff_duration_s))
+    cmd = sumo_command(net_path, [run_dir / "taxi.add.xml"], demand.route_files, scenario.seed,
+                       scenario.step_length_s, scenario.fleet.idle)
+    logs = {
+        "requests": CsvLog(run_dir / "requests.csv", records.REQUEST_COLUMNS),
+        "plans": CsvLog(run_dir / "plans.csv", records.PLAN_COLUMNS),
+        "network": CsvLog(run_dir / "network.csv", records.NETWORK_COLUMNS),
+        "edge_speeds": CsvLog(run_dir / "edge_speeds.csv", records.EDGE_SPEED_COLUMNS),
+    }
+    world = SumoWorld(cmd, list(net.edge_ids))
+    return Controller(scenario, net, graph, world, demand.requests, demand.rates_at, planner,
+                      logs, rng)
+
+
+def close_run(controller: Controller, run_dir: Path, status: str, extra: dict) -> dict:
+    """Write taxi distances and summary.json, stop SUMO, close the logs; return the summary."""
+    simulated_s = controller.world.time_s
+    _write_taxi_distance(run_dir, controller)
+    controller.world.close()
+    for lg in controller.logs.values():
+        lg.close()
+    summary = {"status": status, **summarise(controller.trips, controller, controller.s),
+               **extra, "simulated_s": simulated_s, "scenario": scenario_to_dict(controller.s)}
+    _write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = False,
+        run_dir: Path | None = None) -> RunResult:
+    """Run one scenario to the end (or until interrupted) and return where its outputs are."""
+    from cosim.demand_source import prepare_demand
+
+    net_path = resolve_net(scenario)
+    run_dir = Path(run_dir) if run_dir else Path(out_root) / scenario.run_id()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    t_setup = time.perf_counter()
+    net: Network = load_network(net_path)
+    rng = np.random.default_rng(scenario.seed)
+    demand = prepare_demand(scenario, net, net_path, run_dir, rng)
+    controller = open_run(scenario, net_path, net, demand, run_dir, rng)
+    setup_s = time.perf_counter() - t_setup
+    status, error, failed = "complete", "", {}
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    t0 = time.perf_counter()
+    bar = None
+    try:
+        controller.add_fleet()
+        n_steps = int(round(scenario.duration_s / scenario.step_length_s))
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_steps, unit="step", desc=scenario.policy.value, mininterval=2.0)
+        for i in range(n_steps):
+            controller.step()
+            if bar is not None and i % 60 == 59:
+                bar.update(60)
+                bar.set_postfix_str(f"requests {controller._next_trip} "
+                                    f"waiting {len(controller.pool)}")
+        controller.finish()
+        failed = run_checks(controller, scenario)
+        if failed:
+            status = "check_failed"
+            log.error("run %s failed its checks: %s", run_dir.name, failed)
+    except (KeyboardInterrupt, RunInterrupted):
+        status = "interrupted"
+        controller.finish()
+    except Exception as exc:
+        status, error = "failed", "".join(traceback.format_exception(exc))
+        log.error("run %s failed: %s", run_dir.name, exc)
+        controller.finish()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if bar is not None:
+            bar.close()
+    summary = close_run(controller, run_dir, status, {
+        "failed_checks": failed, "error": error, "wall_time_s": time.perf_counter() - t0,
+        "setup_time_s": setup_s})
+    return RunResult(run_dir, status, summary)
+
+
+def _write_taxi_distance(run_dir: Path, controller: Controller) -> None:
+    lg = CsvLog(run_dir / "taxi_distance.csv", records.TAXI_DISTANCE_COLUMNS)
+    odo = controller._last_odometer
+    lg.write_many([{"taxi": tx.id, "km_empty": tx.km_by_occupancy[0],
+                    "km_one_aboard": tx.km_by_occupancy[1], "km_two_aboard": tx.km_by_occupancy[2],
+                    "km_total": tx.km_by_occupancy.sum(),
+                    "odometer_km": float(odo[k]) / 1000 if k < len(odo) else float("nan")}
+                   for k, tx in enumerate(controller.taxis)])
+    lg.close()
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(_finite(obj), indent=2, default=_json_default, allow_nan=False))
+    tmp.replace(path)
+
+
+def _finite(o):
+    """NaN/inf → null, so summary.json is strict JSON."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_finite(v) for v in o]
+    if isinstance(o, float | np.floating) and not np.isfinite(o):
+        return None
+    return o
+
+
+def _json_default(o):
+    if isinstance(o, np.integer | np.floating):
+        return o.item()
+    raise TypeError(type(o))

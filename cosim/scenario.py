@@ -1,0 +1,309 @@
+"""Scenario files: TOML loaded into validated, frozen dataclasses.
+
+A scenario is data. ``load_scenario(path, overrides)`` reads a TOML file, applies command-line
+overrides (``"fleet.size=120"`` style, or the named CLI options), and validates every field; a bad
+value raises :class:`ScenarioError` naming the field, the value and what is allowed. The resolved
+scenario is written beside a run's outputs (:func:`scenario_to_toml`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from enum import Enum, StrEnum
+from pathlib import Path
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SCENARIO = PROJECT_ROOT / "scenarios" / "shenzhen.toml"
+
+
+class ScenarioError(ValueError):
+    """A scenario field has a value that is not allowed."""
+
+
+class Policy(StrEnum):
+    """How a taxi is routed after it picks up its first passenger."""
+
+    PROPOSED = "proposed"  #: the planner's route (max probability of a second pickup)
+    SHORTEST = "shortest"  #: the shortest path by length; pooling allowed
+    NOSHARE = "noshare"  #: the shortest path; never pools
+
+
+class TravelTimeMode(StrEnum):
+    """Where edge travel times T̂ and the matching radius come from."""
+
+    MEASURED = "measured"  #: per-edge times measured in SUMO, smoothed
+    MFD = "mfd"  #: one network speed v^t from the MFD of the current accumulation
+
+
+@dataclass(frozen=True)
+class DemandSettings:
+    """Requests: hourly totals of the schedule, start time of day, sharing willingness."""
+
+    requests_per_hour: tuple[float, ...] = (400.0, 800.0, 400.0)
+    start_hour: float = 7.0
+    slot_minutes: int = 15
+    share_probability: float = 1.0
+    max_snap_m: float = 300.0
+    trips_csv: str = ""  #: replay a user's trip CSV instead of sampling λ (see cosim.demand)
+    synthetic_uniform: bool = False  #: uniform OD over junctions (for user networks without data)
+
+
+@dataclass(frozen=True)
+class FleetSettings:
+    """Taxis: how many, seats, and what they do while idle."""
+
+    size: int = 100
+    capacity: int = 2
+    idle: str = "randomCircling"
+    pickup_duration_s: float = 0.0
+    dropoff_duration_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class MatchingSettings:
+    """The paper's FCFS matching thresholds."""
+
+    alpha: float = 1.2  #: detour budget: ride ≤ α × own shortest distance
+    max_wait_s: float = 300.0  #: T_w: an empty taxi must reach the origin within this
+    max_pool_s: float = 60.0  #: T_m: a request unmatched for this long cancels
+    ride_tolerance_m: float = 50.0  #: slack in the end-of-run check ride ≤ α × direct
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Parameters of the match-probability model and the route solver."""
+
+    zeta: float = 1.0
+    eta: float = 0.001
+    objective: str = "exact"
+    backend: str = "auto"
+    time_limit_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class TravelTimeSettings:
+    """Measured edge times (window) or the MFD (fitted from a SUMO calibration run)."""
+
+    mode: TravelTimeMode = TravelTimeMode.MEASURED
+    sample_period_s: float = 10.0
+    smoothing_window_s: float = 600.0
+    #: MFD v(n) = v_free · max(floor, 1 − n / n_jam), fitted by `python -m cosim fit-mfd`
+    mfd_free_speed_mps: float = 11.0
+    mfd_jam_accumulation: float = 20000.0
+    mfd_min_speed_mps: float = 2.0
+
+
+@dataclass(frozen=True)
+class BackgroundSettings:
+    """Private-car traffic from the same OD pattern."""
+
+    vehicles_per_hour: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a run needs; the hash of its resolved form is the run id."""
+
+    name: str = "shenzhen"
+    net: str = ""  #: SUMO network file; empty = the Shenzhen build
+    duration_s: float = 10800.0
+    step_length_s: float = 1.0
+    seed: int = 1
+    policy: Policy = Policy.PROPOSED
+    record_interval_s: float = 60.0
+    demand: DemandSettings = field(default_factory=DemandSettings)
+    fleet: FleetSettings = field(default_factory=FleetSettings)
+    matching: MatchingSettings = field(default_factory=MatchingSettings)
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
+    travel_time: TravelTimeSettings = field(default_factory=TravelTimeSettings)
+    background: BackgroundSettings = field(default_factory=BackgroundSettings)
+
+    def run_id(self) -> str:
+        """Short stable hash of the resolved scenario."""
+        blob = json.dumps(scenario_to_dict(self), sort_keys=True).encode()
+        digest = hashlib.sha256(blob).hexdigest()[:10]
+        return f"{self.name}-{self.policy.value}-s{self.seed}-{digest}"
+
+
+_SECTIONS = {"demand": DemandSettings, "fleet": FleetSettings, "matching": MatchingSettings,
+             "planner": PlannerSettings, "travel_time": TravelTimeSettings,
+             "background": BackgroundSettings}
+
+
+def _check(cond: bool, name: str, value, allowed: str) -> None:
+    if not cond:
+        raise ScenarioError(f"scenario field {name} = {value!r}: expected {allowed}")
+
+
+def _coerce(name: str, value, typ):
+    """Convert a TOML or command-line value to the field's declared type, or fail clearly."""
+    origin = typing.get_origin(typ)
+    if isinstance(typ, type) and issubclass(typ, Enum):
+        try:
+            return typ(value)
+        except ValueError:
+            allowed = ", ".join(m.value for m in typ)
+            raise ScenarioError(f"scenario field {name} = {value!r}: expected one of {allowed}") \
+                from None
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.strip("[]").replace(",", " ").split() if v]
+        _check(isinstance(value, list | tuple), name, value, "a list of numbers")
+        return tuple(_coerce(f"{name}[{i}]", v, float) for i, v in enumerate(value))
+    if typ is bool:
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        _check(isinstance(value, bool), name, value, "true or false")
+        return value
+    if typ in (int, float):
+        if isinstance(value, str):
+            try:
+                value = typ(value) if typ is float else int(value)
+            except ValueError:
+                raise ScenarioError(f"scenario field {name} = {value!r}: expected a number") \
+                    from None
+        _check(isinstance(value, int | float) and not isinstance(value, bool), name, value,
+               "a number")
+        if typ is int:
+            _check(float(value).is_integer(), name, value, "a whole number")
+        return typ(value)
+    if typ is str:
+        _check(isinstance(value, str), name, value, "a string")
+        return value
+    raise TypeError(f"unsupported field type {typ} for {name}")
+
+
+def _build(cls, data: dict, prefix: str):
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ScenarioError(f"unknown scenario field {prefix}{unknown[0]} (known: "
+                            f"{', '.join(sorted(known))})")
+    kwargs = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if key in _SECTIONS and cls is Scenario:
+            _check(isinstance(value, dict), name, value, "a table")
+            kwargs[key] = _build(_SECTIONS[key], value, f"{name}.")
+        else:
+            kwargs[key] = _coerce(name, value, hints[key])
+    return cls(**kwargs)
+
+
+def validate(s: Scenario) -> Scenario:
+    """Check ranges and combinations; return the scenario unchanged."""
+    _check(s.duration_s > 0, "duration_s", s.duration_s, "a positive number of seconds")
+    _check(0 < s.step_length_s <= 5, "step_length_s", s.step_length_s, "a step in (0, 5] s")
+    _check(s.seed >= 0, "seed", s.seed, "a non-negative integer")
+    _check(s.record_interval_s >= s.step_length_s, "record_interval_s", s.record_interval_s,
+           "at least one step")
+    d = s.demand
+    _check(len(d.requests_per_hour) > 0, "demand.requests_per_hour", d.requests_per_hour,
+           "at least one hourly total")
+    _check(all(r >= 0 for r in d.requests_per_hour), "demand.requests_per_hour",
+           d.requests_per_hour, "non-negative requests per hour")
+    _check(0 <= d.start_hour < 24, "demand.start_hour", d.start_hour, "an hour in [0, 24)")
+    _check(d.slot_minutes in (15, 30, 60), "demand.slot_minutes", d.slot_minutes, "15, 30 or 60")
+    _check(0 <= d.share_probability <= 1, "demand.share_probability", d.share_probability,
+           "a probability in [0, 1]")
+    _check(d.max_snap_m > 0, "demand.max_snap_m", d.max_snap_m, "a positive distance in m")
+    f = s.fleet
+    _check(f.size >= 1, "fleet.size", f.size, "at least 1 taxi")
+    _check(f.capacity in (1, 2), "fleet.capacity", f.capacity, "1 or 2 (pooling of two riders)")
+    _check(f.idle in ("randomCircling", "stop"), "fleet.idle", f.idle, "randomCircling or stop")
+    _check(f.pickup_duration_s >= 0, "fleet.pickup_duration_s", f.pickup_duration_s, ">= 0 s")
+    _check(f.dropoff_duration_s >= 0, "fleet.dropoff_duration_s", f.dropoff_duration_s, ">= 0 s")
+    m = s.matching
+    _check(m.alpha >= 1, "matching.alpha", m.alpha, "a detour factor >= 1")
+    _check(m.max_wait_s > 0, "matching.max_wait_s", m.max_wait_s, "a positive time in s")
+    _check(m.max_pool_s >= 0, "matching.max_pool_s", m.max_pool_s, "a non-negative time in s")
+    _check(m.ride_tolerance_m >= 0, "matching.ride_tolerance_m", m.ride_tolerance_m, ">= 0 m")
+    p = s.planner
+    _check(0 < p.zeta <= 1, "planner.zeta", p.zeta, "a value in (0, 1]")
+    _check(p.eta > 0, "planner.eta", p.eta, "a positive value")
+    _check(p.objective in ("exact", "paper"), "planner.objective", p.objective, "exact or paper")
+    _check(p.backend in ("auto", "gurobi", "highs"), "planner.backend", p.backend,
+           "auto, gurobi or highs")
+    _check(p.time_limit_s > 0, "planner.time_limit_s", p.time_limit_s, "a positive time in s")
+    t = s.travel_time
+    _check(t.sample_period_s >= s.step_length_s, "travel_time.sample_period_s", t.sample_period_s,
+           "at least one step")
+    _check(t.smoothing_window_s >= t.sample_period_s, "travel_time.smoothing_window_s",
+           t.smoothing_window_s, "at least one sample period")
+    _check(t.mfd_free_speed_mps > 0, "travel_time.mfd_free_speed_mps", t.mfd_free_speed_mps,
+           "a positive speed")
+    _check(t.mfd_jam_accumulation > 0, "travel_time.mfd_jam_accumulation",
+           t.mfd_jam_accumulation, "a positive vehicle count")
+    _check(0 < t.mfd_min_speed_mps <= t.mfd_free_speed_mps, "travel_time.mfd_min_speed_mps",
+           t.mfd_min_speed_mps, "a speed in (0, mfd_free_speed_mps]")
+    _check(s.background.vehicles_per_hour >= 0, "background.vehicles_per_hour",
+           s.background.vehicles_per_hour, "a non-negative volume")
+    return s
+
+
+def parse_override(text: str) -> tuple[list[str], str]:
+    """``"fleet.size=120"`` → (["fleet", "size"], "120")."""
+    if "=" not in text:
+        raise ScenarioError(f"override {text!r}: expected FIELD=VALUE, e.g. fleet.size=120")
+    key, value = text.split("=", 1)
+    return key.strip().split("."), value.strip()
+
+
+def load_scenario(path: str | Path | None = None, overrides: list[str] | None = None) -> Scenario:
+    """Read a scenario TOML (default ``scenarios/shenzhen.toml``), apply overrides, validate."""
+    path = Path(path) if path else DEFAULT_SCENARIO
+    if not path.is_file():
+        raise ScenarioError(f"scenario file {path} not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"scenario file {path} is not valid TOML: {exc}") from None
+    for text in overrides or []:
+        keys, value = parse_override(text)
+        target = data
+        for k in keys[:-1]:
+            target = target.setdefault(k, {})
+            if not isinstance(target, dict):
+                raise ScenarioError(f"override {text!r}: {k} is not a table")
+        target[keys[-1]] = value
+    return validate(_build(Scenario, data, ""))
+
+
+def scenario_to_dict(s: Scenario) -> dict:
+    """Plain dict of the scenario (enums as their values), for TOML/JSON output and hashing."""
+    def plain(v):
+        if isinstance(v, Enum):
+            return v.value
+        if isinstance(v, tuple):
+            return list(v)
+        return v
+    out: dict = {}
+    for f in dataclasses.fields(s):
+        v = getattr(s, f.name)
+        out[f.name] = ({g.name: plain(getattr(v, g.name)) for g in dataclasses.fields(v)}
+                       if dataclasses.is_dataclass(v) else plain(v))
+    return out
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The resolved scenario as TOML text (top-level keys first, then one table a section)."""
+    def fmt(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return repr(v)
+    d = scenario_to_dict(s)
+    lines = [f"{k} = {fmt(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]"] + [f"{kk} = {fmt(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"

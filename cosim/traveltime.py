@@ -1,0 +1,99 @@
+"""Edge travel times T̂ for matching and planning: measured in SUMO, or from an MFD.
+
+``measured``: every sample period the controller passes SUMO's per-edge vehicle counts and mean
+speeds; each edge keeps a vehicle-weighted mean speed with exponential forgetting (time constant
+= the smoothing window). An edge nobody has driven on recently is not given free flow by fiat:
+its speed is its limit scaled by the network-wide ratio of measured speed to limit (vehicle-
+weighted over the same window), so a congested network makes unobserved edges slow too.
+
+``mfd``: one network speed v^t = v_free · max(v_min / v_free, 1 − n / n_jam) of the current
+accumulation n (vehicles in the network), T̂ = ω / v^t, as the paper does. Its parameters are
+fitted from SUMO's own output (:func:`fit_mfd`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cosim.scenario import TravelTimeMode, TravelTimeSettings
+
+
+@dataclass(frozen=True)
+class MfdFit:
+    """A linear MFD v = v_free · (1 − n / n_jam) fitted by least squares."""
+
+    free_speed_mps: float
+    jam_accumulation: float
+    r2: float
+    samples: int
+
+
+def fit_mfd(accumulation: np.ndarray, speed_mps: np.ndarray) -> MfdFit:
+    """Least-squares line through (accumulation, space-mean speed) samples."""
+    n = np.asarray(accumulation, float)
+    v = np.asarray(speed_mps, float)
+    ok = np.isfinite(n) & np.isfinite(v) & (n > 0)
+    n, v = n[ok], v[ok]
+    if len(n) < 3 or np.ptp(n) == 0:
+        raise ValueError("an MFD fit needs at least 3 samples with different accumulations")
+    slope, intercept = np.polyfit(n, v, 1)
+    pred = intercept + slope * n
+    ss = float(np.sum((v - v.mean()) ** 2))
+    r2 = 1 - float(np.sum((v - pred) ** 2)) / ss if ss > 0 else 0.0
+    jam = -intercept / slope if slope < 0 else float("inf")
+    return MfdFit(float(intercept), float(jam), r2, int(len(n)))
+
+
+class TravelTimes:
+    """Current T̂ per edge (s) and network speed v^t (m/s) under the scenario's mode."""
+
+    def __init__(self, settings: TravelTimeSettings, length_m: np.ndarray,
+                 speed_limit_mps: np.ndarray):
+        self.settings = settings
+        self.length_m = length_m
+        self.limit = speed_limit_mps
+        self._speed_sum = np.zeros(len(length_m))  # Σ decayed n·v
+        self._count = np.zeros(len(length_m))  # Σ decayed n
+        self._last_time: float | None = None
+        self.accumulation = 0
+        self.edge_speed_mps = speed_limit_mps.copy()
+        self.network_speed_mps = float(np.median(speed_limit_mps))
+        self.version = 0  # bumped whenever T̂ changes
+
+    def mfd_speed(self, accumulation: float) -> float:
+        s = self.settings
+        return max(s.mfd_min_speed_mps,
+                   s.mfd_free_speed_mps * (1.0 - accumulation / s.mfd_jam_accumulation))
+
+    def update(self, time_s: float, vehicles: np.ndarray, mean_speed_mps: np.ndarray,
+               accumulation: int) -> None:
+        """Fold in one sample of SUMO's edges and recompute T̂."""
+        dt = 0.0 if self._last_time is None else time_s - self._last_time
+        self._last_time = time_s
+        decay = np.exp(-dt / self.settings.smoothing_window_s)
+        self._speed_sum = self._speed_sum * decay + vehicles * mean_speed_mps
+        self._count = self._count * decay + vehicles
+        self.accumulation = accumulation
+        seen = self._count > 1e-3
+        measured = np.divide(self._speed_sum, self._count, out=np.zeros_like(self._count),
+                             where=seen)
+        if seen.any():
+            ratio = float(np.sum(self._count[seen] * measured[seen] / self.limit[seen])
+                          / np.sum(self._count[seen]))
+            space_mean = float(np.sum(self._speed_sum) / np.sum(self._count))
+        else:
+            ratio, space_mean = 1.0, float(np.median(self.limit))
+        if self.settings.mode is TravelTimeMode.MFD:
+            v = self.mfd_speed(accumulation)
+            self.network_speed_mps = v
+            self.edge_speed_mps = np.full(len(self.length_m), v)
+        else:
+            self.network_speed_mps = space_mean
+            self.edge_speed_mps = np.maximum(np.where(seen, measured, self.limit * ratio), 0.5)
+        self.version += 1
+
+    @property
+    def edge_time_s(self) -> np.ndarray:
+        return self.length_m / self.edge_speed_mps

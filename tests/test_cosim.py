@@ -1,0 +1,191 @@
+"""The controller on a 5×5 grid (200 m blocks) with scripted requests whose outcome is known.
+
+Grid junctions are named by column letter and row digit (A0 at the origin, B0 200 m east,
+A1 200 m north); edge "A0B0" runs from A0 to B0.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from cosim.controller import Request, TripStatus
+from cosim.demand_source import DemandInputs
+from cosim.run import close_run, open_run, run, run_checks
+from cosim.scenario import ScenarioError, load_scenario
+from sumo_net.binaries import sumo_binary, sumo_env
+from sumo_net.network import load_network
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    path = tmp_path_factory.mktemp("grid") / "grid.net.xml"
+    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "5",
+                    "--grid.length", "200", "--default.lanenumber", "1",
+                    "--default.speed", "13.89", "--no-turnarounds", "false",
+                    "--output-file", str(path)], check=True, env=sumo_env(),
+                   capture_output=True)
+    return path, load_network(path)
+
+
+def scenario(**over):
+    items = [f"{k.replace('__', '.')}={v}" for k, v in over.items()]
+    return load_scenario(None, ["demand.synthetic_uniform=true", "fleet.size=1",
+                                "record_interval_s=30", *items])
+
+
+def request(net, rid, t, o_edge, d_edge, shares=True):
+    o, d = net.edge(o_edge), net.edge(d_edge)
+    return Request(rid, float(t), int(net.edge_from[o]), int(net.edge_to[d]), o, d, shares)
+
+
+def start(grid, tmp_path, sc, requests, taxi_edges):
+    net_path, net = grid
+    demand = DemandInputs(requests, lambda t: None, [])
+    ctl = open_run(sc, net_path, net, demand, tmp_path / "run", np.random.default_rng(0))
+    ctl.add_fleet([net.edge(e) for e in taxi_edges])
+    return ctl
+
+
+def step_until(ctl, t_end):
+    while ctl.world.time_s < t_end:
+        ctl.step()
+
+
+def trips_by_id(ctl):
+    return {t.request.id: t for t in ctl.trips}
+
+
+def test_nearest_empty_taxi_within_wait_is_chosen(grid, tmp_path):
+    net = grid[1]
+    sc = scenario(fleet__size=2, policy="noshare")
+    ctl = start(grid, tmp_path, sc, [request(net, "r0", 2, "A0B0", "D0E0")], ["E4D4", "A1A0"])
+    step_until(ctl, 200)
+    r0 = trips_by_id(ctl)["r0"]
+    assert r0.taxi == 1  # taxi1 starts 200 m away; taxi0 is 1.4 km away
+    assert r0.status is TripStatus.COMPLETED
+    ctl.finish()
+    assert run_checks(ctl, sc) == {}
+    close_run(ctl, tmp_path / "run", "complete", {})
+
+
+def test_no_taxi_within_wait_cancels_after_max_pool(grid, tmp_path):
+    net = grid[1]
+    sc = scenario(policy="noshare", matching__max_wait_s=5, matching__max_pool_s=60)
+    ctl = start(grid, tmp_path, sc, [request(net, "r0", 2, "A0B0", "D0E0")], ["E4D4"])
+    step_until(ctl, 120)
+    r0 = trips_by_id(ctl)["r0"]
+    assert r0.status is TripStatus.CANCELLED and r0.taxi == -1
+    ctl.finish()
+    close_run(ctl, tmp_path / "run", "complete", {})
+    rows = (tmp_path / "run" / "requests.csv").read_text().splitlines()
+    assert len(rows) == 2 and ",cancelled," in rows[1]
+
+
+def test_pooling_within_alpha_shorter_dropoff_order_and_cancel(grid, tmp_path):
+    """One taxi. A rides A0B0 → E0E1. B (C0D0 → D0E0) lies on A's way: pooled, dropped first.
+    C (A2A3 → A3A4) is behind the taxi: pooling would break α, so it cancels after T_m."""
+    net = grid[1]
+    sc = scenario(policy="shortest", matching__max_wait_s=300, matching__max_pool_s=60)
+    reqs = [request(net, "A", 1, "A0B0", "E0E1"), request(net, "C", 28, "A2A3", "A3A4"),
+            request(net, "B", 30, "C0D0", "D0E0")]
+    ctl = start(grid, tmp_path, sc, reqs, ["A1A0"])
+    step_until(ctl, 400)
+    t = trips_by_id(ctl)
+    assert t["A"].status is TripStatus.COMPLETED and t["B"].status is TripStatus.COMPLETED
+    assert t["A"].shared and t["B"].shared
+    assert t["B"].dropoff_time_s < t["A"].dropoff_time_s  # the shorter order: B first
+    assert t["C"].status is TripStatus.CANCELLED
+    for trip in (t["A"], t["B"]):
+        assert trip.odometer_dropoff_m - trip.odometer_pickup_m <= 1.2 * trip.direct_m + 50
+    ctl.finish()
+    assert run_checks(ctl, sc) == {}
+    summary = close_run(ctl, tmp_path / "run", "complete", {})
+    assert summary["shared_orders"] == 2 and summary["shared_km"] > 0
+    assert summary["cancelled"] == 1
+
+
+def test_noshare_never_pools(grid, tmp_path):
+    net = grid[1]
+    sc = scenario(policy="noshare")
+    reqs = [request(net, "A", 1, "A0B0", "E0E1"), request(net, "B", 30, "C0D0", "D0E0")]
+    ctl = start(grid, tmp_path, sc, reqs, ["A1A0"])
+    step_until(ctl, 400)
+    t = trips_by_id(ctl)
+    assert t["A"].status is TripStatus.COMPLETED and not t["A"].shared
+    assert t["B"].status is TripStatus.CANCELLED
+    ctl.finish()
+    close_run(ctl, tmp_path / "run", "complete", {})
+
+
+def test_shortest_route_is_driven(grid, tmp_path):
+    net = grid[1]
+    sc = scenario(policy="shortest")
+    ctl = start(grid, tmp_path, sc, [request(net, "A", 1, "A0B0", "E2E3")], ["A1A0"])
+    while trips_by_id(ctl)["A"].status is not TripStatus.RIDING:
+        ctl.step()
+    ctl.step()  # the plan is applied in the step after the pickup is seen
+    route = ctl.world.route("taxi0")
+    expected = [net.edge_ids[e] for e in ctl.taxis[0].planned_route]
+    assert list(route[-len(expected):]) == expected
+    assert route[-1] == "E2E3"
+    length = sum(net.edge_length_m[net.edge(e)] for e in expected)
+    assert length == pytest.approx(200 * 6, rel=0.1)  # 4 blocks east, 2 north (grid lengths)
+    ctl.finish()
+    close_run(ctl, tmp_path / "run", "complete", {})
+
+
+def test_short_run_on_grid_end_to_end_and_reproducible(grid, tmp_path):
+    net_path, _ = grid
+    sc = scenario(net=str(net_path), fleet__size=4, duration_s=600, policy="shortest",
+                  demand__requests_per_hour="[120]")
+    a = run(sc, tmp_path, run_dir=tmp_path / "a")
+    run(sc, tmp_path, run_dir=tmp_path / "b")
+    assert a.status == "complete", a.summary
+    assert (tmp_path / "a" / "requests.csv").read_bytes() == \
+        (tmp_path / "b" / "requests.csv").read_bytes()
+    sa = json.loads((tmp_path / "a" / "summary.json").read_text())
+    sb = json.loads((tmp_path / "b" / "summary.json").read_text())
+    for key in ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km"):
+        assert sa[key] == sb[key]
+    assert sa["requests"] > 5
+
+
+@pytest.mark.parametrize("override, message", [
+    ("fleet.size=0", r"fleet.size = 0: expected at least 1 taxi"),
+    ("policy=greedy", r"policy = 'greedy': expected one of proposed, shortest, noshare"),
+    ("matching.alpha=0.9", r"matching.alpha = 0.9: expected a detour factor >= 1"),
+    ("fleet.seats=3", r"unknown scenario field fleet.seats"),
+    ("duration_s=abc", r"duration_s = 'abc': expected a number"),
+])
+def test_bad_scenario_values(override, message):
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(None, [override])
+
+
+def test_missing_network(tmp_path):
+    sc = load_scenario(None, [f"net={tmp_path / 'nope.net.xml'}"])
+    with pytest.raises(FileNotFoundError, match="nope.net.xml not found"):
+        run(sc, tmp_path)
+
+
+def test_sumo_error_mid_run_fails_the_run_loudly(grid, tmp_path, monkeypatch):
+    from cosim.world import SumoError, SumoWorld
+
+    net_path, _ = grid
+    sc = scenario(net=str(net_path), fleet__size=2, duration_s=120, policy="shortest")
+    real_step = SumoWorld.step
+
+    def failing_step(self):
+        if self.time_s >= 60:
+            raise SumoError("simulated SUMO failure")
+        real_step(self)
+
+    monkeypatch.setattr(SumoWorld, "step", failing_step)
+    result = run(sc, tmp_path, run_dir=tmp_path / "r")
+    assert result.status == "failed"
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["status"] == "failed" and "simulated SUMO failure" in summary["error"]
