@@ -26,8 +26,9 @@ $(NET): $(STAMP) $(wildcard sumo_net/*.py) $(wildcard $(SHENZHEN_DATA_DIR)/*.mat
 net: $(NET)
 	$(PY) -m sumo_net check
 
+# The paper's comparison: proposed, shortest, noshare, noshare +20 % fleet (two processes).
 cosim: $(NET)
-	$(PY) -m sumo_net check
+	$(PY) -m cosim compare
 
 test: $(STAMP)
 	$(PY) -m pytest -q

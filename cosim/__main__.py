@@ -2,6 +2,8 @@
 
   python -m cosim run        one run of a scenario (progress bar, outputs in runs/<run_id>/)
   python -m cosim compare    the paper's comparison: proposed, shortest, noshare, noshare +20 %
+  python -m cosim calibrate  bare runs at several background volumes vs the observed speeds
+  python -m cosim bench      a run's wall time against the same SUMO scenario stepped bare
   python -m cosim fit-mfd    fit the MFD of the `mfd` travel-time mode from a run's network.csv
 """
 
@@ -52,6 +54,16 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("compare", help="the paper's four runs in parallel, then the table")
     _scenario_args(c)
     c.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    k = sub.add_parser("calibrate", help="bare runs at several background volumes vs the "
+                       "observed 05-08 h speeds")
+    _scenario_args(k)
+    k.add_argument("--volumes", default="0,2000,4000,6000",
+                   help="background vehicles per hour, comma-separated")
+    k.add_argument("--json", action="store_true", help="one JSON object per volume")
+    b = sub.add_parser("bench", help="wall time of a run vs the same SUMO scenario stepped bare")
+    _scenario_args(b)
+    b.add_argument("--repeat", type=int, default=1, help="repeats (median reported)")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
     f = sub.add_parser("fit-mfd", help="fit v = v_free (1 - n / n_jam) to a run's network.csv")
     f.add_argument("run_dir", type=Path)
     args = parser.parse_args(argv)
@@ -67,6 +79,19 @@ def main(argv: list[str] | None = None) -> int:
     from cosim.run import DEFAULT_RUNS
 
     out = args.out or DEFAULT_RUNS
+    if args.command == "bench":
+        from cosim.bench import bench
+
+        res = bench(scenario, args.repeat)
+        if args.json:
+            print(json.dumps(res))
+        else:
+            for key, value in res.items():
+                print(f"{key:<20} {value:.3f}" if isinstance(value, float)
+                      else f"{key:<20} {value}")
+        return 0
+    if args.command == "calibrate":
+        return _calibrate(scenario, out, args.volumes, args.json)
     if args.command == "run":
         from cosim.run import run
 
@@ -80,6 +105,41 @@ def main(argv: list[str] | None = None) -> int:
     from cosim.compare import compare
 
     return compare(scenario, out, workers=args.workers)
+
+
+def _calibrate(scenario, out: Path, volumes: str, as_json: bool) -> int:
+    import dataclasses
+
+    from cosim.calibrate import bare_run
+
+    try:
+        vols = [float(v) for v in volumes.split(",") if v.strip()]
+    except ValueError:
+        print(f"error: --volumes {volumes!r}: expected numbers separated by commas",
+              file=sys.stderr)
+        return 2
+    if not as_json:
+        print(f"{'veh/h':>7} {'inserted':>9} {'teleport %':>10} {'mean v m/s':>11} "
+              f"{'vs obs':>7} {'corr':>6} {'edges':>6} {'wall s':>7}")
+    for v in vols:
+        sc = dataclasses.replace(scenario, background=dataclasses.replace(
+            scenario.background, vehicles_per_hour=v))
+        r = bare_run(sc, out / f"calibrate-{sc.run_id()}")
+        tele = 100.0 * r.teleports / max(r.vehicles_inserted, 1)
+        row = {"vehicles_per_hour": v, "vehicles_inserted": r.vehicles_inserted,
+               "teleports": r.teleports, "teleport_pct": tele,
+               "mean_edge_speed_mps": r.mean_edge_speed_mps,
+               "observed_mean_mps": r.observed_mean_mps,
+               "ratio": r.mean_edge_speed_mps / r.observed_mean_mps,
+               "correlation": r.correlation, "edges_compared": r.edges_compared,
+               "wall_s": r.wall_s}
+        if as_json:
+            print(json.dumps(row), flush=True)
+        else:
+            print(f"{v:7.0f} {r.vehicles_inserted:9d} {tele:10.2f} {r.mean_edge_speed_mps:11.2f} "
+                  f"{row['ratio']:7.3f} {r.correlation:6.3f} {r.edges_compared:6d} "
+                  f"{r.wall_s:7.0f}", flush=True)
+    return 0
 
 
 def _fit_mfd(run_dir: Path) -> int:

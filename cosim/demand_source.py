@@ -101,9 +101,69 @@ def uniform_demand(net: Network, scenario: Scenario, rng: np.random.Generator) -
     return DemandInputs(requests, rates_at, [])
 
 
+def _demand_scenario(scenario: Scenario):
+    from cosim.demand import Scenario as DemandScenario
+
+    d = scenario.demand
+    hours = max(1, int(np.ceil(scenario.duration_s / 3600.0)))
+    per_hour = tuple(d.requests_per_hour[min(h, len(d.requests_per_hour) - 1)]
+                     for h in range(hours))
+    return DemandScenario(hourly_requests=per_hour, start_time_s=d.start_hour * 3600.0,
+                          slot_length_s=d.slot_minutes * 60.0)
+
+
+def _from_stream(net: Network, stream, scenario: Scenario, rng: np.random.Generator,
+                 rates_at) -> list[Request]:
+    keep = stream.time_s < scenario.duration_s
+    return make_requests(net, stream.time_s[keep], stream.origin[keep],
+                         stream.destination[keep], stream.shares[keep], rng)
+
+
 def prepare_demand(scenario: Scenario, net: Network, net_path: Path, run_dir: Path,
                    rng: np.random.Generator) -> DemandInputs:
-    """The run's demand, from the source the scenario names."""
+    """The run's demand, from the source the scenario names.
+
+    Requests, background traffic and pickup edges draw from their own generators seeded from the
+    scenario seed, so changing the background volume leaves the request stream as it was.
+    """
+    seed = scenario.seed
+    req_rng = np.random.default_rng([seed, 0])
     if scenario.demand.synthetic_uniform:
-        return uniform_demand(net, scenario, rng)
-    raise NotImplementedError("Shenzhen demand: pending")
+        if scenario.background.vehicles_per_hour > 0:
+            raise ValueError("background traffic needs the OD pattern of the Shenzhen data; "
+                             "set background.vehicles_per_hour = 0 with synthetic demand")
+        return uniform_demand(net, scenario, req_rng)
+    from cosim.demand import (
+        DemandConfig,
+        ReplayColumns,
+        TripFilters,
+        estimate_demand,
+        replay_requests,
+        sample_requests,
+        write_background_routes,
+    )
+
+    d = scenario.demand
+    dscen = _demand_scenario(scenario)
+    model = estimate_demand(net, None, DemandConfig(filters=TripFilters(max_snap_m=d.max_snap_m),
+                                                    scenario=dscen))
+    rates = model.rates(dscen)
+
+    def rates_at(t: float) -> sp.csr_matrix:
+        return rates.matrix(rates.slot_of(min(max(t, 0.0), rates.duration_s - 1e-6)))
+
+    if d.trips_csv:
+        stream, _ = replay_requests(Path(d.trips_csv), net, req_rng, scenario=dscen,
+                                    columns=ReplayColumns(), max_snap_m=d.max_snap_m,
+                                    share_probability=d.share_probability)
+    else:
+        stream = sample_requests(rates, req_rng, d.share_probability)
+    requests = _from_stream(net, stream, scenario, np.random.default_rng([seed, 2]), rates_at)
+    route_files = []
+    vph = scenario.background.vehicles_per_hour
+    if vph > 0:
+        bg = write_background_routes(model.background_rates(dscen, vph), net, net_path,
+                                     run_dir / "background.rou.xml",
+                                     np.random.default_rng([seed, 1]))
+        route_files.append(bg.routes_file)
+    return DemandInputs(requests, rates_at, route_files)

@@ -45,7 +45,7 @@ class DemandSettings:
     """Requests: hourly totals of the schedule, start time of day, sharing willingness."""
 
     requests_per_hour: tuple[float, ...] = (400.0, 800.0, 400.0)
-    start_hour: float = 7.0
+    start_hour: float = 5.0
     slot_minutes: int = 15
     share_probability: float = 1.0
     max_snap_m: float = 300.0

@@ -222,6 +222,10 @@ class SumoWorld:
             v[k] = e.getLastStepMeanSpeed(self._edge_ids[k])
         return EdgeSample(self.time_s, n, v)
 
+    def departed(self) -> int:
+        """Vehicles inserted in the last step."""
+        return int(self._ts.simulation.getDepartedNumber())
+
     def vehicles_in_network(self) -> int:
         return int(self._ts.vehicle.getIDCount())
 

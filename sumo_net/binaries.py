@@ -35,7 +35,11 @@ def sumo_binary(name: str) -> str:
 
 
 def sumo_env() -> dict[str, str]:
-    """Environment for SUMO subprocesses: SUMO_HOME pointing at the wheel."""
+    """Environment for SUMO subprocesses: SUMO_HOME and the PROJ database of the wheel, as
+    the wheel's own launchers set them (without PROJ_DATA SUMO prints "Cannot find proj.db")."""
     env = dict(os.environ)
-    env["SUMO_HOME"] = str(sumo_home())
+    home = sumo_home()
+    env["SUMO_HOME"] = str(home)
+    if not env.get("PROJ_LIB") and not env.get("PROJ_DATA"):
+        env["PROJ_LIB"] = env["PROJ_DATA"] = str(home / "data" / "proj")
     return env
