@@ -1,0 +1,388 @@
+"""The edge graph (SUMO edges linked by connections) and the pruned, contracted graph of one trip.
+
+A route is a sequence of edges ``origin_edge = e0, e1, …, ek = dest_edge``, each consecutive
+pair a connection, that visits no junction twice unless the network forces it to:
+
+- its *forced start* — the origin edge and, while the last edge has a single successor, that
+  successor (e.g. into a dead end and back out) — and its *forced end* — the destination edge
+  and, while the first has a single predecessor, that predecessor — are on every route and may
+  repeat junctions (:class:`ForcedEnds`);
+- the free middle between them is the paper's simple path: the junctions it enters are
+  distinct and none of them is one the forced start or end visits (the one where it hands
+  over to the forced end excepted).
+
+A route without forced parts thus visits ``to[e0] = O^A, to[e1], …, to[e(k−1)] = D^A`` once
+each. The taxi starts part-way along the origin edge and the passenger leaves part-way along
+the destination edge, so ``from[e0]`` (behind the taxi) and ``to[ek]`` (after the drop-off) are
+not visits of the ride. A route's length is the sum of the lengths of all its edges.
+
+Per trip, :func:`build_trip_graph` keeps only edges that can lie on a route within the budget —
+the SPEC's ellipse ``L(O,u) + ω(u,v) + L(v,D) ≤ α·L_s(O,D)`` with edge-graph distances (turn
+restrictions respected) — and contracts forced chains into *segments*: an edge whose only usable
+successor has it as its only usable predecessor is merged with that successor. Every route is a
+path of whole segments; a solver branches only where a driver has a choice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from planner.errors import NoRouteError
+from sumo_net.network import Network
+
+#: relative slack on the budget comparison (floating-point sums of lengths)
+BUDGET_RTOL = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class EdgeGraph:
+    """A network's connection arcs (sorted by tail, then head), built once per network, with
+    the arcs' positions in the reversed graph's CSR so that a trip only masks weights."""
+
+    net: Network
+    arc_tail: np.ndarray
+    arc_head: np.ndarray
+    reverse_order: np.ndarray  # arc index of each entry of the reversed CSR
+    forward_indptr: np.ndarray
+    reverse_indptr: np.ndarray
+    to_list: list[int]  # edge_to and edge_from as Python lists, for the per-segment loops
+    from_list: list[int]
+
+    @classmethod
+    def of(cls, net: Network) -> EdgeGraph:
+        s = net.successors.tocoo()
+        order = np.lexsort((s.col, s.row))
+        tail, head = s.row[order].astype(np.int64), s.col[order].astype(np.int64)
+        reverse_order = np.lexsort((tail, head))
+        n = net.n_edges
+        return cls(net, tail, head, reverse_order,
+                   np.searchsorted(tail, np.arange(n + 1)),
+                   np.searchsorted(head[reverse_order], np.arange(n + 1)),
+                   net.edge_to.tolist(), net.edge_from.tolist())
+
+    def successors_of(self, edge: int) -> np.ndarray:
+        return self.arc_head[self.forward_indptr[edge]:self.forward_indptr[edge + 1]]
+
+    def predecessors_of(self, edge: int) -> np.ndarray:
+        return self.arc_tail[self.reverse_order[
+            self.reverse_indptr[edge]:self.reverse_indptr[edge + 1]]]
+
+    def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False,
+                  predecessors: bool = False):
+        """Dijkstra over the arcs (weight ∞ = closed), forwards from or backwards to ``source``."""
+        n = self.net.n_edges
+        if reverse:
+            m = sp.csr_matrix((arc_weight[self.reverse_order], self.arc_tail[self.reverse_order],
+                               self.reverse_indptr), shape=(n, n))
+        else:
+            m = sp.csr_matrix((arc_weight, self.arc_head, self.forward_indptr), shape=(n, n))
+        return dijkstra(m, indices=source, return_predecessors=predecessors)
+
+
+@dataclass(frozen=True, eq=False)
+class TripGraph:
+    """The pruned, contracted graph of one trip; segment 0 is the route's first segment.
+
+    seg_edges[s]      edges of segment s, in driving order.
+    seg_junctions[s]  junctions segment s visits: ``to`` of each of its edges but the
+                      destination edge.
+    arc_tail/head     segment s may be followed by segment t.
+    to_sink_m[s]      shortest length after segment s up to the end of the route (0 at the sink).
+    from_source_m[s]  shortest length from the start of the route to the end of segment s.
+    """
+
+    origin_edge: int
+    dest_edge: int
+    budget_m: float
+    seg_edges: tuple[np.ndarray, ...]
+    seg_length: np.ndarray
+    seg_junctions: tuple[np.ndarray, ...]
+    arc_tail: np.ndarray
+    arc_head: np.ndarray
+    source: int
+    sink: int
+    to_sink_m: np.ndarray
+    from_source_m: np.ndarray
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.seg_edges)
+
+    @property
+    def n_arcs(self) -> int:
+        return len(self.arc_tail)
+
+    @property
+    def edges(self) -> np.ndarray:
+        """All edges of all segments."""
+        return np.concatenate(self.seg_edges)
+
+    def segment_sums(self, edge_values: np.ndarray) -> np.ndarray:
+        """Per segment, the sum of a per-network-edge array over the segment's edges."""
+        edges = self.edges
+        starts = np.cumsum([0] + [len(e) for e in self.seg_edges[:-1]])
+        return np.add.reduceat(edge_values[edges], starts)
+
+    def route_edges(self, segments) -> tuple[int, ...]:
+        """The edge route of a sequence of segments."""
+        return tuple(int(e) for s in segments for e in self.seg_edges[s])
+
+    def successors(self) -> list[list[int]]:
+        succ: list[list[int]] = [[] for _ in range(self.n_segments)]
+        for s, t in zip(self.arc_tail.tolist(), self.arc_head.tolist(), strict=True):
+            succ[s].append(t)
+        return succ
+
+
+@dataclass(frozen=True)
+class ForcedEnds:
+    """The forced start and end every route of a trip holds (see the module docstring).
+
+    ``prefix`` starts with the origin edge, ``suffix`` ends with the destination edge; when
+    ``complete`` the prefix reaches the destination and is the only route. The free middle runs
+    from ``prefix[-1]`` to ``suffix[0]`` and may not enter the junctions of ``avoid``.
+    """
+
+    prefix: tuple[int, ...]
+    suffix: tuple[int, ...]
+    complete: bool
+    avoid: frozenset[int]
+
+    def route(self, middle) -> tuple[int, ...]:
+        """The whole route around a middle route ``prefix[-1], …, suffix[0]``."""
+        return (*self.prefix[:-1], *(int(e) for e in middle), *self.suffix[1:])
+
+    def fixed_length(self, net: Network) -> float:
+        """Length of the forced parts outside the middle route."""
+        return float(net.edge_length_m[list(self.prefix[:-1] + self.suffix[1:])].sum())
+
+
+def forced_ends(eg: EdgeGraph, origin: int, dest: int) -> ForcedEnds:
+    """The trip's forced start and end (chains of single successors / single predecessors)."""
+    net = eg.net
+    prefix, seen = [origin], {origin}
+    while len(nxt := eg.successors_of(prefix[-1])) == 1 and int(nxt[0]) not in seen:
+        prefix.append(int(nxt[0]))
+        seen.add(prefix[-1])
+        if prefix[-1] == dest:
+            return ForcedEnds(tuple(prefix), (dest,), True, frozenset())
+    suffix = [dest]
+    while (len(prev := eg.predecessors_of(suffix[-1])) == 1 and int(prev[0]) not in seen
+           and int(prev[0]) not in suffix):
+        suffix.append(int(prev[0]))
+    suffix.reverse()
+    visited = set(net.edge_to[prefix].tolist()) | set(net.edge_to[suffix[:-1]].tolist())
+    visited.discard(int(net.edge_from[suffix[0]]))
+    return ForcedEnds(tuple(prefix), tuple(suffix), False, frozenset(visited))
+
+
+def forbidden_edges(net: Network, origin: int, dest: int, avoid=()) -> np.ndarray:
+    """Edges no route from ``origin`` to ``dest`` may use: those entering O^A = to[origin]
+    (every route starts there) or a junction of ``avoid``, except the origin and destination
+    edges themselves (the destination edge's end is no visit)."""
+    bad = np.isin(net.edge_to, [int(net.edge_to[origin]), *avoid])
+    bad[[origin, dest]] = False
+    return bad
+
+
+def _csr(tail, head, weight, n) -> sp.csr_matrix:
+    return sp.csr_matrix((weight, (tail, head)), shape=(n, n))
+
+
+@dataclass(frozen=True, eq=False)
+class TripWalks:
+    """Shortest connection-valid walks of one trip (junction repeats allowed), forbidden edges
+    left out: ``from_origin[e]`` is the length of the edges after the origin up to and including
+    e, ``to_dest[e]`` of the edges after e up to and including the destination."""
+
+    origin: int
+    dest: int
+    keep_arc: np.ndarray
+    from_origin: np.ndarray
+    to_dest: np.ndarray
+    predecessor: np.ndarray
+
+    @property
+    def reachable(self) -> bool:
+        return bool(np.isfinite(self.from_origin[self.dest]))
+
+    def shortest_walk(self) -> tuple[int, ...]:
+        """The shortest walk's edges, origin to destination (the destination must be reachable)."""
+        route = [self.dest]
+        while route[-1] != self.origin:
+            route.append(int(self.predecessor[route[-1]]))
+        return tuple(reversed(route))
+
+
+def walk_distances(eg: EdgeGraph, origin: int, dest: int, restricted: bool = True,
+                   avoid=()) -> TripWalks:
+    """Dijkstra from the origin and back from the destination over the allowed arcs (all arcs
+    if not ``restricted``; see :func:`forbidden_edges` for ``avoid``)."""
+    net = eg.net
+    bad = (forbidden_edges(net, origin, dest, avoid) if restricted
+           else np.zeros(net.n_edges, bool))
+    t, h = eg.arc_tail, eg.arc_head
+    keep = ~bad[t] & ~bad[h] & (t != dest) & (h != origin)
+    w = np.where(keep, net.edge_length_m[h], np.inf)
+    a, pred = eg.distances(w, origin, predecessors=True)
+    b = eg.distances(w, dest, reverse=True)
+    return TripWalks(origin, dest, keep, a, b, pred)
+
+
+def route_junctions(net: Network, route) -> np.ndarray:
+    """The junctions a route without forced parts visits: to[e0] = O^A, …, to[e(k−1)] = D^A."""
+    route = np.asarray(route, dtype=np.int64)
+    return net.edge_to[route[:-1]]
+
+
+def is_simple(net: Network, route) -> bool:
+    """No junction in :func:`route_junctions` twice."""
+    j = route_junctions(net, route)
+    return len(np.unique(j)) == len(j)
+
+
+def route_problems(net: Network, route, origin: int, dest: int, budget_m: float = np.inf,
+                   edge_graph: EdgeGraph | None = None) -> list[str]:
+    """Why ``route`` is not a valid route (empty list: it is valid; module docstring)."""
+    route = [int(e) for e in route]
+    problems = []
+    if not route or route[0] != origin:
+        problems.append("does not start with the origin edge")
+    if not route or route[-1] != dest:
+        problems.append("does not end with the destination edge")
+    if problems:
+        return problems
+    for e, f in zip(route, route[1:], strict=False):
+        if f not in net.successors_of(e):
+            problems.append(f"edge {net.edge_ids[f]} may not follow {net.edge_ids[e]}")
+    ends = forced_ends(edge_graph or EdgeGraph.of(net), origin, dest)
+    n_p, n_s = len(ends.prefix), len(ends.suffix)
+    if ends.complete:
+        if tuple(route) != ends.prefix:
+            problems.append("leaves the forced route")
+    elif (len(route) < n_p + n_s or tuple(route[:n_p]) != ends.prefix
+          or tuple(route[-n_s:]) != ends.suffix):
+        problems.append("does not hold the forced start and end")
+    else:
+        middle = route[n_p - 1:len(route) - n_s + 1]
+        entered = net.edge_to[middle[1:-1]].tolist()  # junctions the free middle enters
+        if not is_simple(net, middle) or ends.avoid.intersection(entered[:-1]):
+            problems.append("visits a junction twice")
+    length = float(net.edge_length_m[route].sum())
+    if length > budget_m * (1 + 1e-6):
+        problems.append(f"length {length:.1f} m exceeds the budget {budget_m:.1f} m")
+    return problems
+
+
+def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
+                     drop_uturns: bool = True) -> TripGraph:
+    """The trip's graph over the ellipse of ``budget_m``, contracted into segments.
+
+    ``drop_uturns`` removes arcs into a segment that re-enters a junction of the segment before
+    (U-turns): no simple route uses them, but the paper's ILP may close a detached cycle with
+    them, so its formulation keeps them.
+    """
+    net = eg.net
+    origin, dest = walks.origin, walks.dest
+    length = net.edge_length_m
+    a, b = walks.from_origin, walks.to_dest
+    limit = budget_m * (1 + BUDGET_RTOL)
+    t, h = eg.arc_tail[walks.keep_arc], eg.arc_head[walks.keep_arc]
+    base = length[origin]
+    ok = (base + a[t] + length[h] + b[h] <= limit) & (base + a[t] + b[t] <= limit)
+    t, h = t[ok], h[ok]
+    segs = _contract(t, h, origin, dest)
+    seg_of = {}
+    for s, edges in enumerate(segs):
+        for e in edges:
+            seg_of[e] = s
+    source, sink = seg_of[origin], seg_of[dest]
+    # arcs between segments: usable arcs that leave a segment's last edge
+    last = {edges[-1]: s for s, edges in enumerate(segs)}
+    first = {edges[0]: s for s, edges in enumerate(segs)}
+    # (an arc that is not inside a chain always joins a segment's last edge to one's first)
+    pairs = {(last[e], first[f]) for e, f in zip(t.tolist(), h.tolist(), strict=True)
+             if e in last and f in first}
+    pairs = {(s, q) for s, q in pairs if s != q}
+    # the junctions each segment visits (not the destination edge's end)
+    to_of, from_of = eg.to_list, eg.from_list
+    jun = [[to_of[e] for e in (edges[:-1] if s == sink else edges)]
+           for s, edges in enumerate(segs)]
+    # every route holds the source and sink segments whole: they must be simple and disjoint
+    fixed = set(jun[source]) | set(jun[sink])
+    if len(fixed) < len(jun[source]) + (len(jun[sink]) if source != sink else 0):
+        raise NoRouteError(f"no simple route from {net.edge_ids[origin]} to {net.edge_ids[dest]} "
+                           f"within {budget_m:.1f} m")
+    # a segment that repeats a junction, returns to its entry or shares a junction with the
+    # source or the sink is unusable; an arc into a segment that re-enters a junction of the
+    # one before (a U-turn) is unusable
+    alive = [True] * len(segs)
+    entered = []
+    for s, edges in enumerate(segs):
+        visits = set(jun[s])
+        entry = from_of[edges[0]]
+        if s not in (source, sink) and (len(visits) < len(jun[s]) or entry in visits
+                                         or not fixed.isdisjoint(visits)):
+            alive[s] = False
+        entered.append(visits if s == source else visits | {entry})
+    pairs = [(s, q) for s, q in pairs if alive[s] and alive[q]
+             and (not drop_uturns or entered[s].isdisjoint(jun[q]))]
+    return _finish(net, segs, jun, pairs, source, sink, budget_m, origin, dest)
+
+
+def _contract(t: np.ndarray, h: np.ndarray, origin: int, dest: int) -> list[list[int]]:
+    """Split the usable edges into maximal forced chains."""
+    nodes = np.unique(np.concatenate([t, h, [origin, dest]]))
+    out_deg = dict(zip(*np.unique(t, return_counts=True), strict=True))
+    in_deg = dict(zip(*np.unique(h, return_counts=True), strict=True))
+    nxt = {}
+    for e, f in zip(t.tolist(), h.tolist(), strict=True):
+        if out_deg.get(e, 0) == 1 and in_deg.get(f, 0) == 1 and e != dest and f != origin:
+            nxt[e] = f
+    has_prev = set(nxt.values())
+    segs = []
+    for e in nodes.tolist():
+        if e in has_prev:
+            continue
+        chain = [e]
+        while chain[-1] in nxt:
+            chain.append(nxt[chain[-1]])
+        segs.append(chain)
+    return segs
+
+
+def _finish(net, segs, jun, pairs, source, sink, budget_m, origin, dest) -> TripGraph:
+    """Re-prune by segment-graph distances, renumber (source first), build the arrays."""
+    n = len(segs)
+    sizes = [len(e) for e in segs]
+    seg_len = np.add.reduceat(net.edge_length_m[np.concatenate(segs)],
+                              np.cumsum([0] + sizes[:-1]))
+    tail = np.array([p[0] for p in pairs], dtype=np.int64)
+    head = np.array([p[1] for p in pairs], dtype=np.int64)
+    fwd = dijkstra(_csr(tail, head, seg_len[head], n), indices=source) + seg_len[source]
+    bwd = dijkstra(_csr(head, tail, seg_len[head], n), indices=sink)
+    limit = budget_m * (1 + BUDGET_RTOL)
+    alive = fwd + bwd <= limit
+    if not alive[sink]:
+        raise NoRouteError(f"no simple route from {net.edge_ids[origin]} to {net.edge_ids[dest]} "
+                           f"within {budget_m:.1f} m")
+    ok = alive[tail] & alive[head] & (fwd[tail] + seg_len[head] + bwd[head] <= limit)
+    tail, head = tail[ok], head[ok]
+    order = [source] + [s for s in np.flatnonzero(alive).tolist() if s != source]
+    new = np.full(n, -1, dtype=np.int64)
+    new[order] = np.arange(len(order))
+    arc_order = np.lexsort((new[head], new[tail]))
+    return TripGraph(
+        origin_edge=origin, dest_edge=dest, budget_m=float(budget_m),
+        seg_edges=tuple(np.asarray(segs[s], dtype=np.int64) for s in order),
+        seg_length=seg_len[order],
+        seg_junctions=tuple(np.array(jun[s], dtype=np.int64) for s in order),
+        arc_tail=new[tail][arc_order], arc_head=new[head][arc_order],
+        source=0, sink=int(new[sink]),
+        to_sink_m=bwd[order], from_source_m=fwd[order],
+    )
+

@@ -1,0 +1,260 @@
+"""The match-probability model of the paper (§II-B, II-C) with the SPEC's decisions, in numpy.
+
+For a trip whose taxi has just picked up passenger A (O^A, D^A junctions):
+
+- λ_Att(i) = Σ_j λ(i,j)·(L_s(O,D) + L_s(i,j)) / (2·L_p(O,D,i,j)),
+  L_p = min(L_s(O,i) + L_s(i,j) + L_s(j,D), L_s(O,i) + L_s(i,D) + L_s(D,j));
+- n(i) = n_empty(i) + n_drop(i) + w_partial·n_partial(i) within d_m of junction i;
+- p_node(i) = min(1 − ζ·exp(−λ_Att(i) / (η·max(n(i), n_min))), p_max);
+- p_edge = (p_node(from) + p_node(to)) / 2 and P = 1 − (1 − p_edge)^T̂.
+
+Decisions (documented for the project's docs):
+
+- L_s is the shortest junction-to-junction distance over the junction graph (the shortest of
+  parallel edges, turn restrictions ignored), computed once per network — the paper's
+  Floyd–Warshall distance. The route itself respects turn restrictions.
+- Requests i → i (the diagonal of λ) are ignored; pairs with L_p = ∞ (unreachable) contribute 0.
+- n(i) = 0 would make p_node degenerate (λ_Att / 0). n(i) is floored at ``min_taxis``
+  (default 0.5: the planning taxi itself, a partially occupied taxi) and p_node is capped at
+  ``max_node_probability`` so that log(1 − p_edge) stays finite.
+- A taxi with a planned route counts once at i when the route's polyline (straight edges between
+  junctions, its current edge included whole) passes within d_m of i.
+- Units: λ in requests per second, T̂ in seconds, lengths and d_m in metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from planner.errors import InvalidInputError
+from planner.params import PlannerParams
+from sumo_net.network import Network
+
+
+@dataclass(frozen=True, eq=False)
+class FleetSnapshot:
+    """Where the other taxis are, in network metres.
+
+    empty_xy        (k, 2) positions of empty taxis.
+    drop_xy         (m, 2) destinations of taxis dropping off their last passenger.
+    partial_routes  remaining planned routes (edge-index arrays) of partially occupied taxis.
+    """
+
+    empty_xy: np.ndarray
+    drop_xy: np.ndarray
+    partial_routes: tuple[np.ndarray, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("empty_xy", "drop_xy"):
+            arr = np.asarray(getattr(self, name), dtype=float)
+            if arr.size == 0:
+                arr = arr.reshape(0, 2)
+            if arr.ndim != 2 or arr.shape[1] != 2:
+                raise InvalidInputError(f"FleetSnapshot.{name} must have shape (n, 2), "
+                                        f"has {arr.shape}")
+            if not np.isfinite(arr).all():
+                raise InvalidInputError(f"FleetSnapshot.{name} holds a non-finite coordinate")
+            object.__setattr__(self, name, arr)
+        routes = tuple(np.asarray(r, dtype=np.int64).ravel() for r in self.partial_routes)
+        object.__setattr__(self, "partial_routes", routes)
+
+    @classmethod
+    def empty(cls) -> FleetSnapshot:
+        """No other taxis at all."""
+        return cls(np.zeros((0, 2)), np.zeros((0, 2)), ())
+
+
+@dataclass(frozen=True, eq=False)
+class NodeProbabilities:
+    """The model's quantities at a set of junctions (arrays aligned with ``junctions``)."""
+
+    junctions: np.ndarray
+    attraction: np.ndarray  # λ_Att, requests per second
+    taxis: np.ndarray       # n(i) before the floor
+    probability: np.ndarray  # p_node
+
+
+@dataclass(frozen=True, eq=False)
+class TripProbabilities:
+    """The model on one trip's edges: node quantities, and per edge of ``edges`` log(1 − P)
+    and the objective's weight (exact: −log(1 − P); paper: P)."""
+
+    nodes: NodeProbabilities
+    edges: np.ndarray
+    log_no_match: np.ndarray
+    weight: np.ndarray
+
+    @property
+    def match_probability(self) -> np.ndarray:
+        """P_ij = 1 − (1 − p_edge)^T̂ per edge of ``edges``."""
+        return -np.expm1(self.log_no_match)
+
+
+class MatchProbabilityModel:
+    """Holds what is computed once per network: all-pairs junction distances and a k-d tree."""
+
+    def __init__(self, net: Network, params: PlannerParams):
+        self.net = net
+        self.params = params
+        #: L_s: shortest junction-to-junction distance (m), ∞ when unreachable.
+        self.distance = dijkstra(net.junction_graph, directed=True)
+
+    # -- inputs -----------------------------------------------------------------------------
+    def check_rates(self, rates) -> sp.csr_matrix:
+        """``rates`` as CSR, after checking shape and that every rate is finite and ≥ 0."""
+        n = self.net.n_junctions
+        if not sp.issparse(rates):
+            rates = np.asarray(rates, dtype=float)
+        if rates.shape != (n, n):
+            raise InvalidInputError(f"rates must be an (n_junctions × n_junctions) = ({n} × {n}) "
+                                    f"matrix of requests per second, has shape {rates.shape}")
+        rates = sp.csr_matrix(rates, dtype=float)
+        if rates.nnz:
+            if not np.isfinite(rates.data).all():
+                raise InvalidInputError("rates hold a non-finite value")
+            if rates.data.min() < 0:
+                raise InvalidInputError(f"rates must be ≥ 0 (requests per second); "
+                                        f"found {rates.data.min():g}")
+        return rates
+
+    # -- λ_Att ---------------------------------------------------------------------------------
+    def attraction(self, origin: int, dest: int, rates: sp.csr_matrix,
+                   junctions: np.ndarray) -> np.ndarray:
+        """λ_Att(i, O, D) for each junction i in ``junctions`` (requests per second)."""
+        dist = self.distance
+        sub = rates[junctions].tocoo()
+        i = junctions[sub.row]
+        j = sub.col
+        keep = (i != j) & (sub.data > 0)
+        row, i, j, lam = sub.row[keep], i[keep], j[keep], sub.data[keep]
+        l_ij = dist[i, j]
+        via_j_first = l_ij + dist[j, dest]
+        via_d_first = dist[i, dest] + dist[dest, j]
+        l_p = dist[origin, i] + np.minimum(via_j_first, via_d_first)
+        ok = np.isfinite(l_p) & (l_p > 0)
+        ratio = np.zeros_like(l_p)
+        ratio[ok] = (dist[origin, dest] + l_ij[ok]) / (2.0 * l_p[ok])
+        return np.bincount(row, weights=lam * ratio, minlength=len(junctions))
+
+    # -- n(i) ------------------------------------------------------------------------------------
+    def taxis_near(self, fleet: FleetSnapshot, junctions: np.ndarray,
+                   radius_m: float) -> np.ndarray:
+        """n(i) = n_empty + n_drop + w_partial·n_partial within ``radius_m`` of each junction."""
+        xy = self.net.junction_xy[junctions]
+        count = np.zeros(len(junctions))
+        for points in (fleet.empty_xy, fleet.drop_xy):
+            if len(points):
+                count += cKDTree(points).query_ball_point(xy, r=radius_m, return_length=True)
+        if fleet.partial_routes and self.params.partial_taxi_weight > 0:
+            count += self.params.partial_taxi_weight * self._routes_near(
+                fleet.partial_routes, xy, radius_m)
+        return count
+
+    def _routes_near(self, routes: tuple[np.ndarray, ...], xy: np.ndarray,
+                     radius_m: float) -> np.ndarray:
+        """How many routes pass within ``radius_m`` of each point (each route counts once).
+
+        Exact: each route's polyline is sampled every ``spacing`` metres of its length, so a
+        point within ``radius`` of a sample is within ``radius`` of the route, and a point
+        farther than ``radius + spacing/2`` from every sample is not; the few in between are
+        measured against the route's segments.
+        """
+        net = self.net
+        routes = [r for r in routes if len(r)]
+        if not routes or not len(xy):
+            return np.zeros(len(xy))
+        edges = np.concatenate(routes)
+        if edges.min() < 0 or edges.max() >= net.n_edges:
+            raise InvalidInputError("FleetSnapshot.partial_routes refer to an edge index outside "
+                                    f"0..{net.n_edges - 1}")
+        spacing = max(radius_m / 8.0, 25.0)
+        seg_route = np.repeat(np.arange(len(routes)), [len(r) for r in routes])
+        seg_a = net.junction_xy[net.edge_from[edges]]
+        seg_b = net.junction_xy[net.edge_to[edges]]
+        # a route is sampled as connected pieces (a well-formed route is a single piece)
+        new_piece = np.ones(len(edges), dtype=bool)
+        new_piece[1:] = (seg_route[1:] != seg_route[:-1]) | (
+            net.edge_from[edges[1:]] != net.edge_to[edges[:-1]])
+        seg_piece = np.cumsum(new_piece) - 1
+        samples, piece_of_sample = _sample_polylines(seg_a, seg_b, seg_piece,
+                                                     int(seg_piece[-1]) + 1, spacing)
+        route_of_sample = seg_route[new_piece][piece_of_sample]
+        pairs = cKDTree(xy).sparse_distance_matrix(
+            cKDTree(samples), radius_m + spacing / 2, output_type="ndarray")
+        near = np.zeros((len(xy), len(routes)), dtype=bool)
+        inside = np.zeros_like(near)
+        near[pairs["i"], route_of_sample[pairs["j"]]] = True
+        sure = pairs["v"] <= radius_m
+        inside[pairs["i"][sure], route_of_sample[pairs["j"][sure]]] = True
+        pt, rt = np.nonzero(near & ~inside)
+        if len(pt):
+            n_seg = np.array([len(r) for r in routes])
+            first = np.cumsum(n_seg) - n_seg
+            reps = n_seg[rt]
+            starts = np.cumsum(reps) - reps
+            seg = np.repeat(first[rt], reps) + np.arange(reps.sum()) - np.repeat(starts, reps)
+            dist = _point_segment_distance(xy[np.repeat(pt, reps)], seg_a[seg], seg_b[seg])
+            hit = np.minimum.reduceat(dist, starts) <= radius_m
+            inside[pt[hit], rt[hit]] = True
+        return inside.sum(axis=1).astype(float)
+
+    # -- p_node and the edge weights ---------------------------------------------------------------
+    def node_probabilities(self, origin: int, dest: int, rates: sp.csr_matrix,
+                           fleet: FleetSnapshot, junctions: np.ndarray,
+                           speed_mps: float) -> NodeProbabilities:
+        """λ_Att, n(i) and p_node at ``junctions`` for the trip O → D."""
+        p = self.params
+        att = self.attraction(origin, dest, rates, junctions)
+        taxis = self.taxis_near(fleet, junctions, p.wait_s * speed_mps)
+        prob = node_probability(att, taxis, p)
+        return NodeProbabilities(junctions, att, taxis, prob)
+
+
+def node_probability(attraction: np.ndarray, taxis: np.ndarray,
+                     params: PlannerParams) -> np.ndarray:
+    """p_node = min(1 − ζ·exp(−λ_Att / (η·max(n, n_min))), p_max)."""
+    n = np.maximum(taxis, params.min_taxis)
+    p = 1.0 - params.zeta * np.exp(-attraction / (params.eta * n))
+    return np.minimum(p, params.max_node_probability)
+
+
+def edge_log_no_match(p_from: np.ndarray, p_to: np.ndarray, time_s: np.ndarray) -> np.ndarray:
+    """log(1 − P) = T̂·log(1 − p_edge) per edge (≤ 0); J = 1 − exp(Σ over the route)."""
+    return time_s * np.log1p(-(p_from + p_to) / 2.0)
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    den = np.einsum("ij,ij->i", ab, ab)
+    t = np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0)
+    t = np.clip(t, 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+
+
+def _sample_polylines(seg_a: np.ndarray, seg_b: np.ndarray, seg_route: np.ndarray,
+                      n_routes: int, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points every ``spacing`` metres along each connected polyline (segments a → b, grouped
+    by polyline in order) and at its end, with the polyline of each point."""
+    seg_len = np.linalg.norm(seg_b - seg_a, axis=1)
+    cum = np.cumsum(seg_len)
+    counts = np.bincount(seg_route, minlength=n_routes)
+    last = np.cumsum(counts) - 1
+    base = cum[last] - np.bincount(seg_route, weights=seg_len, minlength=n_routes)
+    end = cum - base[seg_route]  # each segment's end, in metres along its route
+    total = end[last]
+    n_samples = np.ceil(total / spacing).astype(np.int64) + 1
+    route = np.repeat(np.arange(n_routes), n_samples)
+    k = np.arange(n_samples.sum()) - np.repeat(np.cumsum(n_samples) - n_samples, n_samples)
+    at = np.minimum(k * spacing, total[route])
+    at[np.cumsum(n_samples) - 1] = total  # the end of every route
+    span = total.max() + 1.0  # route r's metres live in [r·span, r·span + total_r]
+    seg = np.minimum(np.searchsorted(seg_route * span + end, route * span + at), last[route])
+    start = end[seg] - seg_len[seg]
+    frac = np.clip((at - start) / np.where(seg_len[seg] > 0, seg_len[seg], 1.0), 0.0, 1.0)
+    points = seg_a[seg] + frac[:, None] * (seg_b[seg] - seg_a[seg])
+    return points, route

@@ -1,0 +1,225 @@
+"""The planner against brute force: every simple route enumerated on small random networks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from planner import FleetSnapshot, NoRouteError, PlannerParams, PlanStatus, RoutePlanner
+from planner.graph import (
+    EdgeGraph,
+    build_trip_graph,
+    forced_ends,
+    route_problems,
+    walk_distances,
+)
+from planner.ilp import BackendMissing, LicenceRefused, build_path_model, split_solution
+from planner.search import search
+from sumo_net.network import Network
+
+BACKENDS = ["auto", "bnb", "gurobi", "highs"]
+
+
+def make_network(xy, edges, connections=None, lengths=None) -> Network:
+    """A Network from junction coordinates, (from, to) edge pairs and (edge, edge) connections
+    (default: every edge may follow every edge into its start junction, U-turns included)."""
+    xy = np.asarray(xy, dtype=float)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if lengths is None:
+        lengths = np.maximum(np.linalg.norm(xy[edges[:, 1]] - xy[edges[:, 0]], axis=1), 1.0)
+    if connections is None:
+        connections = [(e, f) for e in range(len(edges)) for f in range(len(edges))
+                       if edges[e, 1] == edges[f, 0]]
+    conn = np.asarray(connections, dtype=np.int64).reshape(-1, 2)
+    n_e = len(edges)
+    return Network(
+        junction_ids=np.array([f"j{i}" for i in range(len(xy))], dtype=object),
+        junction_xy=xy,
+        edge_ids=np.array([f"e{k}" for k in range(n_e)], dtype=object),
+        edge_from=edges[:, 0].copy(), edge_to=edges[:, 1].copy(),
+        edge_length_m=np.asarray(lengths, dtype=float),
+        edge_speed_mps=np.full(n_e, 13.9), edge_lanes=np.ones(n_e, dtype=np.int64),
+        conn_from=conn[:, 0].copy(), conn_to=conn[:, 1].copy(),
+        conn_length_m=np.zeros(len(conn)),
+    )
+
+
+def random_network(rng: np.random.Generator, max_junctions: int = 12) -> Network:
+    """Random junctions, two-way or one-way links, random lengths and forbidden turns."""
+    n = int(rng.integers(4, max_junctions + 1))
+    xy = rng.uniform(0, 1000, (n, 2))
+    pairs = set()
+    order = rng.permutation(n)
+    for a, b in zip(order, order[1:], strict=False):  # a spanning chain keeps it connected-ish
+        pairs.add((int(a), int(b)))
+    for _ in range(int(rng.integers(n, 3 * n + 1))):
+        a, b = (int(x) for x in rng.choice(n, 2, replace=False))
+        pairs.add((min(a, b), max(a, b)))
+    edges = []
+    for a, b in sorted(pairs):
+        kind = rng.random()
+        if kind < 0.7:
+            edges += [(a, b), (b, a)]
+        else:
+            edges.append((a, b) if kind < 0.85 else (b, a))
+    edges = np.array(edges)
+    lengths = np.linalg.norm(xy[edges[:, 1]] - xy[edges[:, 0]], axis=1) * rng.uniform(1, 1.6,
+                                                                                      len(edges))
+    conns = []
+    for e, (_, v) in enumerate(edges):
+        for f in np.flatnonzero(edges[:, 0] == v):
+            uturn = edges[f, 1] == edges[e, 0]
+            if rng.random() < (0.3 if uturn else 0.85):
+                conns.append((e, int(f)))
+    return make_network(xy, edges, conns, np.maximum(lengths, 1.0))
+
+
+def random_inputs(rng: np.random.Generator, net: Network):
+    n = net.n_junctions
+    dense = rng.exponential(1.0, (n, n)) * (rng.random((n, n)) < 0.4) * 1e-3
+    rates = sp.csr_matrix(dense)
+    k = int(rng.integers(0, 4))
+    fleet = FleetSnapshot(rng.uniform(0, 1000, (k, 2)), rng.uniform(0, 1000, (1, 2)),
+                          (rng.integers(0, net.n_edges, 3),))
+    times = rng.uniform(0, 60, net.n_edges) * (rng.random(net.n_edges) < 0.9)
+    return rates, fleet, times, float(rng.uniform(1, 10))
+
+
+def simple_routes(net: Network, origin: int, dest: int):
+    """Every valid route: the forced start (single successors from the origin) and end (single
+    predecessors to the destination), and between them a free middle whose entered junctions
+    are distinct and outside those of the forced parts (its hand-over junction excepted)."""
+    succ = {e: net.successors_of(e).tolist() for e in range(net.n_edges)}
+    pred = {e: [] for e in range(net.n_edges)}
+    for e, fs in succ.items():
+        for f in fs:
+            pred[f].append(e)
+    to = net.edge_to.tolist()
+    prefix = [origin]
+    while len(succ[prefix[-1]]) == 1 and succ[prefix[-1]][0] not in prefix:
+        prefix.append(succ[prefix[-1]][0])
+        if prefix[-1] == dest:
+            return [tuple(prefix)]
+    suffix = [dest]
+    while (len(pred[suffix[-1]]) == 1 and pred[suffix[-1]][0] not in prefix
+           and pred[suffix[-1]][0] not in suffix):
+        suffix.append(pred[suffix[-1]][0])
+    suffix.reverse()
+    avoid = {to[e] for e in prefix} | {to[e] for e in suffix[:-1]}
+    avoid.discard(int(net.edge_from[suffix[0]]))
+    routes = []
+    stack = [([prefix[-1]], {to[prefix[-1]]})]
+    while stack:
+        middle, seen = stack.pop()
+        for f in succ[middle[-1]]:
+            if f == suffix[0]:
+                routes.append(tuple(prefix[:-1] + middle + suffix))
+            elif to[f] not in seen and to[f] not in avoid:
+                stack.append((middle + [f], seen | {to[f]}))
+    return routes
+
+
+def brute_force(net: Network, origin: int, dest: int, alpha: float, weight: dict[int, float]):
+    """(shortest length, best objective) over all simple routes within the budget."""
+    routes = simple_routes(net, origin, dest)
+    if not routes:
+        return None, None
+    lengths = [float(net.edge_length_m[list(r)].sum()) for r in routes]
+    shortest = min(lengths)
+    best = max(sum(weight[e] for e in r) for r, length in zip(routes, lengths, strict=True)
+               if length <= alpha * shortest * (1 + 1e-9))
+    return shortest, best
+
+
+def random_case(seed: int):
+    rng = np.random.default_rng(seed)
+    net = random_network(rng)
+    o, d = (int(x) for x in rng.choice(net.n_edges, 2, replace=False))
+    params = dict(alpha=float(rng.choice([1.0, 1.1, 1.3, 1.6, 2.5])), eta=0.01,
+                  zeta=float(rng.uniform(0.5, 1.0)),
+                  objective=str(rng.choice(["exact", "paper"])), time_limit_s=30.0)
+    return net, o, d, params, random_inputs(rng, net)
+
+
+@pytest.mark.parametrize("chunk", range(6))
+def test_planner_matches_brute_force_on_every_backend(chunk):
+    """50 random networks with a route per chunk (300 in all), four backends each."""
+    checked, seed = 0, chunk * 10_000
+    while checked < 50:
+        seed += 1
+        net, o, d, params, inputs = random_case(seed)
+        planners = {b: RoutePlanner(net, PlannerParams(backend=b, **params)) for b in BACKENDS}
+        routes = simple_routes(net, o, d)
+        if not routes:  # unreachable (an error), or reachable only by a route that is not simple
+            for planner in planners.values():
+                try:
+                    plan = planner.plan(o, d, *inputs)
+                except NoRouteError:
+                    continue
+                assert plan.status is PlanStatus.NO_SIMPLE_ROUTE
+                assert route_problems(net, plan.edges, o, d) == ["visits a junction twice"]
+            continue
+        probs = planners["bnb"].trip_probabilities(o, d, *inputs)
+        weight = dict(zip(probs.edges.tolist(), probs.weight.tolist(), strict=True))
+        # (an edge missing from the trip's weights would be a pruning bug: KeyError)
+        shortest, best = brute_force(net, o, d, params["alpha"], weight)
+        for backend, planner in planners.items():
+            plan = planner.plan(o, d, *inputs)
+            assert plan.status is PlanStatus.OPTIMAL, (seed, backend, plan.attempts)
+            assert plan.shortest_length_m == pytest.approx(shortest, rel=1e-12)
+            assert route_problems(net, plan.edges, o, d, plan.budget_m) == [], (seed, backend)
+            assert plan.edges in routes
+            assert plan.objective == pytest.approx(best, rel=1e-6, abs=1e-12), (seed, backend)
+            assert plan.objective == pytest.approx(sum(weight[e] for e in plan.edges), rel=1e-9,
+                                                   abs=1e-12)
+        assert all(route_problems(net, r, o, d) == [] for r in routes)
+        checked += 1
+
+
+@pytest.mark.parametrize("seed", range(60))
+def test_search_and_ilps_match_brute_force_with_arbitrary_segment_weights(seed):
+    """Weights unrelated to lengths (zeros included): the solvers alone, on the trip graph."""
+    rng = np.random.default_rng(10_000 + seed)
+    net = random_network(rng)
+    o, d = (int(x) for x in rng.choice(net.n_edges, 2, replace=False))
+    routes = simple_routes(net, o, d)
+    if not routes:
+        return
+    lengths = {r: float(net.edge_length_m[list(r)].sum()) for r in routes}
+    shortest = min(lengths.values())
+    alpha = float(rng.choice([1.0, 1.2, 1.5, 3.0]))
+    edge_w = rng.exponential(1.0, net.n_edges) * (rng.random(net.n_edges) < 0.7)
+    best = max(edge_w[list(r)].sum() for r in routes if lengths[r] <= alpha * shortest * (1 + 1e-9))
+    eg = EdgeGraph.of(net)
+    ends = forced_ends(eg, o, d)
+    if ends.complete:
+        assert routes == [ends.prefix]
+        return
+    walks = walk_distances(eg, ends.prefix[-1], ends.suffix[0], avoid=ends.avoid)
+    g = build_trip_graph(eg, walks, alpha * shortest - ends.fixed_length(net))
+    fixed = edge_w[list(ends.prefix[:-1] + ends.suffix[1:])].sum()
+    seg_w = g.segment_sums(edge_w)
+    found = search(g, seg_w, 30.0)
+    assert found.proven_optimal
+    assert found.value + fixed == pytest.approx(best, rel=1e-9, abs=1e-12)
+    assert ends.route(g.route_edges(found.segments)) in routes
+    if g.source == g.sink:
+        return
+    model = build_path_model(g, seg_w)
+    from planner import _gurobi, _highs
+
+    kwargs = dict(eliminate_subtours=True, time_limit_s=30, rel_gap=1e-9, threads=1,
+                  start_arcs=None)
+    outcomes = [_highs.solve(model, **kwargs)]
+    try:
+        outcomes.append(_gurobi.solve(model, _gurobi.make_env(), **kwargs))
+    except (BackendMissing, LicenceRefused):
+        pass  # no Gurobi here: HiGHS alone
+    for outcome in outcomes:
+        assert outcome.proven_optimal
+        path, cycles = split_solution(g, outcome.arcs)
+        assert cycles == []
+        assert ends.route(g.route_edges(path)) in routes
+        assert model.c[outcome.arcs].sum() + model.c0 + fixed == pytest.approx(best, rel=1e-6,
+                                                                              abs=1e-9)
