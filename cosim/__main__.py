@@ -64,14 +64,14 @@ def main(argv: list[str] | None = None) -> int:
     _scenario_args(b)
     b.add_argument("--repeat", type=int, default=1, help="repeats (median reported)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
-    f = sub.add_parser("fit-mfd", help="fit v = v_free (1 - n / n_jam) to a run's network.csv")
-    f.add_argument("run_dir", type=Path)
+    f = sub.add_parser("fit-mfd", help="fit v = v_free (1 - n / n_jam) to runs' network.csv")
+    f.add_argument("run_dirs", type=Path, nargs="+", help="run or calibration folders")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         if args.command == "fit-mfd":
-            return _fit_mfd(args.run_dir)
+            return _fit_mfd(args.run_dirs)
         scenario = load_scenario(args.config, _overrides(args))
     except (ScenarioError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -142,20 +142,24 @@ def _calibrate(scenario, out: Path, volumes: str, as_json: bool) -> int:
     return 0
 
 
-def _fit_mfd(run_dir: Path) -> int:
+def _fit_mfd(run_dirs: list[Path]) -> int:
     import pandas as pd
 
     from cosim.traveltime import fit_mfd
 
-    path = run_dir / "network.csv"
-    if not path.is_file():
-        print(f"error: {path} not found", file=sys.stderr)
-        return 2
-    df = pd.read_csv(path)
+    frames = []
+    for d in run_dirs:
+        path = d / "network.csv"
+        if not path.is_file():
+            print(f"error: {path} not found", file=sys.stderr)
+            return 2
+        frames.append(pd.read_csv(path))
+    df = pd.concat(frames)
     fit = fit_mfd(df["accumulation_veh"].to_numpy(), df["space_mean_speed_mps"].to_numpy())
     print(json.dumps({"mfd_free_speed_mps": round(fit.free_speed_mps, 3),
                       "mfd_jam_accumulation": round(fit.jam_accumulation, 1),
-                      "r2": round(fit.r2, 3), "samples": fit.samples, "run": str(run_dir)}))
+                      "r2": round(fit.r2, 3), "samples": fit.samples,
+                      "runs": [str(d) for d in run_dirs]}))
     print("# paste into the scenario's [travel_time] table:")
     print(f"mfd_free_speed_mps = {fit.free_speed_mps:.3f}")
     print(f"mfd_jam_accumulation = {fit.jam_accumulation:.1f}")

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cosim.records import CsvLog
 from cosim.scenario import Scenario
 from sumo_net.data import data_dir, verified_file
 from sumo_net.network import Network, load_network
@@ -108,6 +109,9 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True) -> BareResu
     steps = int(round(scenario.duration_s / scenario.step_length_s))
     every = max(1, int(round(scenario.travel_time.sample_period_s / scenario.step_length_s)))
     inserted = 0
+    record_every = max(1, int(round(scenario.record_interval_s / scenario.step_length_s)))
+    mfd_log = CsvLog(run_dir / "network.csv", ["time_s", "accumulation_veh",
+                                               "space_mean_speed_mps"]) if sample else None
     t0 = time.perf_counter()
     try:
         for i in range(steps):
@@ -117,9 +121,16 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True) -> BareResu
                 s = world.sample_edges()
                 n_sum += s.vehicles
                 nv_sum += s.vehicles * s.mean_speed_mps
+                if i % record_every == 0 and s.vehicles.sum() > 0:
+                    mfd_log.write({"time_s": s.time_s,
+                                   "accumulation_veh": world.vehicles_in_network(),
+                                   "space_mean_speed_mps": float(
+                                       (s.vehicles * s.mean_speed_mps).sum() / s.vehicles.sum())})
     finally:
         wall = time.perf_counter() - t0
         world.close()
+        if mfd_log is not None:
+            mfd_log.close()
     teleports = world.teleports
     obs = observed_speeds() if sample else None
     per_edge = (simplified_edge_speeds(net, n_sum, nv_sum, obs) if sample

@@ -30,6 +30,7 @@ from cosim.routing import RoadGraph
 from cosim.scenario import Policy, Scenario
 from cosim.traveltime import TravelTimes
 from cosim.world import SumoWorld, TaxiSnapshot
+from planner.errors import PlannerError
 from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
@@ -78,6 +79,7 @@ class Trip:
     odometer_pickup_m: float = float("nan")
     odometer_dropoff_m: float = float("nan")
     direct_m: float = float("nan")
+    predicted_ride_m: float = float("nan")  # at the last route decision (plan or pooling)
     shared: bool = False
 
 
@@ -114,6 +116,7 @@ class StepCounters:
     teleports: int = 0
     max_aboard: int = 0
     refused_routes: int = 0
+    planner_errors: int = 0
     plan_times_ms: list[float] = field(default_factory=list)
 
 
@@ -375,6 +378,7 @@ class Controller:
         else:
             order, ride_a, ride_b = "B", done_a + to_b + b_to_db + db_to_da, b_to_db
         if ride_a <= alpha * a.direct_m and ride_b <= alpha * b.direct_m:
+            a.predicted_ride_m, b.predicted_ride_m = ride_a, ride_b
             return order
         return None
 
@@ -404,11 +408,20 @@ class Controller:
             if e == dest and pos <= trip.arrival_pos_m:
                 continue  # drop-off ahead on this very edge
             t0 = time.perf_counter()
+            plan = None
             if self.s.policy is Policy.PROPOSED:
-                plan = self.planner.plan(e, dest, self.rates_at(now), self._fleet_snapshot(k, snap),
-                                         self.tt.edge_time_s, self.tt.network_speed_mps)
+                try:
+                    plan = self.planner.plan(e, dest, self.rates_at(now),
+                                             self._fleet_snapshot(k, snap),
+                                             self.tt.edge_time_s, self.tt.network_speed_mps)
+                except PlannerError as exc:  # never leave a taxi without a route
+                    log.warning("planner failed for %s (%s); shortest path instead",
+                                trip.request.id, exc)
+                    self.counters.planner_errors += 1
+            if plan is not None:
                 edges = list(plan.edges)
                 row = {"backend": plan.backend, "status": plan.status.value, "J": plan.J,
+                       "J_shortest": plan.J_shortest,
                        "objective": plan.objective, "length_m": plan.length_m,
                        "shortest_length_m": plan.shortest_length_m,
                        "probabilities_ms": plan.timings.probabilities_ms,
@@ -416,12 +429,19 @@ class Controller:
             else:
                 edges = self.graph.path_through([self._position(k, snap), self._dropoff(trip)])
                 length = float(self.net.edge_length_m[edges].sum())
-                row = {"backend": "shortest", "status": "shortest", "J": "", "objective": "",
+                status = "shortest" if self.s.policy is not Policy.PROPOSED else "planner_error"
+                row = {"backend": "shortest", "status": status, "J": "", "J_shortest": "",
+                       "objective": "",
                        "length_m": length, "shortest_length_m": length,
                        "probabilities_ms": 0.0, "solve_ms": 0.0}
             plan_ms = (time.perf_counter() - t0) * 1000.0
             self.counters.plan_times_ms.append(plan_ms)
             refusal = self._apply_route(k, snap, edges, planned=True)
+            route = self.taxis[k].planned_route
+            if e in route:  # the part from the taxi's position on
+                trip.predicted_ride_m = (snap.odometer_m[k] - trip.odometer_pickup_m
+                                         + self.graph.route_ride_length(
+                                             route[route.index(e):], pos, trip.arrival_pos_m))
             self.logs["plans"].write({
                 "time_s": now, "taxi": taxi.id, "request_id": trip.request.id,
                 "policy": self.s.policy.value, "plan_time_ms": plan_ms, **row,
@@ -542,7 +562,8 @@ class Controller:
             "match_time_s": trip.match_time_s, "pickup_time_s": trip.pickup_time_s,
             "dropoff_time_s": trip.dropoff_time_s,
             "wait_s": trip.pickup_time_s - r.time_s, "shared": trip.shared,
-            "ride_distance_m": ride, "direct_distance_m": trip.direct_m,
+            "ride_distance_m": ride, "predicted_ride_m": trip.predicted_ride_m,
+            "direct_distance_m": trip.direct_m,
             "detour_ratio": ride / trip.direct_m if trip.direct_m > 0 else float("nan")})
 
     def finish(self) -> None:

@@ -112,8 +112,8 @@ def _demand_scenario(scenario: Scenario):
                           slot_length_s=d.slot_minutes * 60.0)
 
 
-def _from_stream(net: Network, stream, scenario: Scenario, rng: np.random.Generator,
-                 rates_at) -> list[Request]:
+def _from_stream(net: Network, stream, scenario: Scenario,
+                 rng: np.random.Generator) -> list[Request]:
     keep = stream.time_s < scenario.duration_s
     return make_requests(net, stream.time_s[keep], stream.origin[keep],
                          stream.destination[keep], stream.shares[keep], rng)
@@ -145,6 +145,15 @@ def prepare_demand(scenario: Scenario, net: Network, net_path: Path, run_dir: Pa
 
     d = scenario.demand
     dscen = _demand_scenario(scenario)
+    if d.trips_csv:
+        if scenario.background.vehicles_per_hour > 0:
+            raise ValueError("background traffic needs the Shenzhen OD pattern; set "
+                             "background.vehicles_per_hour = 0 when replaying a trip CSV")
+        stream, _ = replay_requests(Path(d.trips_csv), net, req_rng, scenario=dscen,
+                                    columns=ReplayColumns(), max_snap_m=d.max_snap_m,
+                                    share_probability=d.share_probability)
+        requests = _from_stream(net, stream, scenario, np.random.default_rng([seed, 2]))
+        return DemandInputs(requests, empirical_rates(net, requests, scenario.duration_s), [])
     model = estimate_demand(net, None, DemandConfig(filters=TripFilters(max_snap_m=d.max_snap_m),
                                                     scenario=dscen))
     rates = model.rates(dscen)
@@ -152,13 +161,8 @@ def prepare_demand(scenario: Scenario, net: Network, net_path: Path, run_dir: Pa
     def rates_at(t: float) -> sp.csr_matrix:
         return rates.matrix(rates.slot_of(min(max(t, 0.0), rates.duration_s - 1e-6)))
 
-    if d.trips_csv:
-        stream, _ = replay_requests(Path(d.trips_csv), net, req_rng, scenario=dscen,
-                                    columns=ReplayColumns(), max_snap_m=d.max_snap_m,
-                                    share_probability=d.share_probability)
-    else:
-        stream = sample_requests(rates, req_rng, d.share_probability)
-    requests = _from_stream(net, stream, scenario, np.random.default_rng([seed, 2]), rates_at)
+    stream = sample_requests(rates, req_rng, d.share_probability)
+    requests = _from_stream(net, stream, scenario, np.random.default_rng([seed, 2]))
     route_files = []
     vph = scenario.background.vehicles_per_hour
     if vph > 0:
@@ -167,3 +171,13 @@ def prepare_demand(scenario: Scenario, net: Network, net_path: Path, run_dir: Pa
                                      np.random.default_rng([seed, 1]))
         route_files.append(bg.routes_file)
     return DemandInputs(requests, rates_at, route_files)
+
+
+def empirical_rates(net: Network, requests: list[Request], duration_s: float):
+    """λ for the planner from a replayed stream: its OD counts over the run's duration."""
+    n = net.n_junctions
+    o = np.array([r.origin for r in requests], dtype=int)
+    d = np.array([r.destination for r in requests], dtype=int)
+    m = sp.csr_matrix((np.full(len(o), 1.0 / duration_s), (o, d)), shape=(n, n))
+    m.sum_duplicates()
+    return lambda t: m

@@ -11,12 +11,12 @@ from pathlib import Path
 REQUEST_COLUMNS = [
     "request_id", "request_time_s", "origin_junction", "destination_junction", "origin_edge",
     "destination_edge", "shares", "status", "taxi", "match_time_s", "pickup_time_s",
-    "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "direct_distance_m",
+    "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "predicted_ride_m", "direct_distance_m",
     "detour_ratio",
 ]
 PLAN_COLUMNS = [
     "time_s", "taxi", "request_id", "policy", "backend", "status", "plan_time_ms",
-    "probabilities_ms", "solve_ms", "J", "objective", "length_m", "shortest_length_m",
+    "probabilities_ms", "solve_ms", "J", "J_shortest", "objective", "length_m", "shortest_length_m",
     "edges", "applied", "refusal",
 ]
 NETWORK_COLUMNS = [

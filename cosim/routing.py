@@ -21,10 +21,17 @@ class RoadGraph:
         self.net = net
         self.n = net.n_edges
         self.arc_length_m = net.edge_length_m[net.conn_to] + net.conn_length_m
+        self._arc_index = {(int(a), int(b)): k for k, (a, b) in
+                           enumerate(zip(net.conn_from, net.conn_to, strict=True))}
         self._length_graph = self._graph(self.arc_length_m)
         self._reverse_length = self._length_graph.T.tocsr()
         # all-pairs lengths once per run: 4k edges -> 65 MB as float32, ~2 s
         self.dist_m = dijkstra(self._length_graph, directed=True).astype(np.float32)
+        # shortest way from the end of each edge round the block back to its end
+        cyc = np.full(self.n, np.inf)
+        np.minimum.at(cyc, net.conn_from, self.arc_length_m + self.dist_m[net.conn_to,
+                                                                          net.conn_from])
+        self.cycle_m = cyc
 
     def _graph(self, weights: np.ndarray) -> sp.csr_matrix:
         # an explicit zero would mean "no arc" to csgraph; keep arcs strictly positive
@@ -37,8 +44,9 @@ class RoadGraph:
 
     def ride_length(self, a: int, pos_a: float, b: int, pos_b: float) -> float:
         """Metres from position ``pos_a`` on edge ``a`` to position ``pos_b`` on edge ``b``."""
-        if a == b and pos_b >= pos_a:
-            return pos_b - pos_a
+        if a == b:
+            # ahead on the same edge, or round the block back onto it
+            return float(pos_b - pos_a if pos_b >= pos_a else pos_b - pos_a + self.cycle_m[a])
         la, lb = self.net.edge_length_m[a], self.net.edge_length_m[b]
         return float((la - pos_a) + self.dist_m[a, b] - (lb - pos_b))
 
@@ -65,7 +73,17 @@ class RoadGraph:
         return [a] + self.shortest_path(int(via), a)
 
     def _arc(self, a: int, b: int) -> int:
-        return int(np.flatnonzero((self.net.conn_from == a) & (self.net.conn_to == b))[0])
+        return self._arc_index[(a, b)]
+
+    def route_ride_length(self, route: list[int], pos_start: float, pos_end: float) -> float:
+        """Metres driven along ``route`` from ``pos_start`` on its first edge to ``pos_end`` on
+        its last (internal lanes included)."""
+        if len(route) == 1:
+            return pos_end - pos_start
+        arcs = sum(self.arc_length_m[self._arc(a, b)] for a, b in zip(route, route[1:],
+                                                                        strict=False))
+        return float(self.net.edge_length_m[route[0]] - pos_start + arcs
+                     - (self.net.edge_length_m[route[-1]] - pos_end))
 
     def path_through(self, points: list[tuple[int, float]]) -> list[int]:
         """Shortest route from the first (edge, position) through the others in order.

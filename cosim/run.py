@@ -92,9 +92,8 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
         "mean_detour_ratio_shared": float(np.mean(detours)) if detours else float("nan"),
         "vehicle_km_per_served": float(km.sum() / len(done)) if done else float("nan"),
         "plans": int(len(plan_ms)),
-        "plan_ms_p50": float(np.percentile(plan_ms, 50)) if len(plan_ms) else float("nan"),
-        "plan_ms_p95": float(np.percentile(plan_ms, 95)) if len(plan_ms) else float("nan"),
         "refused_routes": controller.counters.refused_routes,
+        "planner_errors": controller.counters.planner_errors,
         "teleports": controller.world.teleports,
         "policy": scenario.policy.value,
         "fleet": scenario.fleet.size,
@@ -163,9 +162,18 @@ def open_run(scenario: Scenario, net_path: Path, net: Network, demand, run_dir: 
                       logs, rng)
 
 
-def close_run(controller: Controller, run_dir: Path, status: str, extra: dict) -> dict:
-    """Write taxi distances and summary.json, stop SUMO, close the logs; return the summary."""
+def close_run(controller: Controller, run_dir: Path, status: str, extra: dict,
+              timing: dict | None = None) -> dict:
+    """Write taxi distances, summary.json and timing.json, stop SUMO, close the logs.
+
+    summary.json holds only what the scenario and seed determine (same seed, same bytes);
+    wall-clock figures go to timing.json. Returns the summary with the timings merged in."""
     simulated_s = controller.world.time_s
+    plan_ms = np.array(controller.counters.plan_times_ms)
+    timing = {**(timing or {}),
+              "plan_ms_p50": float(np.percentile(plan_ms, 50)) if len(plan_ms) else None,
+              "plan_ms_p95": float(np.percentile(plan_ms, 95)) if len(plan_ms) else None,
+              "plan_ms_max": float(plan_ms.max()) if len(plan_ms) else None}
     _write_taxi_distance(run_dir, controller)
     controller.world.close()
     for lg in controller.logs.values():
@@ -173,7 +181,8 @@ def close_run(controller: Controller, run_dir: Path, status: str, extra: dict) -
     summary = {"status": status, **summarise(controller.trips, controller, controller.s),
                **extra, "simulated_s": simulated_s, "scenario": scenario_to_dict(controller.s)}
     _write_json(run_dir / "summary.json", summary)
-    return summary
+    _write_json(run_dir / "timing.json", timing)
+    return {**summary, **timing}
 
 
 def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = False,
@@ -223,9 +232,8 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
         signal.signal(signal.SIGTERM, previous)
         if bar is not None:
             bar.close()
-    summary = close_run(controller, run_dir, status, {
-        "failed_checks": failed, "error": error, "wall_time_s": time.perf_counter() - t0,
-        "setup_time_s": setup_s})
+    summary = close_run(controller, run_dir, status, {"failed_checks": failed, "error": error},
+                        {"wall_time_s": time.perf_counter() - t0, "setup_time_s": setup_s})
     return RunResult(run_dir, status, summary)
 
 

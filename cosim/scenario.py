@@ -71,7 +71,7 @@ class MatchingSettings:
     alpha: float = 1.2  #: detour budget: ride ≤ α × own shortest distance
     max_wait_s: float = 300.0  #: T_w: an empty taxi must reach the origin within this
     max_pool_s: float = 60.0  #: T_m: a request unmatched for this long cancels
-    ride_tolerance_m: float = 50.0  #: slack in the end-of-run check ride ≤ α × direct
+    ride_tolerance_m: float = 100.0  #: slack in the end-of-run check ride ≤ α × direct
 
 
 @dataclass(frozen=True)

@@ -24,13 +24,16 @@ code     lanes  limit             priority  observed 05–08 h link speed, mean 
 49003    1      65 km/h (18.06)   1         9.9 / 16.7 m/s
 =======  =====  ================  ========  =========================================
 
-Junction control: priority junctions everywhere (the class priority decides right of way),
-no traffic lights. The data has no signal locations, 77 % of the junctions are degree-2 shape
-points, and divided roads are mapped as clusters of nearby nodes (which we must not join): a
-guessed signal plan at each node of such a cluster stops traffic several times inside one real
-intersection and makes spill-back gridlock likely under background traffic, whereas priority
-junctions cannot deadlock on their own. Dead ends get turnarounds (netconvert's default), which
-keeps the edge graph strongly connected.
+Junction control: traffic lights where netconvert's guess puts them (``--tls.guess``: junctions
+whose incoming lanes' speeds sum above its threshold, i.e. crossings of larger roads; 286 of
+1,858) with ``--tls.join`` (signals of nearby junctions, as at a divided road's split
+intersection, share one controller and run one programme), priority junctions (class priority
+decides right of way) everywhere else. We first built priority junctions only: with background
+traffic the network stayed near free flow (mean edge speed 14.2 m/s at 8,000 veh/h, 12.8 m/s at
+14,000 veh/h with 1.4 % of vehicles teleported) and could not reach the observed 10.3 m/s without
+gridlock; signals supply the stop delays real Shenzhen traffic has, and the calibrated volume
+runs without gridlock (see the co-simulation's calibration). Dead ends get turnarounds
+(netconvert's default), which keeps the edge graph strongly connected.
 """
 
 from __future__ import annotations
@@ -159,7 +162,8 @@ def netconvert_command(nod: Path, edg: Path, out: Path) -> list[str]:
         "--proj", NET_PROJ,
         "--geometry.remove", "false",
         "--junctions.join", "false",
-        "--tls.guess", "false",
+        "--tls.guess", "true",
+        "--tls.join", "true",
         "--default.junctions.type", "priority",
         "--output-file", str(out),
         "--no-warnings", "true",

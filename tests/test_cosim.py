@@ -34,6 +34,7 @@ def grid(tmp_path_factory):
 def scenario(**over):
     items = [f"{k.replace('__', '.')}={v}" for k, v in over.items()]
     return load_scenario(None, ["demand.synthetic_uniform=true", "fleet.size=1",
+                                "background.vehicles_per_hour=0",
                                 "record_interval_s=30", *items])
 
 
@@ -147,11 +148,9 @@ def test_short_run_on_grid_end_to_end_and_reproducible(grid, tmp_path):
     assert a.status == "complete", a.summary
     assert (tmp_path / "a" / "requests.csv").read_bytes() == \
         (tmp_path / "b" / "requests.csv").read_bytes()
-    sa = json.loads((tmp_path / "a" / "summary.json").read_text())
-    sb = json.loads((tmp_path / "b" / "summary.json").read_text())
-    for key in ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km"):
-        assert sa[key] == sb[key]
-    assert sa["requests"] > 5
+    assert (tmp_path / "a" / "summary.json").read_bytes() == \
+        (tmp_path / "b" / "summary.json").read_bytes()
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["requests"] > 5
 
 
 @pytest.mark.parametrize("override, message", [
@@ -189,3 +188,23 @@ def test_sumo_error_mid_run_fails_the_run_loudly(grid, tmp_path, monkeypatch):
     assert result.status == "failed"
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["status"] == "failed" and "simulated SUMO failure" in summary["error"]
+
+
+@pytest.mark.parametrize("policy", ["shortest", "proposed"])
+def test_short_shenzhen_run_passes_its_checks(shenzhen_build, tmp_path, policy):
+    """A few simulated minutes on the real network with real demand (x3 so things happen)."""
+    from sumo_net.build import NET_FILE
+
+    sc = load_scenario(None, [f"net={shenzhen_build / NET_FILE}", f"policy={policy}",
+                              "duration_s=420", "fleet.size=30",
+                              "demand.requests_per_hour=[2400]",
+                              "background.vehicles_per_hour=600", "seed=3"])
+    result = run(sc, tmp_path, run_dir=tmp_path / "r")
+    s = result.summary
+    assert result.status == "complete", (s["failed_checks"], s["error"])
+    assert s["requests"] > 100 and s["picked_up"] > 10
+    assert sum(s["status_counts"].values()) == s["requests"]
+    lines = (tmp_path / "r" / "requests.csv").read_text().splitlines()
+    assert len(lines) == s["requests"] + 1  # every issued request has exactly one row
+    plans = (tmp_path / "r" / "plans.csv").read_text().splitlines()
+    assert len(plans) - 1 == s["plans"] > 0
