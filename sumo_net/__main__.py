@@ -32,6 +32,9 @@ def network_figures(net: Network) -> dict:
         "lat_max": float(np.max(lat)) if len(lat) else None,
         "total_length_km": float(net.edge_length_m.sum() / 1000),
     }
+    if net.junction_type is not None:
+        types, counts = np.unique(net.junction_type.astype(str), return_counts=True)
+        fig["junction_types"] = {str(t): int(c) for t, c in zip(types, counts, strict=True)}
     if net.edge_data_length_m is not None and np.isfinite(net.edge_data_length_m).all():
         ratio = net.edge_length_m / net.edge_data_length_m
         fig["total_data_length_km"] = float(net.edge_data_length_m.sum() / 1000)
@@ -62,6 +65,9 @@ def _print_figures(fig: dict) -> None:
     print(f"edges              {fig['edges']:,}  (internal ones aside)")
     print(f"connections        {fig['connections']:,}  (edge-to-edge, passenger cars)")
     print(f"strongly connected {yes[fig['strongly_connected']]}")
+    if "junction_types" in fig:
+        kinds = ", ".join(f"{c:,} {t}" for t, c in fig["junction_types"].items())
+        print(f"junction control   {kinds}")
     if fig["georeferenced"]:
         print(f"lon                {fig['lon_min']:.5f} .. {fig['lon_max']:.5f}")
         print(f"lat                {fig['lat_min']:.5f} .. {fig['lat_max']:.5f}")

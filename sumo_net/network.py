@@ -51,6 +51,7 @@ class Network:
     offset_m: tuple[float, float] = (0.0, 0.0)
     edge_data_length_m: np.ndarray | None = None
     edge_class: np.ndarray | None = None
+    junction_type: np.ndarray | None = None  #: SUMO junction type (priority, traffic_light, ...)
     source: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
@@ -170,6 +171,8 @@ class Network:
         if self.has_georef:
             jt.insert(1, "lon", self.junction_lonlat[:, 0])
             jt.insert(2, "lat", self.junction_lonlat[:, 1])
+        if self.junction_type is not None:
+            jt["type"] = self.junction_type
         jt.to_csv(directory / JUNCTIONS_CSV, index=False, float_format="%.7f")
         et = pd.DataFrame({
             "id": self.edge_ids,
@@ -222,6 +225,7 @@ class Network:
             offset_m=(float(geo["offset_m"][0]), float(geo["offset_m"][1])),
             edge_data_length_m=et["data_length_m"].to_numpy(float),
             edge_class=None if (cls_codes < 0).all() else cls_codes.astype(int),
+            junction_type=jt["type"].to_numpy(dtype=object) if "type" in jt else None,
             source=str(directory),
         )
 
@@ -273,6 +277,7 @@ def _read_sumo_net(path: Path) -> Network:
         conn_length_m=np.array(cl, dtype=float),
         proj_params=loc.get("projParameter", ""),
         offset_m=(float(off[0]), float(off[1])),
+        junction_type=np.array([n.getType() for n in junction_objs], dtype=object),
         source=str(path),
     )
 

@@ -130,6 +130,9 @@ def test_real_shenzhen_network(shenzhen_build, capsys):
     assert (fig["junctions"], fig["edges"], fig["strongly_connected"]) == (1858, 4026, True)
     assert fig["lon_min"] == pytest.approx(lon.min())
     assert 400 < fig["total_length_km"] < fig["total_data_length_km"] < 480
+    # signals at the guessed major crossings, priority junctions elsewhere
+    assert 200 < fig["junction_types"]["traffic_light"] < 400
+    assert sum(fig["junction_types"].values()) == 1858
 
 
 def test_free_flow_speed_not_below_observed(shenzhen_build, shenzhen_data):
