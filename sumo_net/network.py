@@ -245,22 +245,21 @@ def _read_sumo_net(path: Path) -> Network:
                            key=lambda n: n.getID())
     jidx = {n.getID(): i for i, n in enumerate(junction_objs)}
     eidx = {e.getID(): i for i, e in enumerate(edges)}
-    cf, ct, cl = [], [], []
+    via_m: dict[tuple[int, int], float] = {}
     for e in edges:
-        seen = set()
         for lane in e.getLanes():
             if not lane.allows("passenger"):
                 continue
             for c in lane.getOutgoing():
                 tid = c.getTo().getID()
-                if tid not in eidx or not c.getToLane().allows("passenger") or tid in seen:
+                if tid not in eidx or not c.getToLane().allows("passenger"):
                     continue
-                seen.add(tid)
-                via = c.getViaLaneID()
-                via_len = net.getLane(via).getLength() if via else 0.0
-                cf.append(eidx[e.getID()])
-                ct.append(eidx[tid])
-                cl.append(via_len)
+                key = (eidx[e.getID()], eidx[tid])
+                # the longest lane's way through the junction, so predicted rides err long
+                via_m[key] = max(via_m.get(key, 0.0), _internal_length(net, c.getViaLaneID()))
+    cf = [k[0] for k in via_m]
+    ct = [k[1] for k in via_m]
+    cl = list(via_m.values())
     loc = net._location  # sumolib keeps the <location> attributes here
     off = net.getLocationOffset()
     return Network(
@@ -280,6 +279,26 @@ def _read_sumo_net(path: Path) -> Network:
         junction_type=np.array([n.getType() for n in junction_objs], dtype=object),
         source=str(path),
     )
+
+
+def _internal_length(net, via: str) -> float:
+    """Length of a connection's way through its junction: the chain of internal lanes that
+    starts at ``via`` (a left turn with an internal stop line has two)."""
+    total = 0.0
+    while via:
+        lane = net.getLane(via)
+        total += lane.getLength()
+        nxt = [c for c in lane.getOutgoing()] if hasattr(lane, "getOutgoing") else []
+        via = ""
+        for c in nxt:
+            to = c.getToLane().getID()
+            if to.startswith(":"):
+                via = to
+                break
+            if c.getViaLaneID():
+                via = c.getViaLaneID()
+                break
+    return total
 
 
 def load_network(path: str | Path) -> Network:
