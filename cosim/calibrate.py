@@ -85,8 +85,8 @@ class BareResult:
 def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True) -> BareResult:
     """The scenario's SUMO simulation with its taxis cruising and no controller decisions."""
     from cosim.demand_source import prepare_demand
-    from cosim.run import resolve_net
-    from cosim.world import SumoWorld, sumo_command, taxi_additional_xml
+    from cosim.run import resolve_net, sumo_setup
+    from cosim.world import SumoWorld
 
     net_path = resolve_net(scenario)
     net = load_network(net_path)
@@ -94,13 +94,8 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True) -> BareResu
         net = load_network(net_path.parent)  # the build's tables carry the data lengths
     run_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(scenario.seed)
-    demand = prepare_demand(scenario, net, net_path, run_dir, rng)
-    (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
-        scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
-        scenario.fleet.dropoff_duration_s))
-    cmd = sumo_command(net_path, [run_dir / "taxi.add.xml"], demand.route_files, scenario.seed,
-                       scenario.step_length_s, scenario.fleet.idle)
-    world = SumoWorld(cmd, list(net.edge_ids))
+    demand = prepare_demand(scenario, net, net_path, run_dir)
+    world = SumoWorld(sumo_setup(scenario, net_path, demand, run_dir), list(net.edge_ids))
     candidates = np.flatnonzero(net.edge_length_m >= 20.0)
     for k, e in enumerate(rng.choice(candidates, size=scenario.fleet.size, replace=True)):
         world.add_taxi(f"taxi{k}", str(net.edge_ids[e]))

@@ -119,8 +119,8 @@ def _from_stream(net: Network, stream, scenario: Scenario,
                          stream.destination[keep], stream.shares[keep], rng)
 
 
-def prepare_demand(scenario: Scenario, net: Network, net_path: Path, run_dir: Path,
-                   rng: np.random.Generator) -> DemandInputs:
+def prepare_demand(scenario: Scenario, net: Network, net_path: Path,
+                   run_dir: Path) -> DemandInputs:
     """The run's demand, from the source the scenario names.
 
     Requests, background traffic and pickup edges draw from their own generators seeded from the

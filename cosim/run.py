@@ -129,6 +129,15 @@ def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
     return failed
 
 
+def sumo_setup(scenario: Scenario, net_path: Path, demand, run_dir: Path) -> list[str]:
+    """Write the taxi type into ``run_dir`` and return SUMO's command line for the scenario."""
+    (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
+        scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
+        scenario.fleet.dropoff_duration_s))
+    return sumo_command(net_path, [run_dir / "taxi.add.xml"], demand.route_files, scenario.seed,
+                        scenario.step_length_s, scenario.fleet.idle)
+
+
 def open_run(scenario: Scenario, net_path: Path, net: Network, demand, run_dir: Path,
              rng: np.random.Generator) -> Controller:
     """Write the run's header files, start SUMO and return a controller ready to step."""
@@ -146,11 +155,7 @@ def open_run(scenario: Scenario, net_path: Path, net: Network, demand, run_dir: 
             zeta=p.zeta, eta=p.eta, alpha=scenario.matching.alpha,
             wait_s=scenario.matching.max_wait_s, objective=p.objective, backend=p.backend,
             time_limit_s=p.time_limit_s))
-    (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
-        scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
-        scenario.fleet.dropoff_duration_s))
-    cmd = sumo_command(net_path, [run_dir / "taxi.add.xml"], demand.route_files, scenario.seed,
-                       scenario.step_length_s, scenario.fleet.idle)
+    cmd = sumo_setup(scenario, net_path, demand, run_dir)
     logs = {
         "requests": CsvLog(run_dir / "requests.csv", records.REQUEST_COLUMNS),
         "plans": CsvLog(run_dir / "plans.csv", records.PLAN_COLUMNS),
@@ -196,7 +201,7 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
     t_setup = time.perf_counter()
     net: Network = load_network(net_path)
     rng = np.random.default_rng(scenario.seed)
-    demand = prepare_demand(scenario, net, net_path, run_dir, rng)
+    demand = prepare_demand(scenario, net, net_path, run_dir)
     controller = open_run(scenario, net_path, net, demand, run_dir, rng)
     setup_s = time.perf_counter() - t_setup
     status, error, failed = "complete", "", {}
