@@ -208,3 +208,47 @@ def test_short_shenzhen_run_passes_its_checks(shenzhen_build, tmp_path, policy):
     assert len(lines) == s["requests"] + 1  # every issued request has exactly one row
     plans = (tmp_path / "r" / "plans.csv").read_text().splitlines()
     assert len(plans) - 1 == s["plans"] > 0
+
+
+def test_sigterm_leaves_consistent_files_and_status_interrupted(grid, tmp_path):
+    import signal
+    import sys
+    import time
+
+    net_path, _ = grid
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "cosim", "run", "--net", str(net_path), "--duration", "36000",
+           "--fleet", "3", "--policy", "shortest", "--no-progress", "--out", str(out),
+           "--set", "demand.synthetic_uniform=true", "--set", "background.vehicles_per_hour=0",
+           "--set", "demand.requests_per_hour=[600]"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    summary = None
+    while time.monotonic() < deadline:  # wait until requests are being written
+        found = list(out.glob("*/requests.csv"))
+        if found and len(found[0].read_text().splitlines()) > 5:
+            summary = found[0].parent / "summary.json"
+            break
+        time.sleep(0.2)
+    assert summary is not None, "the run never got going"
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=60)
+    assert proc.returncode == 1
+    s = json.loads(summary.read_text())
+    assert s["status"] == "interrupted"
+    rows = (summary.parent / "requests.csv").read_text().splitlines()
+    assert len(rows) - 1 == s["requests"]  # every issued request has its row, none cut short
+    assert all(len(r.split(",")) == len(rows[0].split(",")) for r in rows)
+    assert (summary.parent / "taxi_distance.csv").is_file()
+
+
+def test_replayed_trip_csv_runs_end_to_end(shenzhen_build, shenzhen_data, tmp_path):
+    from sumo_net.build import NET_FILE
+
+    sc = load_scenario(None, [f"net={shenzhen_build / NET_FILE}", "policy=proposed",
+                              f"demand.trips_csv={shenzhen_data / 'taxi-price.csv'}",
+                              "demand.start_hour=9", "duration_s=600", "fleet.size=20",
+                              "background.vehicles_per_hour=0"])
+    result = run(sc, tmp_path, run_dir=tmp_path / "r")
+    assert result.status == "complete", result.summary["error"]
+    assert result.summary["requests"] >= 5  # the records' pickups from 09:00 to 09:10
