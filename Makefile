@@ -30,8 +30,21 @@ net: $(NET)
 cosim: $(NET)
 	$(PY) -m cosim compare
 
+# The paper's study (hours of CPU: see cosim/sweep.py): 10 seeds per policy and a noshare
+# fleet sweep, resumable; then the table with CIs. SWEEP_ARGS="--scheduler tcp://HOST:8786".
+.PHONY: paper
+paper: $(NET)
+	$(PY) -m cosim sweep --config studies/paper.toml $(SWEEP_ARGS); rc=$$?; \
+	if [ -f analysis/__main__.py ]; then $(PY) -m analysis table runs/paper --format markdown; fi; \
+	exit $$rc
+
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# HTML report of the latest comparison under runs/ (runs/report/index.html, opens offline).
+.PHONY: report
+report: $(STAMP)
+	$(PY) -m analysis report
 
 lint: $(STAMP)
 	$(PY) -m ruff check sumo_net cosim planner analysis tests

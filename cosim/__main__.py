@@ -5,6 +5,8 @@
   python -m cosim calibrate  bare runs at several background volumes vs the observed speeds
   python -m cosim bench      a run's wall time against the same SUMO scenario stepped bare
   python -m cosim fit-mfd    fit the MFD of the `mfd` travel-time mode from a run's network.csv
+  python -m cosim sweep      a study: a grid of scenarios on a dask cluster, resumable
+  python -m cosim tune       a study over planner.zeta × planner.eta, then the best values
 """
 
 from __future__ import annotations
@@ -66,9 +68,15 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--json", action="store_true", help="print one JSON object")
     f = sub.add_parser("fit-mfd", help="fit v = v_free (1 - n / n_jam) to runs' network.csv")
     f.add_argument("run_dirs", type=Path, nargs="+", help="run or calibration folders")
+    from cosim import sweep
+
+    sweep.add_arguments(sub.add_parser("sweep", help="run a study (grid of scenarios) on dask"))
+    sweep.add_arguments(sub.add_parser("tune", help="grid search over planner.zeta × eta"))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.command in ("sweep", "tune"):
+        return sweep.main(args, tune=args.command == "tune")
     try:
         if args.command == "fit-mfd":
             return _fit_mfd(args.run_dirs)

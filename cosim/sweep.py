@@ -1,0 +1,759 @@
+"""Studies: a grid of scenarios run on a dask cluster, resumable (``python -m cosim sweep``).
+
+::
+
+  python -m cosim sweep --config studies/paper.toml [--workers N] [--scheduler tcp://HOST:8786]
+                        [--out DIR] [--dry-run] [--no-progress]
+  python -m cosim tune  --config studies/tune.toml  (the same, then the ζ × η grid search)
+
+Study file (TOML)
+-----------------
+::
+
+  name = "paper"                          # folder name of the outputs (default: the file's stem)
+  description = "free text"               # optional
+  scenario = "../scenarios/shenzhen.toml" # base scenario, relative to this file (default: that one)
+  retries = 1                             # extra attempts of a run that failed (default 1)
+  timeout_s = 3600                        # wall-time limit of one run, 0 = none (default 0)
+
+  [set]                                   # fixed overrides, applied to every grid point
+  duration_s = 10800
+  "demand.requests_per_hour" = [400, 800, 400]
+
+  [grid]                                  # the cartesian product of these lists
+  policy = ["proposed", "shortest", "noshare"]
+  seed = [1, 2, 3]
+  "fleet.size" = [100]
+
+  [tune]                                  # optional: also write the ζ × η grid search
+  metric = "answer_rate_pct"              # any numeric summary.json field (maximised)
+
+Keys are scenario fields in the ``--set`` spelling (``"fleet.size"``; TOML dotted keys and
+sub-tables such as ``[set.planner]`` mean the same). Values keep their TOML types and must have
+the field's type: ``"fleet.size" = ["100"]`` is an error, not a string to convert. Several
+products are written as an array of tables, ``[[grid]]`` … ``[[grid]]``, and the study is their
+union (points resolving to the same scenario are run once): that is how ``studies/paper.toml``
+sweeps the fleet of ``noshare`` only. Relative ``net`` and ``demand.trips_csv`` paths in the study
+are relative to the study file. Every grid point is resolved through
+:func:`cosim.scenario.load_scenario` when the study is loaded, so a bad key or value is refused
+before anything runs: :class:`StudyError` names the key and the value.
+
+Outputs (``--out``, default ``runs/<name>/``)
+---------------------------------------------
+``<run_id>/`` (one folder per grid point, as ``python -m cosim run`` writes it, plus ``sweep.log``,
+the run process's output), ``study.toml`` (the study file as run), ``study.csv`` and ``study.json``
+(every grid point: run_id, status, attempts, its grid values, the overrides, the error's last
+line, wall and CPU seconds of the run process, host and the paper's five metrics; rewritten after
+every run), ``groups.csv`` (mean,
+95 % CI half-width and count per metric, grouped by the varied keys other than ``seed``), and when
+``fleet.size`` varies, ``fleet.png`` / ``fleet_match.json`` (answer rate against fleet size, and the
+fleet at which each swept policy reaches the answer rate of each single-fleet policy: the paper's
+"noshare needs +20 % taxis"). The tuning writes ``tune.csv`` (zeta, eta, runs, the metric's mean
+over seeds, ci95, std), ``tune_best.json`` and ``tune_heatmap.png``.
+
+Execution, retry and resume
+---------------------------
+The run id is :meth:`Scenario.run_id` of the resolved grid point (a hash of the scenario). A run
+whose ``summary.json`` says ``complete`` is skipped; any other run found on disk (``failed``,
+``check_failed``, ``interrupted``, or ``running`` left by a process that died) is cleared and redone.
+If nothing is left to run, no cluster is started.
+
+Each run is one dask task (:func:`cosim.sweep_child.execute_run`), and the task runs the simulation
+in a fresh ``python -m cosim.sweep_child`` subprocess. libsumo holds global state per process, so
+the fresh process is the only way to be sure one run cannot leak into the next; a SUMO crash kills
+only the subprocess (the worker records "killed by SIGSEGV" in ``summary.json`` and goes on); and
+the per-run cost of a new process (about 1 s of imports) is nothing next to a 5-minute run. The
+local cluster is a ``LocalCluster(processes=True, threads_per_worker=1, n_workers=--workers)``: one
+run at a time per worker process. A run that ends ``failed``, ``interrupted``, ``timeout`` or whose task
+was lost is resubmitted, up to ``retries`` more times (``check_failed`` is not: the same seed gives
+the same run); the error's traceback stays in that run's ``summary.json`` (``error``) and its last
+line in ``study.csv``. A worker that dies (machine lost, OOM-killed) takes only its own run with it:
+the scheduler reschedules that task on another worker (dask's ``allowed-failures``) and the other
+runs go on; the subprocess of the dead worker gets SIGTERM (``PR_SET_PDEATHSIG``) and holds the
+run's ``flock`` until it has exited, so the rescheduled copy never writes into a live folder.
+``attempts`` counts every launch of the run's simulation in this sweep, dask's reschedules included
+(0: complete from an earlier sweep and skipped).
+Ctrl-C stops the sweep: a local cluster is shut down (its runs end ``interrupted`` and are redone
+next time); on a remote cluster the runs already started finish on their own.
+
+How long it takes
+-----------------
+One default run (3 simulated hours, 100 taxis, 10,000 background vehicles/h on the Shenzhen
+network) takes about 5 min of one core. Measured here: a 15-min run (``studies/throughput.toml``)
+costs ≈ 27 CPU-s, ≈ 9 s of setup (network, demand, background routes) and 12–22 s of stepping; a
+3-h run steps 12 times as long with twice the demand in its second hour, ≈ 9 s + 12 × 15–22 s ≈
+3–5 min. The overhead of the sweep itself is ≈ 2 s to start the local cluster and ≈ 1 s of
+imports per run process.
+
+``studies/paper.toml`` is 3 policies × 10 seeds at fleet 100 plus ``noshare`` × 10 seeds at fleets
+110, 120, 130, 140, 150: 30 + 50 = 80 runs ≈ 80 × 5 min = 400 core-minutes ≈ 6.7 core-hours, so
+≈ 3.3 h on this 2-core machine with ``--workers 2`` (if nothing else runs on it),
+≈ 25 min on 16 cores. ``studies/tune.toml`` (4 ζ × 5 η × 3 seeds = 60 runs) ≈ 5 core-hours.
+``--dry-run`` prints the grid, how many runs are complete already, and this estimate.
+
+On a cluster
+------------
+Every machine needs the project installed (same version, ``pip install -e .``) and the same paths:
+the study's output folder and the network on a shared filesystem, and the Shenzhen data reachable
+through ``SHENZHEN_DATA_DIR``. Then::
+
+  dask scheduler                                   # on one machine; listens on tcp://HOST:8786
+  SHENZHEN_DATA_DIR=/shared/shenzhen dask worker tcp://HOST:8786 --nthreads 1 --nworkers 8
+  python -m cosim sweep --config studies/paper.toml --scheduler tcp://HOST:8786 --out /shared/paper
+
+(``--nthreads 1``: one simulation per worker process; ``--nworkers`` = that machine's cores.) The
+sweep builds the default network on the submitting machine if it is missing; workers elsewhere must
+see it at the same path (or set ``net`` to a shared path).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import itertools
+import json
+import logging
+import math
+import os
+import re
+import sys
+import time
+import tomllib
+import traceback
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+from cosim.scenario import (
+    DEFAULT_SCENARIO,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    scenario_to_toml,
+)
+from cosim.sweep_child import (
+    error_line,
+    execute_run,
+    read_attempts,
+    read_status,
+    read_summary,
+    reset_attempts,
+)
+
+log = logging.getLogger(__name__)
+
+STUDY_FIELDS = ("name", "description", "scenario", "retries", "timeout_s", "set", "grid", "tune")
+TUNE_FIELDS = ("metric",)
+PATH_KEYS = ("net", "demand.trips_csv")  #: relative values are relative to the study file
+RETRY_STATUSES = ("failed", "interrupted", "timeout", "lost")
+METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
+MINUTES_PER_3H_RUN = 5.0  #: rough CPU cost of one default run, for --dry-run's estimate
+TUNE_KEYS = ("planner.zeta", "planner.eta")
+
+
+class StudyError(ValueError):
+    """A study file is malformed or one of its grid points is not a valid scenario."""
+
+
+@dataclass(frozen=True)
+class Point:
+    """One grid point: its own grid values, every override applied, the resolved scenario."""
+
+    values: dict[str, Any]
+    overrides: tuple[str, ...]
+    scenario: Scenario
+
+    @property
+    def run_id(self) -> str:
+        return self.scenario.run_id()
+
+    def label(self) -> str:
+        return " ".join(f"{k}={_show(v)}" for k, v in self.values.items())
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    path: Path
+    text: str
+    scenario_path: Path
+    fixed: dict[str, Any]
+    grids: tuple[dict[str, list], ...]
+    points: tuple[Point, ...]
+    keys: tuple[str, ...]  #: every key some grid varies, in first-seen order
+    retries: int = 1
+    timeout_s: float = 0.0
+    description: str = ""
+    tune: dict | None = None
+    duplicates: int = 0  #: grid points that resolved to a scenario already in the study
+
+    def varied(self) -> list[str]:
+        """Keys that take more than one value over the study's points."""
+        return [k for k in self.keys
+                if len({json.dumps(_plain(field_value(p.scenario, k))) for p in self.points}) > 1]
+
+
+@dataclass
+class StudyRun:
+    """What a sweep did: one record per grid point (as in study.csv)."""
+
+    study: Study
+    out: Path
+    records: dict[str, dict] = field(default_factory=dict)
+    wall_s: float = 0.0
+    executed: int = 0
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for r in self.records.values():
+            out[r["status"]] = out.get(r["status"], 0) + 1
+        return out
+
+    @property
+    def all_complete(self) -> bool:
+        return all(r["status"] == "complete" for r in self.records.values())
+
+
+# ----------------------------------------------------------------------------- the study file
+
+def _show(v) -> str:
+    return json.dumps(v) if isinstance(v, list) else str(v)
+
+
+def _plain(v):
+    if isinstance(v, Enum):
+        return v.value
+    if isinstance(v, tuple):
+        return list(v)
+    return v
+
+
+def field_value(s: Scenario, key: str):
+    """The value of a dotted scenario field, e.g. ``field_value(s, "fleet.size")``."""
+    obj: Any = s
+    for part in key.split("."):
+        obj = getattr(obj, part)
+    return _plain(obj)
+
+
+def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _override(key: str, value) -> str:
+    """A TOML value as the ``FIELD=VALUE`` text :func:`load_scenario` parses."""
+    def scalar(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return v
+        raise StudyError(f"{key} = {v!r}: expected a string, number, boolean or list of numbers")
+    if isinstance(value, list):
+        return f"{key}=[" + ", ".join(scalar(v) for v in value) + "]"
+    return f"{key}={scalar(value)}"
+
+
+def _check_type(where: str, key: str, value, current) -> None:
+    """Refuse a value whose TOML type is not the field's (load_scenario would convert it)."""
+    if isinstance(current, bool):
+        ok, what = isinstance(value, bool), "true or false"
+    elif isinstance(current, str):  # str and the StrEnum fields
+        ok, what = isinstance(value, str), "a string"
+    elif isinstance(current, int | float):
+        ok, what = isinstance(value, int | float) and not isinstance(value, bool), "a number"
+    elif isinstance(current, list):
+        ok = isinstance(value, list) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        what = "a list of numbers"
+    else:  # pragma: no cover - every scenario field is one of the above
+        ok, what = True, ""
+    if not ok:
+        raise StudyError(f"{where} {key} = {value!r}: expected {what} "
+                         f"(the field's type; its default is {current!r})")
+
+
+def _absolute(key: str, value, base: Path):
+    """A relative path value of a PATH_KEYS field, made absolute against the study's folder."""
+    if key in PATH_KEYS and isinstance(value, str) and value and not Path(value).is_absolute():
+        return str((base / value).resolve())
+    return value
+
+
+def _resolve(scenario_path: Path, overrides: list[str]) -> tuple[Scenario, tuple[str, ...]]:
+    """The scenario with overrides; paths the base scenario leaves relative become absolute (the
+    workers may run elsewhere), relative to the current folder as ``cosim run`` reads them."""
+    s = load_scenario(scenario_path, overrides)
+    extra = [f"{k}={Path(field_value(s, k)).resolve()}" for k in PATH_KEYS
+             if field_value(s, k) and not Path(field_value(s, k)).is_absolute()]
+    if extra:
+        overrides = [*overrides, *extra]
+        s = load_scenario(scenario_path, overrides)
+    return s, tuple(overrides)
+
+
+def _read_grids(raw, where: str) -> list[dict[str, list]]:
+    if raw is None:
+        raise StudyError(f"{where}: no [grid] table (the product of scenario values to run)")
+    tables = raw if isinstance(raw, list) else [raw]
+    if not tables:
+        raise StudyError(f"{where}: grid is empty")
+    grids = []
+    for n, table in enumerate(tables, 1):
+        name = "[grid]" if len(tables) == 1 else f"[[grid]] number {n}"
+        if not isinstance(table, dict):
+            raise StudyError(f"{where}: {name} must be a table of lists, got {table!r}")
+        flat = _flatten(table)
+        if not flat:
+            raise StudyError(f"{where}: {name} is empty: give at least one key with a list of "
+                             "values, e.g. seed = [1, 2, 3]")
+        for k, v in flat.items():
+            if not isinstance(v, list):
+                raise StudyError(f"{where}: grid key {k} = {v!r}: expected a list of values "
+                                 f"(put a fixed value in [set])")
+            if not v:
+                raise StudyError(f"{where}: grid key {k} is an empty list")
+        grids.append(flat)
+    return grids
+
+
+def _check_scalar(data: dict, key: str, types, default, where: str, allowed: str, ok=None):
+    v = data.get(key, default)
+    if not isinstance(v, types) or isinstance(v, bool) or (ok is not None and not ok(v)):
+        raise StudyError(f"{where}: study field {key} = {v!r}: expected {allowed}")
+    return v
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study file; every grid point is resolved into a scenario."""
+    path = Path(path)
+    where = f"study {path}"
+    if not path.is_file():
+        raise StudyError(f"{where} not found")
+    text = path.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(f"{where} is not valid TOML: {exc}") from None
+    unknown = sorted(set(data) - set(STUDY_FIELDS))
+    if unknown:
+        raise StudyError(f"{where}: unknown study field {unknown[0]} "
+                         f"(known: {', '.join(STUDY_FIELDS)})")
+    base = path.resolve().parent
+    name = _check_scalar(data, "name", str, path.stem, where, "a folder name of letters, digits, "
+                         "'-', '_' or '.'", lambda v: re.fullmatch(r"[A-Za-z0-9_.-]+", v))
+    description = _check_scalar(data, "description", str, "", where, "a string")
+    retries = _check_scalar(data, "retries", int, 1, where, "a whole number >= 0", lambda v: v >= 0)
+    timeout_s = float(_check_scalar(data, "timeout_s", int | float, 0, where,
+                                    "seconds >= 0 (0 = no limit)", lambda v: v >= 0))
+    scen = data.get("scenario")
+    if scen is not None and not isinstance(scen, str):
+        raise StudyError(f"{where}: study field scenario = {scen!r}: expected a path")
+    scenario_path = (base / scen).resolve() if scen else DEFAULT_SCENARIO
+    if not scenario_path.is_file():
+        raise StudyError(f"{where}: scenario file {scenario_path} not found")
+    fixed_raw = data.get("set", {})
+    if not isinstance(fixed_raw, dict):
+        raise StudyError(f"{where}: [set] must be a table of scenario fields")
+    fixed = {k: _absolute(k, v, base) for k, v in _flatten(fixed_raw).items()}
+    grids = [{k: [_absolute(k, v, base) for v in values] for k, values in g.items()}
+             for g in _read_grids(data.get("grid"), where)]
+    tune = data.get("tune")
+    if tune is not None:
+        if not isinstance(tune, dict):
+            raise StudyError(f"{where}: [tune] must be a table")
+        bad = sorted(set(tune) - set(TUNE_FIELDS))
+        if bad:
+            raise StudyError(f"{where}: unknown [tune] field {bad[0]} (known: metric)")
+        tune = {"metric": _check_scalar(tune, "metric", str, "answer_rate_pct", f"{where} [tune]",
+                                        "a summary.json field name")}
+    points, keys, dups = _points(where, scenario_path, fixed, grids)
+    return Study(name=name, path=path.resolve(), text=text, scenario_path=scenario_path,
+                 fixed=fixed, grids=tuple(grids), points=tuple(points), keys=tuple(keys),
+                 retries=retries, timeout_s=timeout_s, description=description, tune=tune,
+                 duplicates=dups)
+
+
+def _points(where: str, scenario_path: Path, fixed: dict, grids: list[dict]):
+    fixed_over = [_override(k, v) for k, v in fixed.items()]
+    try:
+        base, _ = _resolve(scenario_path, fixed_over)
+    except ScenarioError as exc:
+        raise StudyError(f"{where}: [set]: {exc}") from None
+    for k, v in fixed.items():
+        _check_type(f"{where}: [set]", k, v, field_value(base, k))
+    keys: list[str] = []
+    for g in grids:
+        for k, values in g.items():
+            if k in fixed:
+                raise StudyError(f"{where}: grid key {k} is also in [set]")
+            if k not in keys:
+                keys.append(k)
+            for v in values:  # each value alone first, so an error names its key and value
+                try:
+                    one, _ = _resolve(scenario_path, [*fixed_over, _override(k, v)])
+                except (ScenarioError, StudyError) as exc:
+                    raise StudyError(f"{where}: grid key {k} value {v!r}: {exc}") from None
+                _check_type(f"{where}: grid key", k, v, field_value(one, k))
+    points: list[Point] = []
+    seen: set[str] = set()
+    dups = 0
+    for g in grids:
+        names = list(g)
+        for combo in itertools.product(*(g[k] for k in names)):
+            values = dict(zip(names, combo, strict=True))
+            label = " ".join(f"{k}={_show(v)}" for k, v in values.items())
+            try:
+                s, over = _resolve(scenario_path,
+                                   [*fixed_over, *(_override(k, v) for k, v in values.items())])
+            except ScenarioError as exc:
+                raise StudyError(f"{where}: grid point {label}: {exc}") from None
+            if s.run_id() in seen:
+                dups += 1
+                continue
+            seen.add(s.run_id())
+            points.append(Point(values=values, overrides=over, scenario=s))
+    return points, keys, dups
+
+
+def check_tunable(study: Study) -> None:
+    """The ζ × η grid search runs ``proposed`` and varies nothing but ζ, η and the seed."""
+    where = f"study {study.path}"
+    missing = [k for k in TUNE_KEYS if k not in study.keys]
+    if missing:
+        raise StudyError(f"{where}: tuning needs grid keys planner.zeta and planner.eta "
+                         f"(missing: {', '.join(missing)})")
+    other = [k for k in study.varied() if k not in (*TUNE_KEYS, "seed")]
+    if other:
+        raise StudyError(f"{where}: tuning varies only planner.zeta, planner.eta and seed; "
+                         f"the grid also varies {', '.join(other)}")
+    policies = {field_value(p.scenario, "policy") for p in study.points}
+    if policies != {"proposed"}:
+        raise StudyError(f"{where}: tuning runs policy proposed (ζ and η matter only there), "
+                         f"the grid has {', '.join(sorted(policies))}")
+
+
+# ----------------------------------------------------------------------------- running
+
+def _record(study: Study, p: Point, out: Path) -> dict:
+    """The study.csv row of a grid point, from what is on disk."""
+    run_dir = out / p.run_id
+    summary = read_summary(run_dir)
+    status = read_status(run_dir)
+    rec = {"run_id": p.run_id, "status": "complete" if status == "complete" else "pending",
+           "on_disk": status, "attempts": 0,
+           "values": {k: field_value(p.scenario, k) for k in study.keys},
+           "overrides": p.label(), "error": error_line(str(summary.get("error") or "")),
+           "wall_s": None, "cpu_s": None, "host": "", "run_dir": str(run_dir)}
+    if status == "complete":  # how the earlier sweep ran it
+        try:
+            info = json.loads((run_dir / "sweep.json").read_text())
+            rec.update(wall_s=info.get("wall_s"), cpu_s=info.get("cpu_s"),
+                       host=info.get("host", ""))
+        except (OSError, ValueError):
+            pass
+        rec.update({m: summary.get(m) for m in METRICS})
+    else:
+        rec.update(dict.fromkeys(METRICS))
+    return rec
+
+
+def _spec(p: Point, out: Path, timeout_s: float) -> dict:
+    return {"run_id": p.run_id, "run_dir": str(out / p.run_id),
+            "scenario_toml": scenario_to_toml(p.scenario), "timeout_s": timeout_s}
+
+
+@contextlib.contextmanager
+def open_client(scheduler: str | None = None, workers: int = 2):
+    """A dask client: on an existing scheduler, or on a LocalCluster of ``workers`` processes
+    with one thread each (libsumo: one simulation per process), closed on exit."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        client = Client(scheduler, timeout="30s")
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                           host="127.0.0.1", dashboard_address=None, memory_limit=0,
+                           silence_logs=logging.ERROR,
+                           # no fixed port: the scheduler's HTTP routes otherwise take :8787
+                           scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+    try:
+        with Client(cluster) as client:
+            yield client
+    finally:
+        cluster.close()
+
+
+def _prepare_network(points: list[Point]) -> None:
+    """Build the default Shenzhen network once here, not in every run at the same time."""
+    if any(not p.scenario.net for p in points):
+        from cosim.run import resolve_net
+
+        resolve_net(next(p.scenario for p in points if not p.scenario.net))
+
+
+def run_study(study: Study, out: Path | None = None, scheduler: str | None = None,
+              workers: int = 2, progress: bool = True) -> StudyRun:
+    """Run every grid point not complete yet; write study.csv/json; return the records."""
+    out = Path(out or default_out(study)).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.toml").write_text(study.text)
+    result = StudyRun(study, out, {p.run_id: _record(study, p, out) for p in study.points})
+    todo = [p for p in study.points if result.records[p.run_id]["status"] != "complete"]
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(study.points), initial=len(study.points) - len(todo), unit="run",
+                   desc=study.name, dynamic_ncols=True)
+    try:
+        if todo:
+            _prepare_network(todo)
+            with open_client(scheduler, workers) as client:
+                _execute(client, study, todo, result, bar)
+    finally:
+        result.wall_s = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+        write_study_files(result)
+    return result
+
+
+def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> None:
+    from distributed import as_completed
+
+    live: dict[str, tuple[Any, Point]] = {}  # future key -> (future, grid point)
+    submissions: dict[str, int] = {}
+    queue = as_completed()
+
+    def submit(p: Point) -> None:
+        n = submissions.get(p.run_id, 0) + 1
+        submissions[p.run_id] = n
+        fut = client.submit(execute_run, _spec(p, result.out, study.timeout_s),
+                            key=f"cosim-run-{p.run_id}-{n}", pure=False)
+        live[fut.key] = (fut, p)
+        queue.add(fut)
+
+    for p in todo:
+        reset_attempts(result.out / p.run_id)
+        result.records[p.run_id]["status"] = "queued"
+        submit(p)
+    try:
+        for fut in queue:
+            _, p = live.pop(fut.key)
+            rec = result.records[p.run_id]
+            try:
+                res = fut.result()
+            except Exception as exc:  # the task itself failed: lost workers, a lock timeout
+                res = {"status": "lost", "error": "".join(traceback.format_exception(exc)),
+                       "attempts": read_attempts(result.out / p.run_id), "wall_s": None,
+                       "host": "", "summary": {}, "skipped": False}
+            result.executed += 0 if res.get("skipped") else 1
+            # metrics of finished runs only: an interrupted or failed run's are partial
+            summary = (res.get("summary") or {}) if res["status"] in ("complete", "check_failed") \
+                else {}
+            rec.update(status=res["status"], attempts=res["attempts"], host=res.get("host", ""),
+                       wall_s=res.get("wall_s"), cpu_s=res.get("cpu_s"),
+                       error=error_line(res.get("error", "")),
+                       **{m: summary.get(m) for m in METRICS})
+            retry = (res["status"] in RETRY_STATUSES and submissions[p.run_id] <= study.retries
+                     and res["attempts"] <= study.retries)
+            if retry:
+                log.warning("run %s %s (%s); retrying", p.run_id, res["status"], rec["error"])
+                rec["status"] = "retrying"
+                submit(p)
+            elif bar is not None:
+                bar.update(1)
+            if bar is not None:
+                c = result.counts()
+                bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in sorted(c.items())))
+            write_study_files(result)
+    except KeyboardInterrupt:
+        client.cancel([f for f, _ in live.values()])
+        for rec in result.records.values():
+            if rec["status"] in ("queued", "retrying"):
+                rec["attempts"] = read_attempts(Path(rec["run_dir"]))
+                rec["status"] = "interrupted" if rec["attempts"] else "pending"
+                rec["error"] = "sweep interrupted (Ctrl-C)"
+        raise
+
+
+STUDY_COLUMNS = ("run_id", "status", "attempts")
+TAIL_COLUMNS = ("overrides", "error", "wall_s", "cpu_s", "host", *METRICS, "run_dir")
+
+
+def write_study_files(result: StudyRun) -> None:
+    """study.csv (one row per grid point) and study.json, replaced atomically."""
+    keys = list(result.study.keys)
+    rows = []
+    for p in result.study.points:
+        rec = result.records[p.run_id]
+        rows.append({**{c: rec[c] for c in STUDY_COLUMNS}, **rec["values"],
+                     **{c: rec.get(c) for c in TAIL_COLUMNS}})
+    tmp = result.out / "study.csv.tmp"
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=[*STUDY_COLUMNS, *keys, *TAIL_COLUMNS])
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if v is None else json.dumps(v) if isinstance(v, list) else v)
+                        for k, v in r.items()})
+    tmp.replace(result.out / "study.csv")
+    doc = {"name": result.study.name, "description": result.study.description,
+           "study_file": str(result.study.path), "scenario": str(result.study.scenario_path),
+           "set": result.study.fixed, "grid": list(result.study.grids),
+           "counts": result.counts(), "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
+           "points": [{**result.records[p.run_id], "all_overrides": list(p.overrides)}
+                      for p in result.study.points]}
+    tmp = result.out / "study.json.tmp"
+    tmp.write_text(json.dumps(jsonable(doc), indent=2))
+    tmp.replace(result.out / "study.json")
+
+
+def jsonable(o):
+    """NaN/inf → None, so the JSON files are strict JSON."""
+    if isinstance(o, dict):
+        return {k: jsonable(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [jsonable(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def stale_runs(study: Study, out: Path) -> list[str]:
+    """Run folders in ``out`` that are no grid point of the study (e.g. from before the base
+    scenario changed, which changes every run id): an analysis of the folder would count them."""
+    ids = {p.run_id for p in study.points}
+    if not out.is_dir():
+        return []
+    return sorted(d.name for d in out.iterdir()
+                  if d.is_dir() and d.name not in ids and (d / "summary.json").is_file())
+
+
+def default_out(study: Study) -> Path:
+    from cosim.run import DEFAULT_RUNS
+
+    return DEFAULT_RUNS / study.name
+
+
+# ----------------------------------------------------------------------------- command line
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="study TOML (see cosim/sweep.py)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="an existing dask scheduler, e.g. tcp://host:8786 (default: a local "
+                        "cluster)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="local cluster: worker processes, one run each at a time (default 2)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<name>/)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the grid points and how many are complete; run nothing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def dry_run(study: Study, out: Path, workers: int) -> str:
+    """The grid points, their state on disk and a rough cost estimate."""
+    from cosim.sweep_child import sweep_dir
+
+    lines = [f"study {study.name}: {len(study.points)} runs from {len(study.grids)} grid(s)"
+             + (f" ({study.duplicates} duplicate points dropped)" if study.duplicates else ""),
+             f"  file      {study.path}",
+             f"  scenario  {study.scenario_path}",
+             f"  out       {out}",
+             f"  set       {' '.join(_override(k, v) for k, v in study.fixed.items()) or '-'}",
+             f"  varies    {', '.join(study.varied()) or '-'}",
+             f"  retries   {study.retries}, timeout_s {study.timeout_s:g}", ""]
+    width = max(len(p.run_id) for p in study.points)
+    lines.append(f"{'on disk':<12} {'run_id':<{width}}  grid values")
+    states: dict[str, int] = {}
+    cost_min = 0.0
+    for p in study.points:
+        state = read_status(out / p.run_id)
+        if state == "running":
+            state = "running" if _locked(sweep_dir(out / p.run_id) / f"{p.run_id}.lock") \
+                else "dead"
+        states[state] = states.get(state, 0) + 1
+        if state != "complete":
+            cost_min += MINUTES_PER_3H_RUN * p.scenario.duration_s / 10800.0
+        lines.append(f"{state:<12} {p.run_id:<{width}}  {p.label()}")
+    todo = len(study.points) - states.get("complete", 0)
+    lines += ["", "on disk: " + ", ".join(f"{k} {v}" for k, v in sorted(states.items())),
+              f"complete {states.get('complete', 0)} of {len(study.points)}; to run {todo}",
+              *_stale_note(study, out),
+              f"estimate: {todo} runs ≈ {cost_min:.1f} core-min ≈ {cost_min / 60:.1f} core-h "
+              f"(at ~{MINUTES_PER_3H_RUN:g} min per simulated 3 h, rough), ≈ "
+              f"{cost_min / 60 / max(workers, 1):.1f} h on {workers} workers"]
+    return "\n".join(lines)
+
+
+def _stale_note(study: Study, out: Path) -> list[str]:
+    stale = stale_runs(study, out)
+    if not stale:
+        return []
+    return [f"note: {len(stale)} run folder(s) in {out} are not in this study (an earlier "
+            f"version of it or of its scenario?), e.g. {stale[0]}; `python -m analysis table "
+            f"{out}` would count them: move them away"]
+
+
+def _locked(path: Path) -> bool:
+    import fcntl
+
+    if not path.is_file():
+        return False
+    fd = os.open(path, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
+def main(args: argparse.Namespace, tune: bool = False) -> int:
+    """``python -m cosim sweep`` / ``tune``; exit 0 when every run is complete."""
+    from cosim import sweep_report
+
+    if not getattr(args, "verbose", False):  # dask's INFO lines would bury the progress bar
+        import distributed  # noqa: F401 - importing it sets up its loggers (at INFO)
+
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+    try:
+        if args.workers < 1:
+            raise StudyError(f"--workers {args.workers}: expected at least 1 worker")
+        study = load_study(args.config)
+        if tune or study.tune is not None:
+            check_tunable(study)
+    except StudyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out or default_out(study)).resolve()
+    if args.dry_run:
+        print(dry_run(study, out, args.workers))
+        return 0
+    if args.scheduler and args.workers != 2:
+        print("note: --workers applies to the local cluster only", file=sys.stderr)
+    try:
+        result = run_study(study, out, args.scheduler, args.workers,
+                           progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"interrupted; what finished is in {out} (rerun to resume)", file=sys.stderr)
+        return 130
+    print(sweep_report.report(result, tune=tune or study.tune is not None))
+    for line in _stale_note(study, out):
+        print(line)
+    return 0 if result.all_complete else 1

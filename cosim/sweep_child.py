@@ -1,0 +1,278 @@
+"""One run of a sweep, as executed on a dask worker: a fresh ``python`` process per simulation.
+
+:func:`execute_run` is the dask task. It takes the run's lock, skips the run if its
+``summary.json`` already says ``complete``, otherwise clears the run folder, writes the resolved
+``scenario.toml`` and starts ``python -m cosim.sweep_child RUN_DIR RUN_ID PARENT_PID``, which
+loads that scenario and calls :func:`cosim.run.run`. Why a subprocess: libsumo keeps global state
+per process (one simulation per process), and a SUMO crash (segfault, abort, out of memory) then
+kills only that subprocess; the dask worker survives, records the crash in ``summary.json`` and
+takes the next run in a clean process.
+
+Files beside the run folders, in ``<study out>/.sweep/``: ``<run_id>.lock`` (``flock``-ed for as
+long as a simulation of that run is alive; the subprocess inherits the locked descriptor, so a
+run orphaned by a dying worker still holds it and a rescheduled copy waits for it to end instead of
+writing into the same folder) and ``<run_id>.attempts`` (how many times this sweep launched the
+run; the driver resets it when it first submits the run).
+
+Fault injection, for the tests only: ``COSIM_SWEEP_TEST_FAULT=kill-run:<marker>`` makes the first
+subprocess that creates ``<marker>`` mark its run ``running`` and SIGKILL itself (a SUMO crash
+mid-run); ``kill-worker:<marker>`` makes it SIGKILL its dask worker instead (a lost worker).
+Unset, it does nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+
+FINAL = ("complete", "check_failed", "failed", "interrupted")
+FAULT_ENV = "COSIM_SWEEP_TEST_FAULT"
+LOCK_WAIT_S = 600.0  # how long a task waits for an orphaned copy of its run to finish
+
+
+def sweep_dir(run_dir: Path) -> Path:
+    return run_dir.parent / ".sweep"
+
+
+def read_status(run_dir: Path) -> str:
+    """The ``status`` in the run's summary.json; ``missing`` if none, ``unreadable`` if broken."""
+    path = run_dir / "summary.json"
+    if not path.is_file():
+        return "missing"
+    try:
+        return str(json.loads(path.read_text()).get("status", "unreadable"))
+    except (OSError, ValueError):
+        return "unreadable"
+
+
+def read_summary(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def error_line(error: str) -> str:
+    """One line for a table: the last line of a traceback (the exception and its message)."""
+    lines = [ln.strip() for ln in (error or "").strip().splitlines() if ln.strip()]
+    return lines[-1][:300] if lines else ""
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, allow_nan=False, default=str))
+    tmp.replace(path)
+
+
+@contextlib.contextmanager
+def _run_lock(path: Path, wait_s: float = LOCK_WAIT_S):
+    """An exclusive ``flock`` on ``path``; yields the open descriptor (to hand to the child)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"run {path.stem} is still locked by another process "
+                                       f"after {wait_s:.0f} s") from None
+                time.sleep(0.5)
+        yield fd
+    finally:
+        os.close(fd)
+
+
+def _bump_attempts(path: Path) -> int:
+    try:
+        n = int(path.read_text().strip() or 0)
+    except (OSError, ValueError):
+        n = 0
+    path.write_text(f"{n + 1}\n")
+    return n + 1
+
+
+def read_attempts(run_dir: Path) -> int:
+    try:
+        return int((sweep_dir(run_dir) / f"{run_dir.name}.attempts").read_text().strip() or 0)
+    except (OSError, ValueError):
+        return 0
+
+
+def reset_attempts(run_dir: Path) -> None:
+    path = sweep_dir(run_dir) / f"{run_dir.name}.attempts"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("0\n")
+
+
+def _describe_exit(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exited with code {rc}"
+
+
+def _log_tail(path: Path, n: int = 20) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def execute_run(spec: dict) -> dict:
+    """The dask task: run one grid point in a subprocess (or skip it if complete).
+
+    ``spec``: ``run_id``, ``run_dir`` (absolute), ``scenario_toml`` (the resolved scenario's text)
+    and ``timeout_s`` (0 = no limit). Returns ``run_id``, ``status``, ``error`` (full text),
+    ``attempts``, ``wall_s``, ``skipped``, ``host`` and ``summary`` (the run's summary.json)."""
+    run_dir = Path(spec["run_dir"])
+    run_id = spec["run_id"]
+    meta = sweep_dir(run_dir)
+    with _run_lock(meta / f"{run_id}.lock") as fd:
+        host = os.uname().nodename
+        if read_status(run_dir) == "complete":
+            return {"run_id": run_id, "status": "complete", "error": "", "skipped": True,
+                    "attempts": read_attempts(run_dir), "wall_s": 0.0, "host": host,
+                    "summary": read_summary(run_dir)}
+        attempts = _bump_attempts(meta / f"{run_id}.attempts")
+        if run_dir.exists():
+            shutil.rmtree(run_dir)
+        run_dir.mkdir(parents=True)
+        (run_dir / "scenario.toml").write_text(spec["scenario_toml"])
+        cmd = [sys.executable, "-m", "cosim.sweep_child", str(run_dir), run_id, str(os.getpid())]
+        timeout = float(spec.get("timeout_s") or 0) or None
+        t0 = time.perf_counter()
+        cpu0 = _children_cpu_s()
+        timed_out = False
+        with open(run_dir / "sweep.log", "wb") as log:
+            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log,
+                                    stderr=subprocess.STDOUT, pass_fds=(fd,))
+            try:
+                rc = proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                timed_out = True
+                proc.terminate()  # the run writes what it has and ends as "interrupted"
+                try:
+                    rc = proc.wait(timeout=120)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    rc = proc.wait()
+            except BaseException:
+                proc.kill()
+                proc.wait()
+                raise
+        wall = time.perf_counter() - t0
+        cpu = _children_cpu_s() - cpu0  # one task at a time per worker: this run's CPU time
+        summary = read_summary(run_dir)
+        status = str(summary.get("status", "missing"))
+        error = str(summary.get("error") or "")
+        if status not in FINAL:  # the process died without writing its end: record why
+            tail = _log_tail(run_dir / "sweep.log")
+            error = f"run process {_describe_exit(rc)} (summary.json said {status!r})\n{tail}"
+            status = "failed"
+            summary = {**summary, "status": status, "error": error}
+            _write_json(run_dir / "summary.json", summary)
+        if timed_out:
+            error = f"{error}\ntimed out after {timeout:g} s (study timeout_s)".strip()
+            status = "timeout"
+        _write_json(run_dir / "sweep.json", {"run_id": run_id, "status": status,
+                                             "attempt": attempts, "wall_s": wall, "cpu_s": cpu,
+                                             "host": host, "exit": _describe_exit(rc)})
+        return {"run_id": run_id, "status": status, "error": error, "skipped": False,
+                "attempts": attempts, "wall_s": wall, "cpu_s": cpu, "host": host,
+                "summary": summary}
+
+
+def _children_cpu_s() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+class Terminated(Exception):
+    """SIGTERM before the run installed its own handler (timeout, worker gone)."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated("SIGTERM: the run's time limit passed or its worker stopped")
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """SIGTERM this process when its parent (the dask worker) dies (Linux); the run then ends as
+    ``interrupted`` instead of living on as an orphan."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _test_fault(run_dir: Path, parent_pid: int) -> None:
+    spec = os.environ.get(FAULT_ENV, "")
+    if not spec:
+        return
+    kind, _, marker = spec.partition(":")
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return  # the fault has happened already, in another run
+    if kind == "kill-run":
+        _write_json(run_dir / "summary.json", {"status": "running"})
+        os.kill(os.getpid(), signal.SIGKILL)
+    elif kind == "kill-worker":
+        os.kill(parent_pid, signal.SIGKILL)
+        time.sleep(30)  # PR_SET_PDEATHSIG's SIGTERM ends this process
+
+
+def main(argv: list[str]) -> int:
+    run_dir, run_id, parent_pid = Path(argv[0]), argv[1], int(argv[2])
+    _die_with_parent(parent_pid)
+    import logging
+
+    logging.basicConfig(level=logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    scenario = None
+    try:
+        _test_fault(run_dir, parent_pid)
+        from cosim.run import run
+        from cosim.scenario import load_scenario
+
+        scenario = load_scenario(run_dir / "scenario.toml")
+        if scenario.run_id() != run_id:
+            raise RuntimeError(f"the resolved scenario reloads as run {scenario.run_id()}, "
+                               f"not {run_id}")
+        result = run(scenario, run_dir.parent, progress=False, run_dir=run_dir)
+        return 0 if result.status == "complete" else 1
+    except BaseException as exc:  # noqa: BLE001 - anything before run()'s own handler
+        from cosim.scenario import scenario_to_dict
+
+        interrupted = (isinstance(exc, KeyboardInterrupt | Terminated)
+                       or type(exc).__name__ == "RunInterrupted")
+        _write_json(run_dir / "summary.json", {
+            "status": "interrupted" if interrupted else "failed",
+            "error": "".join(traceback.format_exception(exc)),
+            "scenario": scenario_to_dict(scenario) if scenario is not None else None})
+        return 1
+
+
+if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _on_sigterm)  # until run() installs its own
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,302 @@
+"""Studies on the 5×5 test grid with a two-worker LocalCluster: run, skip, retry, redo, tune."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import time
+
+import psutil
+import pytest
+
+from cosim.__main__ import main as cli
+from cosim.sweep import StudyError, StudyRun, check_tunable, field_value, load_study, run_study
+from cosim.sweep_child import FAULT_ENV
+from cosim.sweep_report import crossing, mean_ci, report
+from sumo_net.binaries import sumo_binary, sumo_env
+
+
+@pytest.fixture(scope="module")
+def grid_net(tmp_path_factory):
+    path = tmp_path_factory.mktemp("grid") / "grid.net.xml"
+    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "5",
+                    "--grid.length", "200", "--default.lanenumber", "1",
+                    "--default.speed", "13.89", "--no-turnarounds", "false",
+                    "--output-file", str(path)], check=True, env=sumo_env(),
+                   capture_output=True)
+    return path
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_processes():
+    """Every cluster, worker and run process a test starts has ended when it returns."""
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    yield
+    deadline = time.monotonic() + 15
+    while True:
+        extra = [p for p in psutil.Process().children(recursive=True) if p.pid not in before
+                 and "resource_tracker" not in " ".join(_cmdline(p))]
+        if not extra or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert not extra, [" ".join(_cmdline(p)) for p in extra]
+
+
+def _cmdline(p: psutil.Process) -> list[str]:
+    try:
+        return p.cmdline()
+    except psutil.Error:
+        return []
+
+
+def write_study(tmp_path, net, grid: str, extra: str = "", name: str = "t") -> object:
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f"""
+name = "{name}"
+{extra}
+[set]
+net = "{net}"
+duration_s = 150
+"demand.requests_per_hour" = [240]
+"background.vehicles_per_hour" = 0
+"fleet.size" = 3
+
+{grid}
+""")
+    return path
+
+
+UNIFORM_GRID = """
+[grid]
+"demand.synthetic_uniform" = [true]
+policy = ["shortest", "noshare"]
+seed = [1, 2]
+"""
+
+
+def rows(out) -> dict[str, dict]:
+    with open(out / "study.csv") as fh:
+        return {r["run_id"]: r for r in csv.DictReader(fh)}
+
+
+def mtimes(out) -> dict[str, int]:
+    return {p.parent.name: p.stat().st_mtime_ns for p in out.glob("*/summary.json")}
+
+
+def test_study_runs_every_point_then_a_rerun_skips_them(grid_net, tmp_path, capsys):
+    path = write_study(tmp_path, grid_net, UNIFORM_GRID)
+    out = tmp_path / "out"
+    result = run_study(load_study(path), out, workers=2, progress=False)
+    assert result.all_complete and result.executed == 4
+    table = rows(out)
+    assert len(table) == 4 and {r["status"] for r in table.values()} == {"complete"}
+    assert {r["attempts"] for r in table.values()} == {"1"}
+    assert {(r["policy"], r["seed"]) for r in table.values()} == {
+        ("shortest", "1"), ("shortest", "2"), ("noshare", "1"), ("noshare", "2")}
+    for run_id in table:  # each folder is its resolved scenario's run id, as `cosim run` names it
+        summary = json.loads((out / run_id / "summary.json").read_text())
+        assert summary["status"] == "complete" and summary["requests"] > 0
+    doc = json.loads((out / "study.json").read_text())
+    assert doc["counts"] == {"complete": 4} and len(doc["points"]) == 4
+    before = mtimes(out)
+
+    assert cli(["sweep", "--config", str(path), "--out", str(out), "--no-progress"]) == 0
+    assert mtimes(out) == before  # nothing ran again
+    assert {r["attempts"] for r in rows(out).values()} == {"0"}
+    printed = capsys.readouterr().out
+    assert "4/4 runs complete; 0 executed" in printed and "| shortest | 2/2 |" in printed
+    assert (out / "groups.csv").is_file()
+
+    assert cli(["sweep", "--config", str(path), "--out", str(out), "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert "complete 4 of 4; to run 0" in printed
+    assert all(run_id in printed for run_id in table)
+
+
+def test_a_failing_run_is_retried_once_and_its_error_recorded(grid_net, tmp_path):
+    grid = UNIFORM_GRID.replace('["shortest", "noshare"]', '["shortest"]').replace(
+        "[1, 2]", "[1]") + """
+[[grid]]
+"demand.synthetic_uniform" = [false]
+"demand.trips_csv" = ["no/such/trips.csv"]
+policy = ["shortest"]
+seed = [1]
+"""
+    path = write_study(tmp_path, grid_net, grid.replace("[grid]", "[[grid]]", 1))
+    out = tmp_path / "out"
+    assert cli(["sweep", "--config", str(path), "--out", str(out), "--no-progress"]) == 1
+    table = rows(out)
+    bad = [r for r in table.values() if r["status"] != "complete"]
+    good = [r for r in table.values() if r["status"] == "complete"]
+    assert len(bad) == 1 and len(good) == 1 and good[0]["attempts"] == "1"
+    assert bad[0]["status"] == "failed" and bad[0]["attempts"] == "2"
+    assert "no/such/trips.csv" in bad[0]["error"] and "Traceback" not in bad[0]["error"]
+    summary = json.loads((out / bad[0]["run_id"] / "summary.json").read_text())
+    assert summary["status"] == "failed"
+    assert summary["error"].startswith("Traceback") and "no/such/trips.csv" in summary["error"]
+    # the relative path was read relative to the study file
+    assert str(tmp_path / "no/such/trips.csv") in summary["error"]
+
+
+def test_runs_killed_or_interrupted_are_redone_on_rerun(grid_net, tmp_path, monkeypatch):
+    path = write_study(tmp_path, grid_net, UNIFORM_GRID, extra="retries = 0")
+    out = tmp_path / "out"
+    monkeypatch.setenv(FAULT_ENV, f"kill-run:{tmp_path / 'fault-marker'}")
+    first = run_study(load_study(path), out, workers=2, progress=False)
+    monkeypatch.delenv(FAULT_ENV)
+    killed = [r for r in first.records.values() if r["status"] != "complete"]
+    assert len(killed) == 1 and killed[0]["status"] == "failed"
+    assert killed[0]["attempts"] == 1 and "SIGKILL" in killed[0]["error"]  # retries = 0
+    assert json.loads((out / killed[0]["run_id"] / "summary.json").read_text())["status"] \
+        == "failed"
+    # two more runs left as a dead sweep leaves them: "running" (process gone) and "interrupted"
+    done = sorted(r["run_id"] for r in first.records.values() if r["status"] == "complete")
+    for run_id, status in zip(done[:2], ("running", "interrupted"), strict=True):
+        p = out / run_id / "summary.json"
+        p.write_text(json.dumps({**json.loads(p.read_text()), "status": status}))
+    before = mtimes(out)
+
+    second = run_study(load_study(path), out, workers=2, progress=False)
+    assert second.all_complete and second.executed == 3
+    after = mtimes(out)
+    redone = {killed[0]["run_id"], *done[:2]}
+    for run_id, rec in second.records.items():
+        if run_id in redone:
+            assert rec["attempts"] == 1 and after[run_id] != before[run_id]
+        else:
+            assert rec["attempts"] == 0 and after[run_id] == before[run_id]
+
+
+def test_a_lost_worker_loses_only_its_own_run(grid_net, tmp_path, monkeypatch):
+    path = write_study(tmp_path, grid_net, UNIFORM_GRID)
+    monkeypatch.setenv(FAULT_ENV, f"kill-worker:{tmp_path / 'fault-marker'}")
+    result = run_study(load_study(path), tmp_path / "out", workers=2, progress=False)
+    assert result.all_complete
+    attempts = sorted(r["attempts"] for r in result.records.values())
+    assert attempts == [1, 1, 1, 2]  # the killed worker's run was launched again
+
+
+def test_tune_writes_the_grid_the_best_values_and_a_heat_map(grid_net, tmp_path):
+    grid = """
+[grid]
+"demand.synthetic_uniform" = [true]
+policy = ["proposed"]
+"planner.zeta" = [0.5, 1.0]
+"planner.eta" = [0.001, 0.01]
+seed = [1, 2]
+"""
+    path = write_study(tmp_path, grid_net, grid, extra="[tune]\nmetric = \"answer_rate_pct\"")
+    path.write_text(path.read_text().replace("duration_s = 150", "duration_s = 120"))
+    out = tmp_path / "out"
+    assert cli(["tune", "--config", str(path), "--out", str(out), "--no-progress"]) == 0
+    with open(out / "tune.csv") as fh:
+        grid_rows = list(csv.DictReader(fh))
+    assert [(r["zeta"], r["eta"]) for r in grid_rows] == [
+        ("0.5", "0.001"), ("0.5", "0.01"), ("1.0", "0.001"), ("1.0", "0.01")]
+    assert {r["complete"] for r in grid_rows} == {"2"}
+    assert set(grid_rows[0]) >= {"zeta", "eta", "answer_rate_pct", "ci95"}
+    best = json.loads((out / "tune_best.json").read_text())
+    assert best["best"]["answer_rate_pct"] == max(float(r["answer_rate_pct"]) for r in grid_rows)
+    assert (out / "tune_heatmap.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_tuning_a_study_that_varies_other_fields_is_refused(grid_net, tmp_path):
+    path = write_study(tmp_path, grid_net, UNIFORM_GRID.replace(
+        "seed = [1, 2]", 'seed = [1]\n"planner.zeta" = [1.0]\n"planner.eta" = [0.001]'))
+    with pytest.raises(StudyError, match="tuning varies only planner.zeta, planner.eta and seed"):
+        check_tunable(load_study(path))
+    assert cli(["tune", "--config", str(path), "--dry-run"]) == 2
+
+
+@pytest.mark.parametrize("body, message", [
+    ('nmae = "x"\n[grid]\nseed = [1]', r"unknown study field nmae"),
+    ("[grid]", r"\[grid\] is empty"),
+    ('name = "x"', r"no \[grid\] table"),
+    ("[grid]\nseed = []", r"grid key seed is an empty list"),
+    ("[grid]\nseed = 1", r"grid key seed = 1: expected a list of values"),
+    ('[grid]\n"fleet.size" = [3, "many"]',
+     r"grid key fleet.size value 'many': scenario field fleet.size = 'many': expected a number"),
+    ('[grid]\n"fleet.size" = ["3"]', r"grid key fleet.size = '3': expected a number"),
+    ('[grid]\n"fleet.size" = [0]',
+     r"grid key fleet.size value 0: scenario field fleet.size = 0: expected at least 1 taxi"),
+    ('[grid]\n"demand.synthetic_uniform" = ["yes"]',
+     r"grid key demand.synthetic_uniform = 'yes': expected true or false"),
+    ('[grid]\npolicy = ["greedy"]', r"grid key policy value 'greedy'.*expected one of proposed"),
+    ('[grid]\n"fleet.seats" = [2]', r"unknown scenario field fleet.seats"),
+    ('[set]\nseed = 1\n[grid]\nseed = [1, 2]', r"grid key seed is also in \[set\]"),
+    ('[set]\n"matching.alpha" = 0.5\n[grid]\nseed = [1]',
+     r"\[set\]: scenario field matching.alpha = 0.5: expected a detour factor >= 1"),
+    ('scenario = "nope.toml"\n[grid]\nseed = [1]', r"scenario file .*nope.toml not found"),
+    ('retries = -1\n[grid]\nseed = [1]', r"study field retries = -1: expected a whole number"),
+    ("[grid\nseed = [1]", r"is not valid TOML"),
+])
+def test_bad_study_files_are_refused_clearly(tmp_path, body, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    with pytest.raises(StudyError, match=message):
+        load_study(path)
+
+
+def test_bad_study_at_the_command_line_exits_2(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text("[grid]\nseed = []")
+    assert cli(["sweep", "--config", str(path)]) == 2
+    assert "grid key seed is an empty list" in capsys.readouterr().err
+
+
+def test_grid_tables_are_a_union_and_duplicates_run_once(tmp_path):
+    path = tmp_path / "u.toml"
+    path.write_text("""
+[[grid]]
+policy = ["proposed", "noshare"]
+seed = [1, 2]
+[[grid]]
+policy = ["noshare"]
+fleet.size = [100, 120]
+seed = [1, 2]
+""")
+    study = load_study(path)
+    assert len(study.points) == 6 and study.duplicates == 2  # noshare at fleet 100 twice
+    assert study.keys == ("policy", "seed", "fleet.size")
+    assert set(study.varied()) == {"policy", "seed", "fleet.size"}
+    assert len({p.run_id for p in study.points}) == 6
+
+
+def test_fleet_report_finds_the_fleet_that_matches(tmp_path):
+    path = tmp_path / "f.toml"
+    path.write_text("""
+[[grid]]
+policy = ["proposed"]
+seed = [1, 2, 3]
+[[grid]]
+policy = ["noshare"]
+"fleet.size" = [100, 110, 120, 130]
+seed = [1, 2, 3]
+""")
+    study = load_study(path)
+    result = StudyRun(study, tmp_path / "out")
+    result.out.mkdir()
+    rates = {("proposed", 100): 81.0, ("noshare", 100): 72.0, ("noshare", 110): 76.0,
+             ("noshare", 120): 80.0, ("noshare", 130): 84.0}
+    for k, p in enumerate(study.points):
+        v = {key: field_value(p.scenario, key) for key in study.keys}
+        rate = rates[(v["policy"], v["fleet.size"])] + (k % 3 - 1) * 0.5
+        result.records[p.run_id] = {"run_id": p.run_id, "status": "complete", "values": v,
+                                    "overrides": p.label(), "error": "", "attempts": 1,
+                                    "answer_rate_pct": rate, "run_dir": str(tmp_path)}
+    text = report(result)
+    match = json.loads((result.out / "fleet_match.json").read_text())["matches"][0]
+    assert match["policy"] == "noshare" and match["matches"] == "proposed"
+    assert match["fleet"] == pytest.approx(122.5) and match["increase_pct"] == pytest.approx(22.5)
+    assert "noshare reaches proposed's answer rate" in text
+    assert (result.out / "fleet.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_mean_ci_and_crossing():
+    m, h, n, s = mean_ci([1.0, 2.0, 3.0, None, float("nan")])
+    assert (m, n) == (2.0, 3) and h == pytest.approx(4.303 * 1.0 / 3 ** 0.5, rel=1e-3)
+    assert mean_ci([5.0])[:3][2] == 1
+    assert crossing([100, 110], [70.0, 80.0], 75.0) == pytest.approx(105.0)
+    assert crossing([100, 110], [70.0, 80.0], 90.0) is None
+    assert crossing([100, 110], [70.0, 80.0], 60.0) == 100.0
