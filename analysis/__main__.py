@@ -1,0 +1,114 @@
+"""Command line of the analysis (reads run output files only).
+
+  python -m analysis table RUN_DIR...        the paper's Table I, mean ± 95 % CI over seeds
+  python -m analysis figures RUN_DIR...      every figure as PNG and SVG
+  python -m analysis mfd-compare RUN_DIR...  measured vs mfd travel times
+  python -m analysis report                  HTML report of the latest comparison in runs/
+
+A RUN_DIR is a run directory (runs/<run_id>/) or a folder of them (runs/). Complete runs are
+used; interrupted runs only with --include-interrupted, check_failed runs only with
+--include-check-failed; running and failed runs never. Exit status 2 on a missing or
+unusable input, with a message naming it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from analysis.runs import DEFAULT_RUNS, RunError, find_runs, require_runs
+
+MFD_HELP = """Pairs runs whose scenarios differ only in travel_time.mode (same seed = one pair;
+the travel_time.mfd_* parameters are ignored, a measured run does not use them)
+and reports the paper's metrics under both modes with the paired difference (mfd − measured,
+95 % CI over seeds), and what the outputs allow to say about prediction errors:
+ride distance (requests.csv predicted_ride_m vs ride_distance_m), ride time (predicted_ride_m /
+network.csv planner_speed_mps at pick-up vs dropoff − pickup time; exact for mfd, an
+approximation for measured whose per-edge speeds are not recorded), the network travel time
+(planner_speed_mps vs SUMO's space_mean_speed_mps per minute) and the realised match → pick-up
+time against T_w (the predicted time is not recorded)."""
+
+
+def _runs_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR",
+                   help="run directory or folder of run directories")
+    p.add_argument("--include-interrupted", action="store_true",
+                   help="also use runs whose status is interrupted (partial durations)")
+    p.add_argument("--include-check-failed", action="store_true",
+                   help="also use runs whose status is check_failed (finished, but an end-of-run "
+                        "invariant failed; marked ! in the table)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("table", help="the paper's table per policy and fleet size")
+    _runs_arg(t)
+    t.add_argument("--format", choices=["text", "markdown", "csv"], default="text")
+    f = sub.add_parser("figures", help="write every figure (PNG and SVG)")
+    _runs_arg(f)
+    f.add_argument("--out", type=Path, default=Path("figures"), help="output folder (./figures)")
+    f.add_argument("--network-dir", type=Path, help="network tables (default build/shenzhen)")
+    f.add_argument("--demand-dir", type=Path, help="demand build (default build/demand)")
+    f.add_argument("--observed-csv", type=Path,
+                   help="observed speeds (default $SHENZHEN_DATA_DIR/sz_smoothed_edge_speeds_5to8h.csv)")
+    m = sub.add_parser("mfd-compare", help="measured vs mfd travel-time modes",
+                       description=MFD_HELP)
+    _runs_arg(m)
+    m.add_argument("--format", choices=["text", "markdown", "csv"], default="text")
+    r = sub.add_parser("report", help="HTML report of the latest comparison")
+    r.add_argument("--runs", type=Path, default=DEFAULT_RUNS, help="runs folder (default runs/)")
+    r.add_argument("--out", type=Path, help="output folder (default <runs>/report)")
+    r.add_argument("--include-check-failed", action="store_true",
+                   help="also use runs whose status is check_failed (marked ! in the table)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return _dispatch(args)
+    except RunError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(args) -> int:
+    if args.command == "report":
+        from analysis.report import build_report
+
+        index = build_report(args.runs, args.out, include_check_failed=args.include_check_failed)
+        print(f"wrote {index}")
+        return 0
+    run_set = find_runs(args.run_dirs, include_interrupted=args.include_interrupted,
+                        include_check_failed=args.include_check_failed)
+    for msg in run_set.messages():
+        print(msg, file=sys.stderr)
+    runs = require_runs(run_set, f"python -m analysis {args.command}")
+    if args.command == "table":
+        from analysis.table import build_table, comparability_notes, format_table
+
+        print(format_table(build_table(runs), args.format, comparability_notes(runs)), end="")
+        return 0
+    if args.command == "mfd-compare":
+        from analysis.mfdcompare import compare_modes, format_comparison
+
+        print(format_comparison(compare_modes(runs), args.format), end="")
+        return 0
+    from analysis.figures import all_figures
+
+    bad = 0
+    for key, result in all_figures(runs, args.out, args.network_dir, args.demand_dir,
+                                   args.observed_csv).items():
+        if isinstance(result, str):
+            bad += 1
+            print(f"{key}: not drawn: {result}", file=sys.stderr)
+        else:
+            print(f"{key}: {result[0]} {result[1]}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

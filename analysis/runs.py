@@ -1,0 +1,301 @@
+"""Run directories: finding them, loading their summaries, checking their files.
+
+A run directory holds ``summary.json`` (``status``: running, complete, interrupted, failed or
+check_failed; the metrics; the resolved ``scenario``), ``timing.json`` and the CSV records.
+Complete runs are used; interrupted ones only when asked for; running, failed and
+check_failed runs never (their metrics are partial or suspect). Every problem is reported with
+the path of the file it concerns.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tomllib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+log = logging.getLogger(__name__)
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_RUNS = PROJECT_ROOT / "runs"
+STATUSES = ("running", "complete", "interrupted", "failed", "check_failed")
+
+#: Columns each record must have (a subset of cosim/records.py; extra columns are fine).
+COLUMNS = {
+    "requests.csv": ["request_id", "request_time_s", "status", "match_time_s", "pickup_time_s",
+                     "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "predicted_ride_m",
+                     "direct_distance_m", "detour_ratio"],
+    "plans.csv": ["time_s", "taxi", "request_id", "policy", "backend", "status", "plan_time_ms",
+                  "J", "J_shortest", "length_m", "shortest_length_m", "edges", "applied"],
+    "network.csv": ["time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps",
+                    "taxis_empty", "taxis_one_aboard", "taxis_two_aboard"],
+    "edge_speeds.csv": ["time_s", "edge", "vehicles_mean", "speed_mps"],
+    "taxi_distance.csv": ["taxi", "km_empty", "km_one_aboard", "km_two_aboard"],
+}
+
+
+class RunError(ValueError):
+    """A run directory is missing, incomplete or malformed."""
+
+
+class MissingInputError(RunError):
+    """A file an analysis step needs is not there."""
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run directory with its summary, timings and resolved scenario."""
+
+    path: Path
+    summary: dict
+    timing: dict
+    scenario: dict
+
+    @property
+    def run_id(self) -> str:
+        return self.path.name
+
+    @property
+    def status(self) -> str:
+        return str(self.summary.get("status", ""))
+
+    @property
+    def policy(self) -> str:
+        return str(self.scenario.get("policy", self.summary.get("policy", "")))
+
+    @property
+    def seed(self) -> int:
+        return int(self.scenario.get("seed", self.summary.get("seed", 0)))
+
+    @property
+    def fleet(self) -> int:
+        return int(self.scenario.get("fleet", {}).get("size", self.summary.get("fleet", 0)))
+
+    @property
+    def mode(self) -> str:
+        return str(self.scenario.get("travel_time", {}).get("mode", "measured"))
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.scenario.get("duration_s", float("nan")))
+
+    @property
+    def requests_per_hour(self) -> tuple[float, ...]:
+        return tuple(float(x) for x in self.scenario.get("demand", {}).get("requests_per_hour", ()))
+
+    @property
+    def start_hour(self) -> float:
+        return float(self.scenario.get("demand", {}).get("start_hour", 0.0))
+
+    @property
+    def finished_at(self) -> float:
+        """Modification time of summary.json (when the run ended), seconds since the epoch."""
+        return (self.path / "summary.json").stat().st_mtime
+
+    def file(self, name: str, purpose: str = "this step") -> Path:
+        """Path of one of the run's files; :class:`MissingInputError` naming it if absent."""
+        path = self.path / name
+        if not path.is_file():
+            raise MissingInputError(f"{path} not found: {purpose} needs {name} of run "
+                                    f"{self.run_id}")
+        return path
+
+    def read_csv(self, name: str, purpose: str = "this step") -> pd.DataFrame:
+        """One of the run's CSV records, after checking that its columns are there."""
+        path = self.file(name, purpose)
+        try:
+            df = pd.read_csv(path, dtype={"edges": str, "refusal": str})
+        except pd.errors.EmptyDataError:
+            raise RunError(f"{path} is empty (not even a header line)") from None
+        missing = [c for c in COLUMNS.get(name, []) if c not in df.columns]
+        if missing:
+            raise RunError(f"{path} lacks the column(s) {', '.join(missing)}")
+        return df
+
+
+@dataclass(frozen=True)
+class RunSet:
+    """Runs found under some paths, and the directories left out with the reason."""
+
+    runs: tuple[Run, ...]
+    skipped: tuple[tuple[Path, str], ...] = field(default=())
+
+    def messages(self) -> list[str]:
+        return [f"left out {p}: {why}" for p, why in self.skipped]
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise RunError(f"{path} is not valid JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise RunError(f"{path} does not hold a JSON object")
+    return obj
+
+
+def load_run(path: str | Path) -> Run:
+    """Load one run directory (any status); :class:`RunError` if it is not one."""
+    path = Path(path)
+    if not path.exists():
+        raise RunError(f"run directory {path} does not exist")
+    if not path.is_dir():
+        raise RunError(f"{path} is not a directory")
+    summary_path = path / "summary.json"
+    if not summary_path.is_file():
+        hint = (" (scenario.toml is there: the run never started or was killed before writing "
+                "its summary)") if (path / "scenario.toml").is_file() else ""
+        raise RunError(f"{summary_path} not found: {path} is not a run directory{hint}")
+    summary = _read_json(summary_path)
+    status = summary.get("status")
+    if status not in STATUSES:
+        raise RunError(f"{summary_path}: field status = {status!r}, expected one of "
+                       f"{', '.join(STATUSES)}")
+    scenario = summary.get("scenario")
+    if not isinstance(scenario, dict):
+        toml_path = path / "scenario.toml"
+        if not toml_path.is_file():
+            raise RunError(f"{summary_path} has no field scenario and {toml_path} is missing")
+        try:
+            scenario = tomllib.loads(toml_path.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as exc:
+            raise RunError(f"{toml_path} is not valid TOML ({exc})") from None
+    for key in ("policy", "seed"):
+        if key not in scenario:
+            raise RunError(f"{summary_path}: scenario lacks the field {key}")
+    timing_path = path / "timing.json"
+    timing = _read_json(timing_path) if timing_path.is_file() else {}
+    return Run(path, summary, timing, scenario)
+
+
+def _candidates(path: Path) -> list[Path]:
+    """``path`` itself if it is a run directory, else its sub-directories that look like runs."""
+    if (path / "summary.json").is_file() or (path / "scenario.toml").is_file():
+        return [path]
+    subs = sorted(p for p in path.iterdir() if p.is_dir())
+    runs = [p for p in subs if (p / "summary.json").is_file() or (p / "scenario.toml").is_file()]
+    if not runs:
+        raise RunError(f"{path} is neither a run directory (no summary.json) nor a folder of "
+                       "run directories")
+    return runs
+
+
+def find_runs(paths: Iterable[str | Path], include_interrupted: bool = False,
+              include_check_failed: bool = False) -> RunSet:
+    """All runs under ``paths`` (run directories or folders of them), filtered by status.
+
+    A path that does not exist or holds no run raises :class:`RunError`; a run directory
+    that is incomplete is left out and listed in :attr:`RunSet.skipped`.
+    """
+    runs: list[Run] = []
+    skipped: list[tuple[Path, str]] = []
+    seen: set[Path] = set()
+    for p in paths:
+        p = Path(p)
+        if not p.exists():
+            raise RunError(f"run directory {p} does not exist")
+        if not p.is_dir():
+            raise RunError(f"{p} is not a directory")
+        for cand in _candidates(p):
+            key = cand.resolve()
+            if key in seen:
+                continue
+            seen.add(key)
+            try:
+                run = load_run(cand)
+            except RunError as exc:
+                skipped.append((cand, str(exc)))
+                continue
+            if run.status == "complete" or (run.status == "interrupted" and include_interrupted) \
+                    or (run.status == "check_failed" and include_check_failed):
+                runs.append(run)
+            elif run.status == "interrupted":
+                skipped.append((cand, "status interrupted (use --include-interrupted to use it)"))
+            elif run.status == "check_failed":
+                checks = "; ".join(f"{k}: {v}" for k, v in
+                                   (run.summary.get("failed_checks") or {}).items())
+                skipped.append((cand, f"status check_failed ({checks or 'no detail'}; use "
+                                "--include-check-failed to use it)"))
+            else:
+                skipped.append((cand, f"status {run.status}"
+                                + (": " + _first_line(run.summary.get("error", ""))
+                                   if run.summary.get("error") else "")))
+    for p, why in skipped:
+        log.warning("left out %s: %s", p, why)
+    return RunSet(tuple(runs), tuple(skipped))
+
+
+def _first_line(text: str) -> str:
+    lines = [ln for ln in str(text).strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
+
+
+def require_runs(run_set: RunSet, what: str = "the table") -> tuple[Run, ...]:
+    """The runs, or a :class:`RunError` that lists why each directory was left out."""
+    if not run_set.runs:
+        detail = "; ".join(run_set.messages()) or "no run directories"
+        raise RunError(f"no complete run for {what}: {detail}")
+    return run_set.runs
+
+
+def as_runs(items: Run | str | Path | Sequence[Run | str | Path]) -> list[Run]:
+    """Runs from Run objects or paths (run directories or folders of them, any status)."""
+    if isinstance(items, Run | str | Path):
+        items = [items]
+    out: list[Run] = []
+    for it in items:
+        if isinstance(it, Run):
+            out.append(it)
+            continue
+        p = Path(it)
+        if not p.exists():
+            raise RunError(f"run directory {p} does not exist")
+        out.extend(load_run(c) for c in _candidates(p))
+    if not out:
+        raise RunError("no run directories given")
+    return out
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """Nested dict → {"a.b": value}; lists become tuples so values are hashable."""
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def scenario_key(run: Run, ignore: Iterable[str] = ()) -> str:
+    """Canonical text of the run's scenario without the ``ignore`` fields (dotted names)."""
+    flat = {k: v for k, v in flatten(run.scenario).items() if k not in set(ignore)}
+    return json.dumps(flat, sort_keys=True, default=str)
+
+
+COMPARISON_FIELDS = ("policy", "fleet.size", "seed")
+
+
+def latest_comparison(runs: Sequence[Run]) -> list[Run]:
+    """The newest set of runs: every run whose scenario equals the newest run's scenario except
+    for policy, fleet size and seed (what a comparison, over its seeds, varies)."""
+    if not runs:
+        return []
+    newest = max(runs, key=lambda r: r.finished_at)
+    key = scenario_key(newest, COMPARISON_FIELDS)
+    return sorted((r for r in runs if scenario_key(r, COMPARISON_FIELDS) == key),
+                  key=lambda r: (r.policy, r.fleet, r.seed, r.run_id))
+
+
+def varying_fields(runs: Sequence[Run], ignore: Iterable[str] = ()) -> list[str]:
+    """Dotted scenario fields whose values differ between ``runs``."""
+    flats = [flatten(r.scenario) for r in runs]
+    names = sorted(set().union(*flats)) if flats else []
+    ignore = set(ignore)
+    return [n for n in names if n not in ignore
+            and len({json.dumps(f.get(n), default=str) for f in flats}) > 1]

@@ -1,0 +1,317 @@
+"""The paper's Table I per policy and fleet size: mean and 95 % confidence interval over seeds.
+
+Every number comes from a run's ``summary.json`` (the planner times from ``timing.json``).
+The interval is Student's t: mean ± t(0.975, n − 1) · s / √n with s the sample standard
+deviation over the n seeds; with one seed there is no interval (n = 1 is shown). Runs are
+grouped by policy, fleet size and every other scenario field except the seed, so runs of
+different scenarios are never averaged together; a group's *variant* names the fields in
+which it differs from the other groups.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from analysis.runs import Run, flatten, scenario_key, varying_fields
+
+#: Table I of the paper (one run each; copied from SPEC.md): answer rate %, average waiting
+#: time s, shared orders, total shared distance km, total empty distance km.
+PAPER_TABLE: dict[str, tuple[float, float, float, float | None, float]] = {
+    "proposed": (81.4, 151.3, 656, 865.6, 1772.8),
+    "shortest": (80.0, 153.8, 614, 771.9, 1845.1),
+    "noshare": (72.2, 162.3, 0, None, 1917.0),
+    "noshare +20%": (80.4, 148.8, 0, None, 3026.3),
+}
+PAPER_SETUP = ("paper: one run per policy, 3 h from 05:00, 400/800/400 requests per hour, "
+               "fleet 100 (noshare +20 %: 120), α = 1.2, T_w = 5 min, T_m = 1 min")
+PAPER_DURATION_S = 10800.0
+PAPER_FLEET = 100
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One column: key in summary.json / timing.json, heading, number format."""
+
+    key: str
+    heading: str
+    fmt: str
+    source: str = "summary"
+    paper: bool = False
+
+
+METRICS: tuple[Metric, ...] = (
+    Metric("answer_rate_pct", "answer rate %", ".1f", paper=True),
+    Metric("avg_wait_s", "avg wait s", ".1f", paper=True),
+    Metric("shared_orders", "shared orders", ".0f", paper=True),
+    Metric("shared_km", "shared km", ".1f", paper=True),
+    Metric("empty_km", "empty km", ".1f", paper=True),
+    Metric("cancelled", "cancelled", ".0f"),
+    Metric("mean_detour_ratio_shared", "detour ratio (shared)", ".3f"),
+    Metric("vehicle_km_per_served", "veh-km / served", ".2f"),
+    Metric("plan_ms_p50", "plan p50 ms", ".1f", source="timing"),
+    Metric("plan_ms_p95", "plan p95 ms", ".1f", source="timing"),
+)
+PAPER_METRICS = tuple(m for m in METRICS if m.paper)
+EXTRA_METRICS = tuple(m for m in METRICS if not m.paper)
+POLICY_ORDER = {"proposed": 0, "shortest": 1, "noshare": 2}
+
+
+@dataclass(frozen=True)
+class MeanCI:
+    """Mean of n values and the half-width of its 95 % Student-t interval (nan when n < 2)."""
+
+    n: int
+    mean: float
+    half_width: float
+    sd: float
+
+    @property
+    def low(self) -> float:
+        return self.mean - self.half_width
+
+    @property
+    def high(self) -> float:
+        return self.mean + self.half_width
+
+    def format(self, fmt: str) -> str:
+        if self.n == 0:
+            return "–"
+        if self.n == 1 or not math.isfinite(self.half_width):
+            return f"{self.mean:{fmt}}"
+        return f"{self.mean:{fmt}} ± {self.half_width:{fmt}}"
+
+
+def mean_ci(values: Sequence[float], level: float = 0.95) -> MeanCI:
+    """Mean and Student-t confidence interval of the finite ``values``."""
+    x = np.asarray([v for v in values if v is not None], dtype=float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        return MeanCI(0, math.nan, math.nan, math.nan)
+    if n == 1:
+        return MeanCI(1, float(x[0]), math.nan, math.nan)
+    sd = float(np.std(x, ddof=1))
+    t = float(stats.t.ppf(0.5 + level / 2, n - 1))
+    return MeanCI(n, float(x.mean()), t * sd / math.sqrt(n), sd)
+
+
+def metric_value(run: Run, metric: Metric) -> float:
+    """A run's value of ``metric`` (nan when absent or null)."""
+    src = run.timing if metric.source == "timing" else run.summary
+    v = src.get(metric.key)
+    if v is None:
+        return math.nan
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One policy × fleet size × scenario variant, over its seeds."""
+
+    label: str  # "proposed", ..., "noshare +20%"
+    policy: str
+    fleet: int
+    variant: str  # "" when all groups share the other scenario fields
+    seeds: tuple[int, ...]
+    run_ids: tuple[str, ...]
+    values: dict[str, MeanCI]
+    paper: tuple[float | None, ...] | None
+    includes_interrupted: bool = False
+    includes_check_failed: bool = False
+
+    @property
+    def name(self) -> str:
+        return self.label + (f" [{self.variant}]" if self.variant else "")
+
+    @property
+    def marks(self) -> str:
+        return ("*" if self.includes_interrupted else "") + ("!" if self.includes_check_failed else "")
+
+
+def _paper_label(policy: str, fleet: int, base_fleet: int | None) -> str:
+    if policy == "noshare" and base_fleet and fleet > base_fleet \
+            and fleet == math.ceil(base_fleet * 1.2):
+        return "noshare +20%"
+    return policy
+
+
+def build_table(runs: Sequence[Run]) -> list[TableRow]:
+    """Group ``runs`` by policy, fleet size and scenario variant; mean and CI over seeds."""
+    ignore = ("policy", "fleet.size", "seed")
+    groups: dict[tuple[str, int, str], list[Run]] = {}
+    for r in runs:
+        groups.setdefault((r.policy, r.fleet, scenario_key(r, ignore)), []).append(r)
+    variant_names = varying_fields(runs, ignore=ignore)
+    rows = []
+    for (policy, fleet, key), members in groups.items():
+        same_variant = [r for r in runs if scenario_key(r, ignore) == key]
+        pooled = [r.fleet for r in same_variant if r.policy != "noshare"]
+        base = min(pooled) if pooled else min(r.fleet for r in same_variant)
+        flat = flatten(members[0].scenario)
+        variant = ", ".join(f"{n}={_short(flat.get(n))}" for n in variant_names)
+        label = _paper_label(policy, fleet, base)
+        rows.append(TableRow(
+            label=label, policy=policy, fleet=fleet, variant=variant,
+            seeds=tuple(sorted(r.seed for r in members)),
+            run_ids=tuple(sorted(r.run_id for r in members)),
+            values={m.key: mean_ci([metric_value(r, m) for r in members]) for m in METRICS},
+            paper=PAPER_TABLE.get(label),
+            includes_interrupted=any(r.status == "interrupted" for r in members),
+            includes_check_failed=any(r.status == "check_failed" for r in members)))
+    rows.sort(key=lambda t: (t.variant, POLICY_ORDER.get(t.policy, 9), t.fleet))
+    return rows
+
+
+def _short(v) -> str:
+    if isinstance(v, tuple):
+        return "/".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v)
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def comparability_notes(runs: Sequence[Run]) -> list[str]:
+    """Where the runs' setup differs from the paper's (so the numbers are not comparable)."""
+    notes = [PAPER_SETUP]
+    durations = sorted({r.duration_s for r in runs})
+    if any(d != PAPER_DURATION_S for d in durations):
+        notes.append("these runs simulate " + ", ".join(f"{d / 3600:.3g} h" for d in durations)
+                     + " (paper 3 h): totals (shared orders, km) scale with the duration")
+    demands = sorted({r.requests_per_hour for r in runs})
+    if any(d != (400.0, 800.0, 400.0) for d in demands):
+        notes.append("demand " + "; ".join("/".join(f"{x:g}" for x in d) for d in demands)
+                     + " requests per hour (paper 400/800/400)")
+    if any(r.status == "interrupted" for r in runs):
+        notes.append("* the row includes interrupted runs (partial durations)")
+    for r in runs:
+        if r.status == "check_failed":
+            checks = "; ".join(f"{k}: {v}" for k, v in (r.summary.get("failed_checks") or {}).items())
+            notes.append(f"! the row includes {r.run_id}, which failed an end-of-run check "
+                         f"({checks or 'no detail'})")
+    return notes
+
+
+# -- formatting ----------------------------------------------------------------------------------
+def _cell(v: MeanCI, m: Metric) -> str:
+    return v.format(m.fmt)
+
+
+def _paper_cell(x, m: Metric) -> str:
+    return "–" if x is None else f"{x:{m.fmt}}"
+
+
+def _n(row: TableRow) -> str:
+    return str(len(row.seeds)) + row.marks
+
+
+def _blocks(rows: Sequence[TableRow]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, headings, body rows) of the two blocks: the paper's metrics, the extra ones."""
+    head1 = ["policy", "fleet", "n seeds", "source"] + [m.heading for m in PAPER_METRICS]
+    body1 = []
+    for r in rows:
+        body1.append([r.name, str(r.fleet), _n(r), "ours"]
+                     + [_cell(r.values[m.key], m) for m in PAPER_METRICS])
+        if r.paper is not None:
+            body1.append(["", "", "", "paper"]
+                         + [_paper_cell(x, m) for x, m in zip(r.paper, PAPER_METRICS, strict=True)])
+    head2 = ["policy", "fleet", "n seeds"] + [m.heading for m in EXTRA_METRICS]
+    body2 = [[r.name, str(r.fleet), _n(r)] + [_cell(r.values[m.key], m) for m in EXTRA_METRICS]
+             for r in rows]
+    return [("The paper's metrics (mean ± 95 % CI half-width over seeds; paper: one run)",
+             head1, body1),
+            ("More metrics (mean ± 95 % CI half-width over seeds)", head2, body2)]
+
+
+def format_text(rows: Sequence[TableRow], notes: Sequence[str] = ()) -> str:
+    """Fixed-width text, one block for the paper's metrics and one for the others."""
+    out = []
+    for title, head, body in _blocks(rows):
+        widths = [max(len(h), *(len(b[i]) for b in body)) if body else len(h)
+                  for i, h in enumerate(head)]
+        line = "  ".join(h.ljust(w) if i == 0 else h.rjust(w)
+                         for i, (h, w) in enumerate(zip(head, widths, strict=True)))
+        out += [title, line, "-" * len(line)]
+        for b in body:
+            out.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                                 for i, (c, w) in enumerate(zip(b, widths, strict=True))))
+        out.append("")
+    out += [f"note: {n}" for n in notes]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def format_markdown(rows: Sequence[TableRow], notes: Sequence[str] = ()) -> str:
+    """GitHub-flavoured Markdown tables."""
+    out = []
+    for title, head, body in _blocks(rows):
+        out += [f"**{title}**", "", "| " + " | ".join(head) + " |",
+                "| " + " | ".join("---" if i == 0 else "---:" for i in range(len(head))) + " |"]
+        out += ["| " + " | ".join(b) + " |" for b in body]
+        out.append("")
+    out += [f"- {n}" for n in notes]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def format_csv(rows: Sequence[TableRow]) -> str:
+    """One line per row: for each metric its mean, 95 % CI bounds, n, and the paper's value."""
+    import csv
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    head = ["policy", "label", "fleet", "variant", "n_seeds", "seeds", "includes_interrupted",
+            "includes_check_failed"]
+    for m in METRICS:
+        head += [f"{m.key}_mean", f"{m.key}_ci95_low", f"{m.key}_ci95_high", f"{m.key}_n"]
+    head += [f"paper_{m.key}" for m in PAPER_METRICS]
+    w.writerow(head)
+    for r in rows:
+        line = [r.policy, r.label, r.fleet, r.variant, len(r.seeds), " ".join(map(str, r.seeds)),
+                r.includes_interrupted, r.includes_check_failed]
+        for m in METRICS:
+            v = r.values[m.key]
+            line += [_num(v.mean), _num(v.low), _num(v.high), v.n]
+        line += ["" if x is None else x for x in (r.paper or (None,) * len(PAPER_METRICS))]
+        w.writerow(line)
+    return buf.getvalue()
+
+
+def _num(x: float) -> str:
+    return "" if not math.isfinite(x) else f"{x:.6g}"
+
+
+def format_html(rows: Sequence[TableRow], notes: Sequence[str] = ()) -> str:
+    """HTML tables (for the report)."""
+    from html import escape
+
+    out = []
+    for title, head, body in _blocks(rows):
+        out.append(f"<h3>{escape(title)}</h3>\n<table>\n<thead><tr>"
+                   + "".join(f"<th>{escape(h)}</th>" for h in head) + "</tr></thead>\n<tbody>")
+        for b in body:
+            cls = ' class="paper"' if len(b) > 3 and b[3] == "paper" else ""
+            out.append(f"<tr{cls}>" + "".join(f"<td>{escape(c)}</td>" for c in b) + "</tr>")
+        out.append("</tbody>\n</table>")
+    if notes:
+        out.append("<ul class=\"notes\">" + "".join(f"<li>{escape(n)}</li>" for n in notes)
+                   + "</ul>")
+    return "\n".join(out)
+
+
+def format_table(rows: Sequence[TableRow], fmt: str = "text", notes: Sequence[str] = ()) -> str:
+    if fmt == "text":
+        return format_text(rows, notes)
+    if fmt == "markdown":
+        return format_markdown(rows, notes)
+    if fmt == "csv":
+        return format_csv(rows)
+    if fmt == "html":
+        return format_html(rows, notes)
+    raise ValueError(f"table format {fmt!r}: expected text, markdown, csv or html")

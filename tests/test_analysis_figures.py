@@ -1,0 +1,132 @@
+"""analysis.figures: each figure writes PNG and SVG, and fails naming the missing input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from analysis import figures
+from analysis.fakeruns import write_fake_comparison, write_fake_run, write_fake_world
+from analysis.runs import MissingInputError, RunError, load_run
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return write_fake_world(tmp_path_factory.mktemp("world"))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, world):
+    return write_fake_comparison(tmp_path_factory.mktemp("runs"), world, seeds=(1, 2))
+
+
+def _check(paths):
+    png, svg = paths
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert svg.read_text().lstrip().startswith("<?xml") and "<svg" in svg.read_text()
+
+
+def test_route_map(runs, world, tmp_path):
+    _check(figures.plot_route_map(runs, tmp_path, world.network_dir, world.demand_dir))
+
+
+def test_route_map_needs_a_proposed_run_and_its_plans(runs, world, tmp_path):
+    shortest = [r for r in runs if "shortest" in r.name]
+    with pytest.raises(RunError, match="policy proposed"):
+        figures.plot_route_map(shortest, tmp_path, world.network_dir, world.demand_dir)
+    lacking = write_fake_run(tmp_path / "r", world, "proposed", 5, skip_files=("plans.csv",))
+    with pytest.raises(MissingInputError, match=r"plans\.csv"):
+        figures.plot_route_map(lacking, tmp_path, world.network_dir, world.demand_dir)
+    with pytest.raises(MissingInputError, match=r"od_share\.csv"):
+        figures.plot_route_map(runs, tmp_path, world.network_dir, tmp_path / "no-demand")
+    with pytest.raises(MissingInputError, match=r"no-net/junctions\.csv not found"):
+        figures.plot_route_map(runs, tmp_path, tmp_path / "no-net", world.demand_dir)
+
+
+def test_route_map_with_only_one_hour(world, tmp_path):
+    short = write_fake_run(tmp_path / "r", world, "proposed", 1, duration_s=1800.0)
+    _check(figures.plot_route_map(short, tmp_path, world.network_dir, world.demand_dir))
+
+
+def test_occupancy_and_mfd(runs, tmp_path):
+    _check(figures.plot_occupancy(runs[:4], tmp_path))
+    _check(figures.plot_occupancy(runs[0], tmp_path, name="one"))
+    _check(figures.plot_mfd(runs, tmp_path))
+
+
+@pytest.mark.parametrize("plot", [figures.plot_occupancy, figures.plot_mfd])
+def test_network_figures_name_the_missing_file(plot, world, tmp_path):
+    lacking = write_fake_run(tmp_path / "r", world, "shortest", 1, skip_files=("network.csv",))
+    with pytest.raises(MissingInputError, match=r"network\.csv not found"):
+        plot([lacking], tmp_path)
+
+
+def test_mfd_fit_recovers_a_line():
+    n = np.array([100.0, 500.0, 1000.0, 2000.0, 0.0])
+    fit = figures.fit_mfd(n, 12.0 * (1 - n / 6000.0))
+    assert fit.free_speed_mps == pytest.approx(12.0)
+    assert fit.jam_accumulation == pytest.approx(6000.0)
+    assert fit.r2 == pytest.approx(1.0) and fit.samples == 4  # n = 0 left out
+    with pytest.raises(RunError, match="at least 3 samples"):
+        figures.fit_mfd([1.0, 1.0, 1.0], [5.0, 6.0, 7.0])
+
+
+def test_edge_speeds(runs, world, tmp_path):
+    _check(figures.plot_edge_speeds(runs, tmp_path, world.network_dir, world.observed_csv))
+    per_edge = figures.simplified_edge_speeds([load_run(runs[0])], world.network_dir,
+                                              world.observed_csv)
+    assert per_edge.sumo_mps.notna().any()
+    assert per_edge.observed_mps.between(5, 16).all()
+
+
+def test_edge_speeds_by_hand(world, tmp_path):
+    """Link 1 pooled over both directions, link 2 alone; combined as Σ L / Σ (L / v)."""
+    import pandas as pd
+
+    from analysis.network import load_network_tables
+
+    run = write_fake_run(tmp_path / "r", world, "shortest", 1)
+    pd.DataFrame({"time_s": [60, 60, 120, 60], "edge": ["l1f", "l1r", "l1f", "l2f"],
+                  "vehicles_mean": [1.0, 1.0, 2.0, 1.0], "speed_mps": [10.0, 6.0, 7.0, 12.0]}
+                 ).to_csv(run / "edge_speeds.csv", index=False)
+    net = load_network_tables(world.network_dir)
+    length = {int(e[1:-1]): float(x) for e, x in zip(net.edge_ids, net.edge_data_length_m,
+                                                     strict=True)}
+    v1 = (10 + 6 + 2 * 7) / 4.0
+    expect = (length[1] + length[2]) / (length[1] / v1 + length[2] / 12.0)
+    got = figures.simplified_edge_speeds([load_run(run)], world.network_dir, world.observed_csv)
+    assert got.set_index("smoothed_edge").loc[1, "sumo_mps"] == pytest.approx(expect)
+    assert got.set_index("smoothed_edge").loc[2, "sumo_mps"] != got.loc[0, "sumo_mps"]
+
+
+def test_edge_speeds_name_the_missing_file(world, tmp_path):
+    lacking = write_fake_run(tmp_path / "r", world, "shortest", 1, skip_files=("edge_speeds.csv",))
+    with pytest.raises(MissingInputError, match=r"edge_speeds\.csv not found"):
+        figures.plot_edge_speeds(lacking, tmp_path, world.network_dir, world.observed_csv)
+    ok = write_fake_run(tmp_path / "r2", world, "shortest", 1)
+    with pytest.raises(MissingInputError, match="observed"):
+        figures.plot_edge_speeds(ok, tmp_path, world.network_dir, tmp_path / "none.csv")
+
+
+def test_answer_rate_vs_fleet(runs, tmp_path):
+    _check(figures.plot_answer_rate_vs_fleet(runs, tmp_path))
+
+
+def test_answer_rate_needs_summaries(world, tmp_path):
+    lacking = write_fake_run(tmp_path / "r", world, "noshare", 1, skip_files=("summary.json",))
+    with pytest.raises(RunError, match=r"summary\.json not found"):
+        figures.plot_answer_rate_vs_fleet(lacking, tmp_path)
+
+
+def test_plan_times(runs, world, tmp_path):
+    _check(figures.plot_plan_times(runs, tmp_path))
+    lacking = write_fake_run(tmp_path / "r", world, "proposed", 1, skip_files=("plans.csv",))
+    with pytest.raises(MissingInputError, match=r"plans\.csv not found"):
+        figures.plot_plan_times(lacking, tmp_path)
+
+
+def test_all_figures_reports_what_it_could_not_draw(runs, world, tmp_path):
+    done = figures.all_figures(runs[:4], tmp_path, world.network_dir, world.demand_dir,
+                               tmp_path / "missing.csv")
+    assert isinstance(done["edge_speeds"], str) and "missing.csv" in done["edge_speeds"]
+    assert all(not isinstance(v, str) for k, v in done.items() if k != "edge_speeds")
