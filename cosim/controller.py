@@ -80,6 +80,7 @@ class Trip:
     odometer_dropoff_m: float = float("nan")
     direct_m: float = float("nan")
     predicted_ride_m: float = float("nan")  # at the last route decision (plan or pooling)
+    predicted_pickup_s: float = float("nan")  # the matched taxi's ETA at the match
     shared: bool = False
 
 
@@ -290,9 +291,10 @@ class Controller:
             if not trip.reservation:
                 still_waiting.append(t)
                 continue
-            k = self._nearest_taxi(trip, snap, empty)
+            k, eta = self._nearest_taxi(trip, snap, empty)
             if k is not None:
                 empty.remove(k)
+                trip.predicted_pickup_s = now + eta
                 self._assign_empty(k, t, now, snap)
                 continue
             if trip.request.shares and self.s.policy is not Policy.NOSHARE \
@@ -318,12 +320,14 @@ class Controller:
                 etas[i] = (self.net.edge_length_m[e] - pos) / v[e] + to_end[e] - back
         return etas
 
-    def _nearest_taxi(self, trip: Trip, snap: TaxiSnapshot, empty: list[int]) -> int | None:
+    def _nearest_taxi(self, trip: Trip, snap: TaxiSnapshot,
+                      empty: list[int]) -> tuple[int | None, float]:
+        """The empty taxi with the shortest ETA if it is within T_w, and that ETA (s)."""
         if not empty:
-            return None
+            return None, float("nan")
         etas = self._etas(trip, snap, empty)
         i = int(np.argmin(etas))
-        return empty[i] if etas[i] <= self.s.matching.max_wait_s else None
+        return (empty[i] if etas[i] <= self.s.matching.max_wait_s else None), float(etas[i])
 
     def _assign_empty(self, k: int, t: int, now: float, snap: TaxiSnapshot) -> None:
         taxi, trip = self.taxis[k], self.trips[t]
@@ -348,6 +352,7 @@ class Controller:
             order = self._pooling_order(k, trip, snap, alpha)
             if order is None:
                 continue
+            trip.predicted_pickup_s = now + float(etas[i])
             taxi = self.taxis[k]
             a = self.trips[taxi.aboard[0]]
             trip.status, trip.taxi, trip.match_time_s = TripStatus.ASSIGNED, k, now
@@ -559,7 +564,8 @@ class Controller:
             "destination_edge": self.net.edge_ids[r.destination_edge],
             "shares": r.shares, "status": trip.status.value,
             "taxi": self.taxis[trip.taxi].id if trip.taxi >= 0 else "",
-            "match_time_s": trip.match_time_s, "pickup_time_s": trip.pickup_time_s,
+            "match_time_s": trip.match_time_s, "predicted_pickup_s": trip.predicted_pickup_s,
+            "pickup_time_s": trip.pickup_time_s,
             "dropoff_time_s": trip.dropoff_time_s,
             "wait_s": trip.pickup_time_s - r.time_s, "shared": trip.shared,
             "ride_distance_m": ride, "predicted_ride_m": trip.predicted_ride_m,

@@ -10,7 +10,8 @@ from pathlib import Path
 
 REQUEST_COLUMNS = [
     "request_id", "request_time_s", "origin_junction", "destination_junction", "origin_edge",
-    "destination_edge", "shares", "status", "taxi", "match_time_s", "pickup_time_s",
+    "destination_edge", "shares", "status", "taxi", "match_time_s", "predicted_pickup_s",
+    "pickup_time_s",
     "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "predicted_ride_m", "direct_distance_m",
     "detour_ratio",
 ]

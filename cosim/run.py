@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import signal
+import threading
 import time
 import traceback
 from dataclasses import dataclass
@@ -34,7 +35,7 @@ DEFAULT_RUNS = PROJECT_ROOT / "runs"
 
 
 class RunInterrupted(Exception):
-    """SIGTERM arrived; the run stops and keeps what it has written."""
+    """SIGTERM or Ctrl-C arrived; the run stops and keeps what it has written."""
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,15 @@ def resolve_net(scenario: Scenario) -> Path:
     return DEFAULT_NET
 
 
-def _on_sigterm(signum, frame):
-    raise RunInterrupted()
+class _StopRequest:
+    """Set by SIGTERM/SIGINT; the step loop stops at the next step boundary, so no step (and
+    no row of the records) is ever cut in half."""
+
+    def __init__(self):
+        self.signal: int | None = None
+
+    def __call__(self, signum, frame):
+        self.signal = signum
 
 
 def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> dict:
@@ -205,7 +213,10 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
     controller = open_run(scenario, net_path, net, demand, run_dir, rng)
     setup_s = time.perf_counter() - t_setup
     status, error, failed = "complete", "", {}
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    stop = _StopRequest()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():  # signals need the main thread
+        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     t0 = time.perf_counter()
     bar = None
     try:
@@ -216,6 +227,8 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
 
             bar = tqdm(total=n_steps, unit="step", desc=scenario.policy.value, mininterval=2.0)
         for i in range(n_steps):
+            if stop.signal is not None:
+                raise RunInterrupted()
             controller.step()
             if bar is not None and i % 60 == 59:
                 bar.update(60)
@@ -234,7 +247,8 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
         log.error("run %s failed: %s", run_dir.name, exc)
         controller.finish()
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if bar is not None:
             bar.close()
     summary = close_run(controller, run_dir, status, {"failed_checks": failed, "error": error},
