@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -70,3 +71,17 @@ def shenzhen_build(shenzhen_data: Path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("shenzhen") / "net"
     build_network(shenzhen_data, out)
     return out
+
+
+@pytest.fixture(scope="session")
+def grid_net(tmp_path_factory) -> Path:
+    """A 5×5 grid of 200 m blocks (junctions A0..E4, edges like "A0B0"), made by netgenerate."""
+    from sumo_net.binaries import sumo_binary, sumo_env
+
+    path = tmp_path_factory.mktemp("grid") / "grid.net.xml"
+    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "5",
+                    "--grid.length", "200", "--default.lanenumber", "1",
+                    "--default.speed", "13.89", "--no-turnarounds", "false",
+                    "--output-file", str(path)], check=True, env=sumo_env(),
+                   capture_output=True)
+    return path

@@ -16,19 +16,12 @@ from cosim.controller import Request, TripStatus
 from cosim.demand_source import DemandInputs
 from cosim.run import close_run, open_run, run, run_checks
 from cosim.scenario import ScenarioError, load_scenario
-from sumo_net.binaries import sumo_binary, sumo_env
 from sumo_net.network import load_network
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory):
-    path = tmp_path_factory.mktemp("grid") / "grid.net.xml"
-    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "5",
-                    "--grid.length", "200", "--default.lanenumber", "1",
-                    "--default.speed", "13.89", "--no-turnarounds", "false",
-                    "--output-file", str(path)], check=True, env=sumo_env(),
-                   capture_output=True)
-    return path, load_network(path)
+def grid(grid_net):
+    return grid_net, load_network(grid_net)
 
 
 def scenario(**over):

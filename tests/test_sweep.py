@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
 import time
 
 import psutil
@@ -14,18 +13,6 @@ from cosim.__main__ import main as cli
 from cosim.sweep import StudyError, StudyRun, check_tunable, field_value, load_study, run_study
 from cosim.sweep_child import FAULT_ENV
 from cosim.sweep_report import crossing, mean_ci, report
-from sumo_net.binaries import sumo_binary, sumo_env
-
-
-@pytest.fixture(scope="module")
-def grid_net(tmp_path_factory):
-    path = tmp_path_factory.mktemp("grid") / "grid.net.xml"
-    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "5",
-                    "--grid.length", "200", "--default.lanenumber", "1",
-                    "--default.speed", "13.89", "--no-turnarounds", "false",
-                    "--output-file", str(path)], check=True, env=sumo_env(),
-                   capture_output=True)
-    return path
 
 
 @pytest.fixture(autouse=True)
