@@ -158,8 +158,14 @@ def prepare_demand(scenario: Scenario, net: Network, net_path: Path,
                                                     scenario=dscen))
     rates = model.rates(dscen)
 
+    slot_matrix: dict[int, sp.csr_matrix] = {}
+
     def rates_at(t: float) -> sp.csr_matrix:
-        return rates.matrix(rates.slot_of(min(max(t, 0.0), rates.duration_s - 1e-6)))
+        slot = rates.slot_of(min(max(t, 0.0), rates.duration_s - 1e-6))
+        if slot not in slot_matrix:  # one matrix per slot: the planner checks it once
+            slot_matrix.clear()
+            slot_matrix[slot] = rates.matrix(slot)
+        return slot_matrix[slot]
 
     stream = sample_requests(rates, req_rng, d.share_probability)
     requests = _from_stream(net, stream, scenario, np.random.default_rng([seed, 2]))

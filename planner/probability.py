@@ -103,10 +103,24 @@ class MatchProbabilityModel:
         self.params = params
         #: L_s: shortest junction-to-junction distance (m), ∞ when unreachable.
         self.distance = dijkstra(net.junction_graph, directed=True)
+        self._last_rates_in = self._last_rates_out = None
+        self._pairs_key: tuple | None = None
+        self._pairs = np.zeros(0)
+        self._pairs_owner = None
 
     # -- inputs -----------------------------------------------------------------------------
     def check_rates(self, rates) -> sp.csr_matrix:
-        """``rates`` as CSR, after checking shape and that every rate is finite and ≥ 0."""
+        """``rates`` as CSR, after checking shape and that every rate is finite and ≥ 0.
+
+        The matrix last checked is remembered: a caller that passes the same object for every
+        plan of a time slot (the co-simulation does) pays for the check once."""
+        if rates is self._last_rates_in:
+            return self._last_rates_out
+        checked = self._check_rates(rates)
+        self._last_rates_in, self._last_rates_out = rates, checked
+        return checked
+
+    def _check_rates(self, rates) -> sp.csr_matrix:
         n = self.net.n_junctions
         if not sp.issparse(rates):
             rates = np.asarray(rates, dtype=float)
@@ -127,19 +141,36 @@ class MatchProbabilityModel:
                    junctions: np.ndarray) -> np.ndarray:
         """λ_Att(i, O, D) for each junction i in ``junctions`` (requests per second)."""
         dist = self.distance
-        sub = rates[junctions].tocoo()
-        i = junctions[sub.row]
-        j = sub.col
-        keep = (i != j) & (sub.data > 0)
-        row, i, j, lam = sub.row[keep], i[keep], j[keep], sub.data[keep]
-        l_ij = dist[i, j]
-        via_j_first = l_ij + dist[j, dest]
-        via_d_first = dist[i, dest] + dist[dest, j]
-        l_p = dist[origin, i] + np.minimum(via_j_first, via_d_first)
+        l_all = self._pair_distances(rates)
+        counts = np.diff(rates.indptr)[junctions]
+        starts = rates.indptr[junctions]
+        # positions of the rows' entries in the CSR arrays (contiguous blocks, cheap look-ups)
+        idx = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        row = np.repeat(np.arange(len(junctions)), counts)
+        i, j, lam, l_ij = junctions[row], rates.indices[idx], rates.data[idx], l_all[idx]
+        keep = (i != j) & (lam > 0)
+        row, i, j, lam, l_ij = row[keep], i[keep], j[keep], lam[keep], l_ij[keep]
+        # the other four distances are rows/columns of O and D (1-D look-ups)
+        to_dest = dist[:, dest]
+        from_dest = dist[dest]
+        from_origin = dist[origin]
+        via_j_first = l_ij + to_dest[j]
+        via_d_first = to_dest[i] + from_dest[j]
+        l_p = from_origin[i] + np.minimum(via_j_first, via_d_first)
         ok = np.isfinite(l_p) & (l_p > 0)
         ratio = np.zeros_like(l_p)
         ratio[ok] = (dist[origin, dest] + l_ij[ok]) / (2.0 * l_p[ok])
         return np.bincount(row, weights=lam * ratio, minlength=len(junctions))
+
+    def _pair_distances(self, rates: sp.csr_matrix) -> np.ndarray:
+        """L_s(i, j) for every stored entry of ``rates`` (cached for the last matrix's layout)."""
+        key = (id(rates.indptr), id(rates.indices), rates.nnz)
+        if self._pairs_key != key:
+            rows = np.repeat(np.arange(rates.shape[0]), np.diff(rates.indptr))
+            self._pairs = self.distance[rows, rates.indices]
+            self._pairs_key = key
+            self._pairs_owner = rates  # keeps the index arrays (and so their ids) alive
+        return self._pairs
 
     # -- n(i) ------------------------------------------------------------------------------------
     def taxis_near(self, fleet: FleetSnapshot, junctions: np.ndarray,
