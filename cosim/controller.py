@@ -144,6 +144,7 @@ class Controller:
         self.tt = TravelTimes(scenario.travel_time, net.edge_length_m, net.edge_speed_mps)
         self._rev_time = graph.reverse_time_graph(self.tt.edge_time_s)
         self._rev_version = self.tt.version
+        self._times_to_cache: dict[int, np.ndarray] = {}
         self._last_odometer = np.zeros(0)
         self._interval_n = np.zeros(net.n_edges)
         self._interval_nv = np.zeros(net.n_edges)
@@ -280,6 +281,7 @@ class Controller:
         if self._rev_version != self.tt.version:
             self._rev_time = self.graph.reverse_time_graph(self.tt.edge_time_s)
             self._rev_version = self.tt.version
+            self._times_to_cache.clear()
         still_waiting: deque[int] = deque()
         empty = [k for k, tx in enumerate(self.taxis) if tx.is_empty]
         while self.pool:
@@ -305,10 +307,17 @@ class Controller:
             still_waiting.append(t)
         self.pool = still_waiting
 
+    def _times_to(self, edge: int) -> np.ndarray:
+        """Seconds from every edge to ``edge`` under the current T̂ (kept until T̂ changes, so a
+        request waiting in the pool costs one Dijkstra per travel-time update, not per step)."""
+        if edge not in self._times_to_cache:
+            self._times_to_cache[edge] = self.graph.times_to(edge, self._rev_time)
+        return self._times_to_cache[edge]
+
     def _etas(self, trip: Trip, snap: TaxiSnapshot, candidates: list[int]) -> np.ndarray:
         """Seconds for each candidate taxi to reach the trip's pickup position."""
         o = trip.request.origin_edge
-        to_end = self.graph.times_to(o, self._rev_time)
+        to_end = self._times_to(o)
         v = self.tt.edge_speed_mps
         back = (self.net.edge_length_m[o] - trip.depart_pos_m) / v[o]
         etas = np.empty(len(candidates))
