@@ -190,6 +190,9 @@ class Controller:
         for k, taxi in enumerate(self.taxis):
             if taxi.is_empty:
                 continue
+            ids = [self.trips[t].request.id for t in taxi.aboard + taxi.to_pick]
+            if snap.persons[k] == len(taxi.aboard) and not arrived.intersection(ids):
+                continue  # nobody boarded or left (a swap in one step shows in `arrived`)
             riders = set(self.world.riders(taxi.id))
             for t in list(taxi.to_pick):
                 trip = self.trips[t]
