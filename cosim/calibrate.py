@@ -89,9 +89,9 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True) -> BareResu
     from cosim.world import SumoWorld
 
     net_path = resolve_net(scenario)
-    net = load_network(net_path)
-    if (net_path.parent / "edges.csv").is_file():
-        net = load_network(net_path.parent)  # the build's tables carry the data lengths
+    # the build's tables (beside the net) carry the data lengths; any other network is read as is
+    tables = net_path.parent / "edges.csv"
+    net = load_network(net_path.parent if tables.is_file() else net_path)
     run_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(scenario.seed)
     demand = prepare_demand(scenario, net, net_path, run_dir)
