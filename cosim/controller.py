@@ -110,6 +110,42 @@ class TaxiState:
         return len(self.aboard) == 1 and not self.to_pick and self.pooled
 
 
+@dataclass(frozen=True)
+class _TimesTo:
+    """Fastest routes to one edge: seconds from the end of every edge to the end of the target,
+    the next edge on the way, and the time round the block from the target back to itself."""
+
+    target: int
+    seconds: np.ndarray
+    next_edge: np.ndarray
+    cycle_s: float
+    cycle_via: int
+
+    @classmethod
+    def compute(cls, graph: RoadGraph, reverse_time_graph, target: int) -> _TimesTo:
+        seconds, nxt = graph.times_to(target, reverse_time_graph, with_next=True)
+        succ = graph.net.successors_of(target)
+        arc = np.array([reverse_time_graph[s, target] for s in succ]) if len(succ) else []
+        loop = arc + seconds[succ] if len(succ) else np.array([np.inf])
+        i = int(np.argmin(loop))
+        return cls(target, seconds, nxt, float(loop[i]), int(succ[i]) if len(succ) else -1)
+
+    def path_from(self, edge: int, behind: bool = False) -> list[int]:
+        """Edges from ``edge`` to the target, both included; ``behind``: the taxi is on the
+        target past the point it must reach, so the route goes round the block."""
+        route = [edge]
+        if edge == self.target:
+            if not behind:
+                return route
+            route.append(self.cycle_via)
+        while route[-1] != self.target:
+            nxt = int(self.next_edge[route[-1]])
+            if nxt < 0:
+                raise ValueError(f"edge {route[-1]} cannot reach edge {self.target}")
+            route.append(nxt)
+        return route
+
+
 @dataclass
 class StepCounters:
     """Running totals the records and the summary read."""
@@ -144,8 +180,10 @@ class Controller:
         self.tt = TravelTimes(scenario.travel_time, net.edge_length_m, net.edge_speed_mps)
         self._rev_time = graph.reverse_time_graph(self.tt.edge_time_s)
         self._rev_version = self.tt.version
-        self._times_to_cache: dict[int, np.ndarray] = {}
+        self._times_to_cache: dict[int, _TimesTo] = {}
+        self._where_now: tuple[np.ndarray, np.ndarray, dict[int, list[int]]] | None = None
         self._last_odometer = np.zeros(0)
+        self._km = np.zeros((0, 3))
         self._interval_n = np.zeros(net.n_edges)
         self._interval_nv = np.zeros(net.n_edges)
         self._interval_samples = 0
@@ -169,6 +207,9 @@ class Controller:
             self.world.add_taxi(taxi_id, str(self.net.edge_ids[e]), pos)
             self.taxis.append(TaxiState(taxi_id))
         self._last_odometer = np.zeros(len(self.taxis))
+        self._km = np.zeros((len(self.taxis), 3))  # km by occupancy; each taxi holds its row
+        for k, taxi in enumerate(self.taxis):
+            taxi.km_by_occupancy = self._km[k]
 
     # -- the step --------------------------------------------------------------------------
     def step(self) -> None:
@@ -184,15 +225,23 @@ class Controller:
     # 1. read state -------------------------------------------------------------------------
     def _read_state(self, now: float) -> TaxiSnapshot:
         snap = self.world.taxis()
+        self._where_now = None
         self._account_distance(snap)
         self.counters.max_aboard = max(self.counters.max_aboard, int(snap.persons.max(initial=0)))
+        # only taxis whose rider count changed, or one of whose riders arrived, are read
+        # (a swap in one step shows in `arrived`)
+        aboard = np.fromiter((len(tx.aboard) for tx in self.taxis), dtype=int,
+                             count=len(self.taxis))
+        changed = set(np.flatnonzero(snap.persons != aboard).tolist())
         arrived = set(self.world.arrived_passengers())
-        for k, taxi in enumerate(self.taxis):
+        for person in arrived:
+            t = self._by_person.get(person)
+            if t is not None and self.trips[t].taxi >= 0:
+                changed.add(self.trips[t].taxi)
+        for k in sorted(changed):
+            taxi = self.taxis[k]
             if taxi.is_empty:
                 continue
-            ids = [self.trips[t].request.id for t in taxi.aboard + taxi.to_pick]
-            if snap.persons[k] == len(taxi.aboard) and not arrived.intersection(ids):
-                continue  # nobody boarded or left (a swap in one step shows in `arrived`)
             riders = set(self.world.riders(taxi.id))
             for t in list(taxi.to_pick):
                 trip = self.trips[t]
@@ -212,8 +261,9 @@ class Controller:
         """Distance since the last step, booked to the occupancy the taxi had during it."""
         delta = snap.odometer_m - self._last_odometer
         self._last_odometer = snap.odometer_m.copy()
-        for k, taxi in enumerate(self.taxis):
-            taxi.km_by_occupancy[min(len(taxi.aboard), 2)] += delta[k] / 1000.0
+        occupancy = np.fromiter((min(len(tx.aboard), 2) for tx in self.taxis), dtype=int,
+                                count=len(self.taxis))
+        self._km[np.arange(len(self.taxis)), occupancy] += delta / 1000.0
 
     def _picked_up(self, k: int, t: int, now: float, odometer: float) -> None:
         taxi, trip = self.taxis[k], self.trips[t]
@@ -264,21 +314,33 @@ class Controller:
     # 3. match ------------------------------------------------------------------------------
     def _position(self, k: int, snap: TaxiSnapshot) -> tuple[int, float]:
         """(edge index, position) of taxi k; on a junction, the start of the edge it enters."""
-        road = snap.road[k]
-        if road in self.net.edge_index:
-            return self.net.edge_index[road], float(snap.lane_pos_m[k])
-        route = self.world.route(self.taxis[k].id)
-        ri = int(snap.route_index[k])
-        nxt = route[min(ri + 1, len(route) - 1)]
-        return self.net.edge_index[nxt], 0.0
+        edges, pos, _ = self._where(snap)
+        return int(edges[k]), float(pos[k])
 
     def _route_prefix(self, k: int, snap: TaxiSnapshot) -> list[int]:
         """Edges a new route must start with: the edge behind the junction the taxi is on."""
-        if snap.road[k] in self.net.edge_index:
-            return []
-        route = self.world.route(self.taxis[k].id)
-        ri = int(snap.route_index[k])
-        return [self.net.edge_index[route[ri]]] if ri + 1 < len(route) else []
+        return self._where(snap)[2].get(k, [])
+
+    def _where(self, snap: TaxiSnapshot) -> tuple[np.ndarray, np.ndarray, dict[int, list[int]]]:
+        """Every taxi's (edge, position) and, for taxis on a junction, its route prefix: read
+        once per step, before any dispatch of this step changes a taxi's SUMO route."""
+        if self._where_now is None:
+            index = self.net.edge_index
+            edges = np.empty(len(self.taxis), dtype=int)
+            pos = snap.lane_pos_m.astype(float)
+            prefixes: dict[int, list[int]] = {}
+            for k, road in enumerate(snap.road):
+                e = index.get(road)
+                if e is None:  # on a junction: the edge it enters, at its start
+                    route = self.world.route(self.taxis[k].id)
+                    ri = int(snap.route_index[k])
+                    e = index[route[min(ri + 1, len(route) - 1)]]
+                    pos[k] = 0.0
+                    if ri + 1 < len(route):
+                        prefixes[k] = [index[route[ri]]]
+                edges[k] = e
+            self._where_now = (edges, pos, prefixes)
+        return self._where_now
 
     def _match(self, now: float, snap: TaxiSnapshot) -> None:
         if self._rev_version != self.tt.version:
@@ -310,27 +372,28 @@ class Controller:
             still_waiting.append(t)
         self.pool = still_waiting
 
-    def _times_to(self, edge: int) -> np.ndarray:
-        """Seconds from every edge to ``edge`` under the current T̂ (kept until T̂ changes, so a
-        request waiting in the pool costs one Dijkstra per travel-time update, not per step)."""
+    def _times_to(self, edge: int) -> _TimesTo:
+        """Fastest way from every edge to ``edge`` under the current T̂ (kept until T̂ changes,
+        so a request waiting in the pool costs one Dijkstra per travel-time update, not per
+        step)."""
         if edge not in self._times_to_cache:
-            self._times_to_cache[edge] = self.graph.times_to(edge, self._rev_time)
+            self._times_to_cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
         return self._times_to_cache[edge]
 
     def _etas(self, trip: Trip, snap: TaxiSnapshot, candidates: list[int]) -> np.ndarray:
-        """Seconds for each candidate taxi to reach the trip's pickup position."""
+        """Seconds for each candidate taxi to reach the trip's pickup position along the
+        fastest route (the route an empty taxi is then sent along)."""
         o = trip.request.origin_edge
-        to_end = self._times_to(o)
+        tt = self._times_to(o)
         v = self.tt.edge_speed_mps
+        edges, positions, _ = self._where(snap)
+        e, pos = edges[candidates], positions[candidates]
+        ahead = (e == o) & (pos <= trip.depart_pos_m)
+        # a taxi past the pickup point on its edge goes round the block: cycle time, not 0
+        to_end = np.where(e == o, tt.cycle_s, tt.seconds[e])
         back = (self.net.edge_length_m[o] - trip.depart_pos_m) / v[o]
-        etas = np.empty(len(candidates))
-        for i, k in enumerate(candidates):
-            e, pos = self._position(k, snap)
-            if e == o and pos <= trip.depart_pos_m:
-                etas[i] = (trip.depart_pos_m - pos) / v[o]
-            else:
-                etas[i] = (self.net.edge_length_m[e] - pos) / v[e] + to_end[e] - back
-        return etas
+        return np.where(ahead, (trip.depart_pos_m - pos) / v[o],
+                        (self.net.edge_length_m[e] - pos) / v[e] + to_end - back)
 
     def _nearest_taxi(self, trip: Trip, snap: TaxiSnapshot,
                       empty: list[int]) -> tuple[int | None, float]:
@@ -347,8 +410,13 @@ class Controller:
         taxi.to_pick.append(t)
         taxi.dispatch_order = [trip.reservation, trip.reservation]
         self.world.dispatch(taxi.id, taxi.dispatch_order)
-        self._apply_route(k, snap, [self._position(k, snap), self._pickup(trip),
-                                    self._dropoff(trip)])
+        e, pos = self._position(k, snap)
+        # to the pickup along the fastest route (what the ETA assumed), then the shortest ride
+        to_pickup = self._times_to(trip.request.origin_edge).path_from(
+            e, behind=e == trip.request.origin_edge and pos > trip.depart_pos_m)
+        ride = self.graph.path_through([self._pickup(trip), self._dropoff(trip)])
+        self._apply_route(k, snap, to_pickup + ride[1:],
+                          fallback=[(e, pos), self._pickup(trip), self._dropoff(trip)])
 
     def _pool_with_partial(self, t: int, now: float, snap: TaxiSnapshot) -> bool:
         """Nearest partial taxi for which both riders stay within α; dispatch it. True if found."""
@@ -358,46 +426,55 @@ class Controller:
         if not partial:
             return False
         etas = self._etas(trip, snap, partial)
-        alpha = self.s.matching.alpha
-        for i in np.argsort(etas):
-            k = partial[i]
-            order = self._pooling_order(k, trip, snap, alpha)
-            if order is None:
-                continue
-            trip.predicted_pickup_s = now + float(etas[i])
-            taxi = self.taxis[k]
-            a = self.trips[taxi.aboard[0]]
-            trip.status, trip.taxi, trip.match_time_s = TripStatus.ASSIGNED, k, now
-            taxi.to_pick.append(t)
-            taxi.pooled = True
-            first, second = (a, trip) if order == "A" else (trip, a)
-            taxi.dispatch_order = [trip.reservation, first.reservation, second.reservation]
-            self.world.dispatch(taxi.id, taxi.dispatch_order)
-            self._apply_route(k, snap, [self._position(k, snap), self._pickup(trip),
-                                        self._dropoff(first), self._dropoff(second)])
-            return True
-        return False
+        order_a, ride_a, ride_b, ok = self._pooling_orders(partial, trip, snap)
+        feasible = [i for i in np.argsort(etas) if ok[i]]
+        if not feasible:
+            return False
+        i = feasible[0]
+        k = partial[i]
+        taxi = self.taxis[k]
+        a = self.trips[taxi.aboard[0]]
+        a.predicted_ride_m, trip.predicted_ride_m = float(ride_a[i]), float(ride_b[i])
+        trip.predicted_pickup_s = now + float(etas[i])
+        trip.status, trip.taxi, trip.match_time_s = TripStatus.ASSIGNED, k, now
+        taxi.to_pick.append(t)
+        taxi.pooled = True
+        first, second = (a, trip) if order_a[i] else (trip, a)
+        taxi.dispatch_order = [trip.reservation, first.reservation, second.reservation]
+        self.world.dispatch(taxi.id, taxi.dispatch_order)
+        self._apply_route(k, snap, self.graph.path_through(
+            [self._position(k, snap), self._pickup(trip), self._dropoff(first),
+             self._dropoff(second)]))
+        return True
 
-    def _pooling_order(self, k: int, b: Trip, snap: TaxiSnapshot, alpha: float) -> str | None:
-        """'A' (drop the rider aboard first) or 'B', the shorter order, if both stay within α."""
-        a = self.trips[self.taxis[k].aboard[0]]
-        g = self.graph
-        e, pos = self._position(k, snap)
+    def _pooling_orders(self, partial: list[int], b: Trip, snap: TaxiSnapshot):
+        """For each partial taxi (rider A aboard) and the new request B: whether A is dropped
+        first (the shorter order), both predicted rides (m), and whether both stay within α."""
+        alpha = self.s.matching.alpha
+        da, pa, done_a, direct_a = self._riders_aboard(partial, snap)
+        edges, positions, _ = self._where(snap)
+        e, pos = edges[partial], positions[partial]
         ob, pb = b.request.origin_edge, b.depart_pos_m
-        da, pa = a.request.destination_edge, a.arrival_pos_m
         db, pdb = b.request.destination_edge, b.arrival_pos_m
-        done_a = snap.odometer_m[k] - a.odometer_pickup_m
-        to_b = g.ride_length(e, pos, ob, pb)
-        b_to_da, b_to_db = g.ride_length(ob, pb, da, pa), g.ride_length(ob, pb, db, pdb)
-        da_to_db, db_to_da = g.ride_length(da, pa, db, pdb), g.ride_length(db, pdb, da, pa)
-        if b_to_da + da_to_db <= b_to_db + db_to_da:
-            order, ride_a, ride_b = "A", done_a + to_b + b_to_da, b_to_da + da_to_db
-        else:
-            order, ride_a, ride_b = "B", done_a + to_b + b_to_db + db_to_da, b_to_db
-        if ride_a <= alpha * a.direct_m and ride_b <= alpha * b.direct_m:
-            a.predicted_ride_m, b.predicted_ride_m = ride_a, ride_b
-            return order
-        return None
+        ride = self.graph.ride_lengths
+        to_b = ride(e, pos, ob, pb)
+        b_to_da, b_to_db = ride(ob, pb, da, pa), ride(ob, pb, db, pdb)
+        da_to_db, db_to_da = ride(da, pa, db, pdb), ride(db, pdb, da, pa)
+        order_a = b_to_da + da_to_db <= b_to_db + db_to_da
+        ride_a = np.where(order_a, done_a + to_b + b_to_da, done_a + to_b + b_to_db + db_to_da)
+        ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
+        ok = (ride_a <= alpha * direct_a) & (ride_b <= alpha * b.direct_m)
+        return order_a, ride_a, ride_b, ok
+
+    def _riders_aboard(self, partial: list[int], snap: TaxiSnapshot):
+        """Rider A of each partial taxi: drop-off edge and position, metres ridden so far,
+        direct metres."""
+        riders = [self.trips[self.taxis[k].aboard[0]] for k in partial]
+        da = np.array([r.request.destination_edge for r in riders], dtype=int)
+        pa = np.array([r.arrival_pos_m for r in riders])
+        done = snap.odometer_m[partial] - np.array([r.odometer_pickup_m for r in riders])
+        direct = np.array([r.direct_m for r in riders])
+        return da, pa, done, direct
 
     @staticmethod
     def _pickup(trip: Trip) -> tuple[int, float]:
@@ -453,7 +530,8 @@ class Controller:
                        "probabilities_ms": 0.0, "solve_ms": 0.0}
             plan_ms = (time.perf_counter() - t0) * 1000.0
             self.counters.plan_times_ms.append(plan_ms)
-            refusal = self._apply_route(k, snap, edges, planned=True)
+            refusal = self._apply_route(k, snap, edges, planned=True,
+                                        fallback=[(e, pos), self._dropoff(trip)])
             route = self.taxis[k].planned_route
             if e in route:  # the part from the taxi's position on
                 trip.predicted_ride_m = (snap.odometer_m[k] - trip.odometer_pickup_m
@@ -486,18 +564,16 @@ class Controller:
                              drop_xy=np.array(drop).reshape(-1, 2), partial_routes=routes)
 
     # 5. apply ------------------------------------------------------------------------------
-    def _apply_route(self, k: int, snap: TaxiSnapshot, points_or_route: list,
+    def _apply_route(self, k: int, snap: TaxiSnapshot, route: list[int],
+                     fallback: list[tuple[int, float]] | None = None,
                      planned: bool = False) -> str | None:
-        """Give taxi k a route: a full edge list (``planned``) or the shortest path through
-        (edge, position) points. SUMO must keep every stop of the taxi's dispatch on it; a
-        refused route falls back to the shortest path, or to SUMO's own dispatch route.
+        """Give taxi k ``route`` (edges from its position on). SUMO must keep every stop of the
+        taxi's dispatch on it; a refused route falls back to the shortest path through the
+        ``fallback`` (edge, position) points, else to SUMO's own dispatch route. ``planned``
+        keeps the route as the taxi's plan (seen by the planner of other taxis).
         Returns the refusal, if any."""
         taxi = self.taxis[k]
         prefix = self._route_prefix(k, snap)
-        if planned:
-            route = list(points_or_route)
-        else:
-            route = self.graph.path_through(points_or_route)
         stops = self.world.stop_count(taxi.id)
         refusal = self.world.set_route(taxi.id, self._ids(prefix + route))
         if refusal is None and self.world.stop_count(taxi.id) < stops:
@@ -507,15 +583,14 @@ class Controller:
             log.info("SUMO refused the route of %s: %s", taxi.id, refusal)
             self.world.dispatch(taxi.id, taxi.dispatch_order)  # restores stops, SUMO's route
             route = []
-            if planned:
-                fallback = self.graph.path_through([self._position(k, snap),
-                                                    self._dropoff(self.trips[taxi.aboard[0]])])
-                if self.world.set_route(taxi.id, self._ids(prefix + fallback)) is None \
+            if fallback:
+                alt = self.graph.path_through(fallback)
+                if self.world.set_route(taxi.id, self._ids(prefix + alt)) is None \
                         and self.world.stop_count(taxi.id) >= stops:
-                    route = fallback
+                    route = alt
                 else:
                     self.world.dispatch(taxi.id, taxi.dispatch_order)
-        taxi.planned_route = prefix + route if planned else []
+        taxi.planned_route = prefix + route if planned and route else []
         return refusal
 
     def _ids(self, edges: list[int]) -> list[str]:

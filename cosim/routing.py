@@ -50,6 +50,15 @@ class RoadGraph:
         la, lb = self.net.edge_length_m[a], self.net.edge_length_m[b]
         return float((la - pos_a) + self.dist_m[a, b] - (lb - pos_b))
 
+    def ride_lengths(self, a, pos_a, b, pos_b) -> np.ndarray:
+        """:meth:`ride_length` element-wise over arrays (scalars broadcast)."""
+        a, b = np.broadcast_arrays(np.asarray(a), np.asarray(b))
+        pos_a, pos_b = np.asarray(pos_a, float), np.asarray(pos_b, float)
+        length = self.net.edge_length_m
+        same = np.where(pos_b >= pos_a, pos_b - pos_a, pos_b - pos_a + self.cycle_m[a])
+        other = (length[a] - pos_a) + self.dist_m[a, b] - (length[b] - pos_b)
+        return np.where(a == b, same, other)
+
     def shortest_path(self, a: int, b: int) -> list[int]:
         """Edges of the shortest path by length from edge ``a`` to edge ``b`` (both included)."""
         if a == b:
@@ -109,6 +118,11 @@ class RoadGraph:
         return self._graph(t).T.tocsr()
 
     @staticmethod
-    def times_to(target: int, reverse_time_graph: sp.csr_matrix) -> np.ndarray:
-        """Seconds from the end of every edge to the end of ``target``."""
-        return dijkstra(reverse_time_graph, directed=True, indices=target)
+    def times_to(target: int, reverse_time_graph: sp.csr_matrix, with_next: bool = False):
+        """Seconds from the end of every edge to the end of ``target``; with ``with_next`` also
+        the next edge on each fastest route (-1 at the target and where it is unreachable)."""
+        if not with_next:
+            return dijkstra(reverse_time_graph, directed=True, indices=target)
+        seconds, pred = dijkstra(reverse_time_graph, directed=True, indices=target,
+                                 return_predecessors=True)
+        return seconds, np.where(pred >= 0, pred, -1)

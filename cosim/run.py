@@ -84,6 +84,11 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
               if s is not TripStatus.PENDING}
     plan_ms = np.array(controller.counters.plan_times_ms)
     completed_wait = [t.pickup_time_s - t.request.time_s for t in done]
+    # how far the matching ETA was off: actual pickup time minus the ETA at the match
+    eta_err = np.array([t.pickup_time_s - t.predicted_pickup_s for t in issued
+                        if np.isfinite(t.pickup_time_s) and np.isfinite(t.predicted_pickup_s)])
+    late = [t for t in issued if np.isfinite(t.pickup_time_s)
+            and t.pickup_time_s - t.match_time_s > scenario.matching.max_wait_s]
     return {
         "answer_rate_pct": 100.0 * len(done) / len(issued) if issued else float("nan"),
         "avg_wait_s": float(np.sum(completed_wait) / len(done)) if done else float("nan"),
@@ -99,6 +104,10 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
         "shared_completed": len(shared_done),
         "mean_detour_ratio_shared": float(np.mean(detours)) if detours else float("nan"),
         "vehicle_km_per_served": float(km.sum() / len(done)) if done else float("nan"),
+        "pickup_eta_error_s_median": float(np.median(eta_err)) if len(eta_err) else float("nan"),
+        "pickup_eta_error_s_p90": float(np.percentile(eta_err, 90)) if len(eta_err)
+        else float("nan"),
+        "pickups_later_than_max_wait": len(late),
         "plans": int(len(plan_ms)),
         "refused_routes": controller.counters.refused_routes,
         "planner_errors": controller.counters.planner_errors,

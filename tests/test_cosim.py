@@ -132,6 +132,60 @@ def test_shortest_route_is_driven(grid, tmp_path):
     close_run(ctl, tmp_path / "run", "complete", {})
 
 
+def _snapshot(road, pos):
+    from cosim.world import TaxiSnapshot
+
+    return TaxiSnapshot(ids=("taxi0",), road=(road,), lane_pos_m=np.array([pos]),
+                        odometer_m=np.zeros(1), persons=np.zeros(1, int),
+                        route_index=np.zeros(1, int))
+
+
+def test_eta_on_the_pickup_edge_by_hand(grid, tmp_path):
+    """Free flow everywhere (all limits 13.89 m/s), so ETA = metres / 13.89. A taxi ahead of the
+    pickup point drives straight to it; one past it must go round the block (not ETA ≈ 0)."""
+    net = grid[1]
+    ctl = start(grid, tmp_path, scenario(policy="noshare"),
+                [request(net, "r0", 1000, "A0B0", "D0E0")], ["A1A0"])
+    trip = ctl.trips[0]
+    trip.depart_pos_m = 100.0
+    o, v = net.edge("A0B0"), 13.89
+    ctl._where_now = None
+    assert ctl._etas(trip, _snapshot("A0B0", 40.0), [0])[0] == pytest.approx(60 / v)
+    ctl._where_now = None
+    behind = ctl._etas(trip, _snapshot("A0B0", 150.0), [0])[0]
+    block_m = ctl.graph.cycle_m[o]  # round the block from the end of A0B0 to its end
+    assert block_m > 720  # four 200 m sides (edges end at the junction shapes)
+    assert behind == pytest.approx((50 + block_m - 100) / v, rel=1e-3)
+    loop = ctl._times_to(o).path_from(o, behind=True)
+    assert loop[0] == loop[-1] == o and len(loop) == 5
+    assert ctl.graph.route_ride_length(loop, 0.0, net.edge_length_m[o]) == pytest.approx(
+        net.edge_length_m[o] + block_m, rel=1e-3)
+    ctl.world.close()
+
+
+def test_pickup_leg_follows_the_fastest_route(grid, tmp_path, monkeypatch):
+    """With B1C1 made slow, the shortest way from A2A1 to C1C0 (A1B1, B1C1) is not the fastest:
+    the taxi is sent round it, along the route its ETA was computed on."""
+    net = grid[1]
+    ctl = start(grid, tmp_path, scenario(policy="noshare"),
+                [request(net, "r0", 1, "C1C0", "D0E0")], ["A2A1"])
+    monkeypatch.setattr(ctl.tt, "update", lambda *a, **k: None)  # keep T̂ as set here
+    ctl.tt.edge_speed_mps = ctl.tt.edge_speed_mps.copy()
+    ctl.tt.edge_speed_mps[net.edge("B1C1")] = 0.5
+    ctl.tt.version += 1
+    trip = ctl.trips[0]
+    while trip.status is not TripStatus.ASSIGNED and ctl.world.time_s < 10:
+        ctl.step()
+    assert trip.status is TripStatus.ASSIGNED
+    route = list(ctl.world.route("taxi0"))
+    assert "B1C1" not in route and route[-3:] == ["C1C0", "C0D0", "D0E0"]
+    eta = trip.predicted_pickup_s - trip.match_time_s
+    driven_m = ctl.graph.route_ride_length([net.edge(e) for e in route[:-2]], 0.0,
+                                           trip.depart_pos_m)
+    assert eta < 300 and driven_m < 1300  # round the slow edge: 5 sides, not 380 s on it
+    ctl.world.close()
+
+
 def test_short_run_on_grid_end_to_end_and_reproducible(grid, tmp_path):
     net_path, _ = grid
     sc = scenario(net=str(net_path), fleet__size=4, duration_s=600, policy="shortest",
@@ -245,3 +299,22 @@ def test_replayed_trip_csv_runs_end_to_end(shenzhen_build, shenzhen_data, tmp_pa
     result = run(sc, tmp_path, run_dir=tmp_path / "r")
     assert result.status == "complete", result.summary["error"]
     assert result.summary["requests"] >= 5  # the records' pickups from 09:00 to 09:10
+
+
+def test_ride_lengths_match_the_scalar_form(grid):
+    """The vectorised pooling check uses ride_lengths; it must agree with ride_length, which
+    the by-hand tests above pin down, on every kind of pair (same edge ahead/behind, others)."""
+    from cosim.routing import RoadGraph
+
+    net = grid[1]
+    g = RoadGraph(net)
+    rng = np.random.default_rng(3)
+    a = rng.integers(0, net.n_edges, 400)
+    b = np.where(rng.random(400) < 0.3, a, rng.integers(0, net.n_edges, 400))
+    pa = rng.random(400) * net.edge_length_m[a]
+    pb = rng.random(400) * net.edge_length_m[b]
+    want = [g.ride_length(int(x), p, int(y), q) for x, p, y, q in zip(a, pa, b, pb, strict=True)]
+    assert np.array_equal(g.ride_lengths(a, pa, b, pb), want)
+    assert np.array_equal(g.ride_lengths(a, pa, int(b[0]), float(pb[0])),
+                          [g.ride_length(int(x), p, int(b[0]), pb[0]) for x, p in zip(a, pa,
+                                                                                      strict=True)])
