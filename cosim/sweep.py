@@ -64,15 +64,17 @@ the fresh process is the only way to be sure one run cannot leak into the next; 
 only the subprocess (the worker records "killed by SIGSEGV" in ``summary.json`` and goes on); and
 the per-run cost of a new process (about 1 s of imports) is nothing next to a 5-minute run. The
 local cluster is a ``LocalCluster(processes=True, threads_per_worker=1, n_workers=--workers)``: one
-run at a time per worker process. A run that ends ``failed``, ``interrupted``, ``timeout`` or whose task
-was lost is resubmitted, up to ``retries`` more times (``check_failed`` is not: the same seed gives
-the same run); the error's traceback stays in that run's ``summary.json`` (``error``) and its last
-line in ``study.csv``. A worker that dies (machine lost, OOM-killed) takes only its own run with it:
-the scheduler reschedules that task on another worker (dask's ``allowed-failures``) and the other
-runs go on; the subprocess of the dead worker gets SIGTERM (``PR_SET_PDEATHSIG``) and holds the
-run's ``flock`` until it has exited, so the rescheduled copy never writes into a live folder.
-``attempts`` counts every launch of the run's simulation in this sweep, dask's reschedules included
-(0: complete from an earlier sweep and skipped).
+run at a time per worker process, and the sweep keeps only as many runs submitted as the cluster has
+threads (the rest wait on the submitting side), so a worker that falls idle gets the next run. A run
+that ends ``failed``, ``interrupted``, ``timeout`` or whose task was lost is resubmitted, up to
+``retries`` more times (``check_failed`` is not: the same seed gives the same run); the error's
+traceback stays in that run's ``summary.json`` (``error``) and its last line in ``study.csv``. A
+worker that dies (machine lost, OOM-killed) takes only its own run with it: the scheduler
+reschedules that task on another worker (dask's ``allowed-failures``) and the other runs go on; the
+subprocess of the dead worker gets SIGTERM (``PR_SET_PDEATHSIG``) and holds the run's ``flock``
+until it has exited, so the rescheduled copy never writes into a live folder. ``attempts`` counts
+every launch of the run's simulation in this sweep, dask's reschedules included (0: complete from an
+earlier sweep and skipped).
 Ctrl-C stops the sweep: a local cluster is shut down (its runs end ``interrupted`` and are redone
 next time); on a remote cluster the runs already started finish on their own.
 
@@ -121,6 +123,7 @@ import sys
 import time
 import tomllib
 import traceback
+from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -548,10 +551,22 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
         live[fut.key] = (fut, p)
         queue.add(fut)
 
+    waiting = deque(todo)
+
+    def top_up() -> None:
+        # Hand the cluster no more runs than it has threads: dask places a task on a worker
+        # when it is submitted and, not knowing that a run takes minutes, does not always move
+        # it to a worker that falls idle (seen: two of four runs in a row on one of two
+        # workers). Re-read each time, so workers that join a remote cluster get work.
+        free = max(1, sum(client.nthreads().values())) - len(live)
+        while waiting and free > 0:
+            submit(waiting.popleft())
+            free -= 1
+
     for p in todo:
         reset_attempts(result.out / p.run_id)
         result.records[p.run_id]["status"] = "queued"
-        submit(p)
+    top_up()
     try:
         for fut in queue:
             _, p = live.pop(fut.key)
@@ -578,6 +593,7 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
                 submit(p)
             elif bar is not None:
                 bar.update(1)
+            top_up()
             if bar is not None:
                 c = result.counts()
                 bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in sorted(c.items())))

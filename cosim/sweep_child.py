@@ -155,6 +155,7 @@ def execute_run(spec: dict) -> dict:
         cmd = [sys.executable, "-m", "cosim.sweep_child", str(run_dir), run_id, str(os.getpid())]
         timeout = float(spec.get("timeout_s") or 0) or None
         t0 = time.perf_counter()
+        started_at = time.time()
         cpu0 = _children_cpu_s()
         timed_out = False
         with open(run_dir / "sweep.log", "wb") as log:
@@ -190,7 +191,9 @@ def execute_run(spec: dict) -> dict:
             status = "timeout"
         _write_json(run_dir / "sweep.json", {"run_id": run_id, "status": status,
                                              "attempt": attempts, "wall_s": wall, "cpu_s": cpu,
-                                             "host": host, "exit": _describe_exit(rc)})
+                                             "host": host, "exit": _describe_exit(rc),
+                                             "started_at": started_at, "ended_at": time.time(),
+                                             "worker_pid": os.getpid()})
         return {"run_id": run_id, "status": status, "error": error, "skipped": False,
                 "attempts": attempts, "wall_s": wall, "cpu_s": cpu, "host": host,
                 "summary": summary}

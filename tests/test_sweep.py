@@ -86,6 +86,11 @@ def test_study_runs_every_point_then_a_rerun_skips_them(grid_net, tmp_path, caps
         assert summary["status"] == "complete" and summary["requests"] > 0
     doc = json.loads((out / "study.json").read_text())
     assert doc["counts"] == {"complete": 4} and len(doc["points"]) == 4
+    # never more runs at once than workers, and both workers took runs
+    spans = [json.loads((out / run_id / "sweep.json").read_text()) for run_id in table]
+    starts = sorted(s["started_at"] for s in spans)
+    assert all(sum(s["started_at"] <= t < s["ended_at"] for s in spans) <= 2 for t in starts)
+    assert len({s["worker_pid"] for s in spans}) == 2
     before = mtimes(out)
 
     assert cli(["sweep", "--config", str(path), "--out", str(out), "--no-progress"]) == 0
