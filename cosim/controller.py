@@ -81,6 +81,7 @@ class Trip:
     direct_m: float = float("nan")
     predicted_ride_m: float = float("nan")  # at the last route decision (plan or pooling)
     predicted_pickup_s: float = float("nan")  # the matched taxi's ETA at the match
+    eta_unscaled_s: float = float("nan")  # that ETA on T̂ alone (empty taxis: for learning)
     shared: bool = False
 
 
@@ -191,6 +192,10 @@ class Controller:
         self._next_sample_s = 0.0
         self._next_record_s = scenario.record_interval_s
         self._just_picked: list[int] = []
+        # (actual, predicted on T̂) seconds from match to pickup of recent empty-taxi pickups
+        self._pickup_times: deque[tuple[float, float]] = deque(
+            maxlen=max(scenario.matching.eta_learning_pickups, 1))
+        self.eta_factor = 1.0  # scales matching ETAs; see _learn_eta
 
     # -- set-up ----------------------------------------------------------------------------
     def add_fleet(self, edges: list[int] | None = None) -> None:
@@ -273,6 +278,8 @@ class Controller:
         taxi.aboard.append(t)
         trip.status = TripStatus.RIDING
         trip.pickup_time_s = now
+        if np.isfinite(trip.eta_unscaled_s):
+            self._learn_eta(now - trip.match_time_s, trip.eta_unscaled_s)
         trip.odometer_pickup_m = odometer
         if len(taxi.aboard) == 2:
             for other in taxi.aboard:
@@ -361,7 +368,8 @@ class Controller:
             k, eta = self._nearest_taxi(trip, snap, empty)
             if k is not None:
                 empty.remove(k)
-                trip.predicted_pickup_s = now + eta
+                trip.predicted_pickup_s = now + eta * self.eta_factor
+                trip.eta_unscaled_s = eta
                 self._assign_empty(k, t, now, snap)
                 continue
             if trip.request.shares and self.s.policy is not Policy.NOSHARE \
@@ -395,14 +403,27 @@ class Controller:
         return np.where(ahead, (trip.depart_pos_m - pos) / v[o],
                         (self.net.edge_length_m[e] - pos) / v[e] + to_end - back)
 
+    def _learn_eta(self, actual_s: float, predicted_s: float) -> None:
+        """Fold in one pickup by an empty taxi: the ETA factor becomes actual / predicted time
+        from match to pickup over the last pickups (1 until 10 are seen, or when learning is
+        off). T̂ misses what a dispatched taxi meets that the edge means do not show (stopping
+        at the kerb, turns, lane changes onto its new route); the fleet's own pickups measure
+        it."""
+        self._pickup_times.append((actual_s, predicted_s))
+        if self.s.matching.eta_learning_pickups and len(self._pickup_times) >= 10:
+            actual, predicted = np.sum(self._pickup_times, axis=0)
+            self.eta_factor = float(actual / predicted) if predicted > 0 else 1.0
+
     def _nearest_taxi(self, trip: Trip, snap: TaxiSnapshot,
                       empty: list[int]) -> tuple[int | None, float]:
-        """The empty taxi with the shortest ETA if it is within T_w, and that ETA (s)."""
+        """The empty taxi with the shortest ETA if its scaled ETA is within T_w, and its ETA on
+        T̂ (s)."""
         if not empty:
             return None, float("nan")
         etas = self._etas(trip, snap, empty)
         i = int(np.argmin(etas))
-        return (empty[i] if etas[i] <= self.s.matching.max_wait_s else None), float(etas[i])
+        within = etas[i] * self.eta_factor <= self.s.matching.max_wait_s
+        return (empty[i] if within else None), float(etas[i])
 
     def _assign_empty(self, k: int, t: int, now: float, snap: TaxiSnapshot) -> None:
         taxi, trip = self.taxis[k], self.trips[t]
@@ -435,7 +456,7 @@ class Controller:
         taxi = self.taxis[k]
         a = self.trips[taxi.aboard[0]]
         a.predicted_ride_m, trip.predicted_ride_m = float(ride_a[i]), float(ride_b[i])
-        trip.predicted_pickup_s = now + float(etas[i])
+        trip.predicted_pickup_s = now + float(etas[i]) * self.eta_factor
         trip.status, trip.taxi, trip.match_time_s = TripStatus.ASSIGNED, k, now
         taxi.to_pick.append(t)
         taxi.pooled = True
@@ -635,7 +656,8 @@ class Controller:
             "taxis_empty": occ[0], "taxis_one_aboard": occ[1], "taxis_two_aboard": occ[2],
             "requests_waiting": len(self.pool), "requests_total": self._next_trip,
             "completed_total": done, "cancelled_total": cancelled,
-            "taxi_km_empty": km[0], "taxi_km_one": km[1], "taxi_km_two": km[2]})
+            "taxi_km_empty": km[0], "taxi_km_one": km[1], "taxi_km_two": km[2],
+            "eta_factor": self.eta_factor})
         self._interval_n = np.zeros(self.net.n_edges)
         self._interval_nv = np.zeros(self.net.n_edges)
         self._interval_samples = 0

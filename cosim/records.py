@@ -24,7 +24,7 @@ NETWORK_COLUMNS = [
     "time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps", "mfd_speed_mps",
     "teleports_total", "taxis_empty", "taxis_one_aboard", "taxis_two_aboard",
     "requests_waiting", "requests_total", "completed_total", "cancelled_total",
-    "taxi_km_empty", "taxi_km_one", "taxi_km_two",
+    "taxi_km_empty", "taxi_km_one", "taxi_km_two", "eta_factor",
 ]
 EDGE_SPEED_COLUMNS = ["time_s", "edge", "vehicles_mean", "speed_mps"]
 TAXI_DISTANCE_COLUMNS = ["taxi", "km_empty", "km_one_aboard", "km_two_aboard", "km_total",

@@ -72,6 +72,8 @@ class MatchingSettings:
     max_wait_s: float = 300.0  #: T_w: an empty taxi must reach the origin within this
     max_pool_s: float = 60.0  #: T_m: a request unmatched for this long cancels
     ride_tolerance_m: float = 100.0  #: slack in the end-of-run check ride ≤ α × direct
+    #: ETAs scaled by actual / predicted time of the last N pickups by empty taxis (0: off)
+    eta_learning_pickups: int = 50
 
 
 @dataclass(frozen=True)
@@ -224,6 +226,8 @@ def validate(s: Scenario) -> Scenario:
     _check(m.max_wait_s > 0, "matching.max_wait_s", m.max_wait_s, "a positive time in s")
     _check(m.max_pool_s >= 0, "matching.max_pool_s", m.max_pool_s, "a non-negative time in s")
     _check(m.ride_tolerance_m >= 0, "matching.ride_tolerance_m", m.ride_tolerance_m, ">= 0 m")
+    _check(m.eta_learning_pickups >= 0, "matching.eta_learning_pickups", m.eta_learning_pickups,
+           "a non-negative number of pickups (0: off)")
     p = s.planner
     _check(0 < p.zeta <= 1, "planner.zeta", p.zeta, "a value in (0, 1]")
     _check(p.eta > 0, "planner.eta", p.eta, "a positive value")

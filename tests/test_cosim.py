@@ -318,3 +318,35 @@ def test_ride_lengths_match_the_scalar_form(grid):
     assert np.array_equal(g.ride_lengths(a, pa, int(b[0]), float(pb[0])),
                           [g.ride_length(int(x), p, int(b[0]), pb[0]) for x, p in zip(a, pa,
                                                                                       strict=True)])
+
+
+def test_eta_factor_is_learnt_from_pickups_and_gates_t_w(grid, tmp_path):
+    """The factor is Σ actual / Σ predicted over the last N pickups (1 before 10 are seen); a
+    taxi whose ETA on T̂ is within T_w but whose scaled ETA is not is not sent."""
+    net = grid[1]
+    ctl = start(grid, tmp_path, scenario(policy="noshare", matching__eta_learning_pickups=20,
+                                         matching__max_wait_s=30),
+                [request(net, "r0", 1000, "A0B0", "D0E0")], ["A1A0"])
+    for _ in range(9):
+        ctl._learn_eta(30.0, 20.0)
+    assert ctl.eta_factor == 1.0
+    ctl._learn_eta(60.0, 20.0)
+    assert ctl.eta_factor == pytest.approx((9 * 30 + 60) / (10 * 20))
+    for _ in range(20):  # only the last 20 count
+        ctl._learn_eta(40.0, 20.0)
+    assert ctl.eta_factor == pytest.approx(2.0)
+    trip = ctl.trips[0]
+    trip.depart_pos_m = 100.0
+    ctl._where_now = None
+    snap = _snapshot("A0B0", 0.0)  # 100 m ahead: 7.2 s on T̂, 14.4 s scaled
+    assert ctl._nearest_taxi(trip, snap, [0])[0] == 0
+    ctl.eta_factor = 5.0  # 36 s > T_w = 30 s
+    k, eta = ctl._nearest_taxi(trip, snap, [0])
+    assert k is None and eta == pytest.approx(100 / 13.89)
+    ctl.world.close()
+
+    off = start(grid, tmp_path / "off", scenario(matching__eta_learning_pickups=0), [], ["A1A0"])
+    for _ in range(30):
+        off._learn_eta(40.0, 20.0)
+    assert off.eta_factor == 1.0
+    off.world.close()
