@@ -81,17 +81,20 @@ next time); on a remote cluster the runs already started finish on their own.
 How long it takes
 -----------------
 One default run (3 simulated hours, 100 taxis, 10,000 background vehicles/h on the Shenzhen
-network) takes about 5 min of one core. Measured here: a 15-min run (``studies/throughput.toml``)
-costs ≈ 27 CPU-s, ≈ 9 s of setup (network, demand, background routes) and 12–22 s of stepping; a
-3-h run steps 12 times as long with twice the demand in its second hour, ≈ 9 s + 12 × 15–22 s ≈
-3–5 min. The overhead of the sweep itself is ≈ 2 s to start the local cluster and ≈ 1 s of
-imports per run process.
+network) takes 4–6 min of one core here, depending on how busy the shared host is (≈ 12 s of it
+set-up: network, demand, background routes). The sweep itself adds ≈ 2 s to start the local
+cluster and ≈ 1 s of imports per run process.
+
+Throughput, measured side by side (``studies/throughput.toml``: 4 default runs, each folder its
+own ``--out``): 1 worker 4 runs in 1,359 s = 10.6 runs/h (median run 340 s); 2 workers 749 s =
+19.2 runs/h (median run 374 s wall, 345 CPU-s: the two runs slow each other by ≈ 10 %); speed-up
+1.81, scaling efficiency 91 %. Both give byte-identical ``summary.json`` per run.
 
 ``studies/paper.toml`` is 3 policies × 10 seeds at fleet 100 plus ``noshare`` × 10 seeds at fleets
-110, 120, 130, 140, 150: 30 + 50 = 80 runs ≈ 80 × 5 min = 400 core-minutes ≈ 6.7 core-hours, so
-≈ 3.3 h on this 2-core machine with ``--workers 2`` (if nothing else runs on it),
-≈ 25 min on 16 cores. ``studies/tune.toml`` (4 ζ × 5 η × 3 seeds = 60 runs) ≈ 5 core-hours.
-``--dry-run`` prints the grid, how many runs are complete already, and this estimate.
+110, 120, 130: 60 runs ≈ 60 × 5.5 min ≈ 5.5 core-hours, so ≈ 3 h on this 2-core machine with
+``--workers 2`` (if nothing else runs on it), ≈ 25 min on 16 cores. ``studies/tune.toml``
+(4 ζ × 5 η × 3 seeds = 60 runs) is about the same. ``--dry-run`` prints the grid, how many runs are
+complete already, and an estimate (which assumes perfect scaling).
 
 On a cluster
 ------------
@@ -152,7 +155,7 @@ TUNE_FIELDS = ("metric",)
 PATH_KEYS = ("net", "demand.trips_csv")  #: relative values are relative to the study file
 RETRY_STATUSES = ("failed", "interrupted", "timeout", "lost")
 METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
-MINUTES_PER_3H_RUN = 5.0  #: rough CPU cost of one default run, for --dry-run's estimate
+MINUTES_PER_3H_RUN = 5.5  #: rough CPU cost of one default run, for --dry-run's estimate
 TUNE_KEYS = ("planner.zeta", "planner.eta")
 
 
