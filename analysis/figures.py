@@ -14,7 +14,6 @@ import functools
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,28 +84,15 @@ def _run_label(r: Run) -> str:
 
 
 # -- MFD fit --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class MfdFit:
-    """v = v_free · (1 − n / n_jam) fitted by least squares (as cosim's ``fit-mfd``)."""
+def fit_mfd(accumulation, speed_mps):
+    """cosim's least-squares MFD (:func:`cosim.traveltime.fit_mfd`), failing as a
+    :class:`RunError`."""
+    from cosim.traveltime import fit_mfd as cosim_fit_mfd
 
-    free_speed_mps: float
-    jam_accumulation: float
-    r2: float
-    samples: int
-
-
-def fit_mfd(accumulation, speed_mps) -> MfdFit:
-    """Least-squares line through (accumulation, space-mean speed) samples with n > 0."""
-    n, v = np.asarray(accumulation, float), np.asarray(speed_mps, float)
-    ok = np.isfinite(n) & np.isfinite(v) & (n > 0)
-    n, v = n[ok], v[ok]
-    if len(n) < 3 or np.ptp(n) == 0:
-        raise RunError("an MFD fit needs at least 3 samples with different accumulations")
-    slope, intercept = np.polyfit(n, v, 1)
-    ss = float(np.sum((v - v.mean()) ** 2))
-    r2 = 1 - float(np.sum((v - intercept - slope * n) ** 2)) / ss if ss > 0 else 0.0
-    return MfdFit(float(intercept), float(-intercept / slope) if slope < 0 else math.inf, r2,
-                  len(n))
+    try:
+        return cosim_fit_mfd(accumulation, speed_mps)
+    except ValueError as exc:
+        raise RunError(str(exc)) from None
 
 
 # -- route map (the paper's Fig. 3) ---------------------------------------------------------------

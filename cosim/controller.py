@@ -126,10 +126,12 @@ class _TimesTo:
     def compute(cls, graph: RoadGraph, reverse_time_graph, target: int) -> _TimesTo:
         seconds, nxt = graph.times_to(target, reverse_time_graph, with_next=True)
         succ = graph.net.successors_of(target)
-        arc = np.array([reverse_time_graph[s, target] for s in succ]) if len(succ) else []
-        loop = arc + seconds[succ] if len(succ) else np.array([np.inf])
+        if len(succ) == 0:
+            return cls(target, seconds, nxt, float("inf"), -1)
+        # the arc target -> s sits at [s, target] of the transposed graph
+        loop = np.array([reverse_time_graph[s, target] for s in succ]) + seconds[succ]
         i = int(np.argmin(loop))
-        return cls(target, seconds, nxt, float(loop[i]), int(succ[i]) if len(succ) else -1)
+        return cls(target, seconds, nxt, float(loop[i]), int(succ[i]))
 
     def path_from(self, edge: int, behind: bool = False) -> list[int]:
         """Edges from ``edge`` to the target, both included; ``behind``: the taxi is on the
@@ -231,12 +233,11 @@ class Controller:
     def _read_state(self, now: float) -> TaxiSnapshot:
         snap = self.world.taxis()
         self._where_now = None
-        self._account_distance(snap)
+        aboard = self._aboard_counts()
+        self._account_distance(snap, aboard)
         self.counters.max_aboard = max(self.counters.max_aboard, int(snap.persons.max(initial=0)))
         # only taxis whose rider count changed, or one of whose riders arrived, are read
         # (a swap in one step shows in `arrived`)
-        aboard = np.fromiter((len(tx.aboard) for tx in self.taxis), dtype=int,
-                             count=len(self.taxis))
         changed = set(np.flatnonzero(snap.persons != aboard).tolist())
         arrived = set(self.world.arrived_passengers())
         for person in arrived:
@@ -262,13 +263,15 @@ class Controller:
                 self.trips[t].reservation = res
         return snap
 
-    def _account_distance(self, snap: TaxiSnapshot) -> None:
+    def _aboard_counts(self) -> np.ndarray:
+        return np.fromiter((len(tx.aboard) for tx in self.taxis), dtype=int,
+                           count=len(self.taxis))
+
+    def _account_distance(self, snap: TaxiSnapshot, aboard: np.ndarray) -> None:
         """Distance since the last step, booked to the occupancy the taxi had during it."""
         delta = snap.odometer_m - self._last_odometer
         self._last_odometer = snap.odometer_m.copy()
-        occupancy = np.fromiter((min(len(tx.aboard), 2) for tx in self.taxis), dtype=int,
-                                count=len(self.taxis))
-        self._km[np.arange(len(self.taxis)), occupancy] += delta / 1000.0
+        self._km[np.arange(len(self.taxis)), np.minimum(aboard, 2)] += delta / 1000.0
 
     def _picked_up(self, k: int, t: int, now: float, odometer: float) -> None:
         taxi, trip = self.taxis[k], self.trips[t]
@@ -684,7 +687,7 @@ class Controller:
     def finish(self) -> None:
         """Book the last step's distance; write the requests still open with their end state."""
         try:
-            self._account_distance(self.world.taxis())
+            self._account_distance(self.world.taxis(), self._aboard_counts())
         except Exception as exc:  # the world may be the reason the run stopped
             log.warning("could not read the final taxi state: %s", exc)
         ends = {TripStatus.WAITING: TripStatus.WAITING_AT_END,
