@@ -13,7 +13,7 @@ from __future__ import annotations
 import io
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import stats
@@ -58,6 +58,8 @@ METRICS: tuple[Metric, ...] = (
     Metric("plan_ms_p95", "plan p95 ms", ".1f", source="timing"),
 )
 PAPER_METRICS = tuple(m for m in METRICS if m.paper)
+DIFFERENCE_METRICS = tuple(m for m in METRICS if m.key in (
+    "answer_rate_pct", "avg_wait_s", "empty_km", "vehicle_km_per_served"))
 EXTRA_METRICS = tuple(m for m in METRICS if not m.paper)
 POLICY_ORDER = {"proposed": 0, "shortest": 1, "noshare": 2}
 
@@ -127,6 +129,7 @@ class TableRow:
     paper: tuple[float | None, ...] | None
     includes_interrupted: bool = False
     includes_check_failed: bool = False
+    by_seed: dict[str, dict[int, float]] = field(default_factory=dict)  # metric → seed → value
 
     @property
     def name(self) -> str:
@@ -166,9 +169,51 @@ def build_table(runs: Sequence[Run]) -> list[TableRow]:
             values={m.key: mean_ci([metric_value(r, m) for r in members]) for m in METRICS},
             paper=PAPER_TABLE.get(label),
             includes_interrupted=any(r.status == "interrupted" for r in members),
-            includes_check_failed=any(r.status == "check_failed" for r in members)))
+            includes_check_failed=any(r.status == "check_failed" for r in members),
+            by_seed={m.key: _by_seed(members, m) for m in DIFFERENCE_METRICS}))
     rows.sort(key=lambda t: (t.variant, POLICY_ORDER.get(t.policy, 9), t.fleet))
     return rows
+
+
+def _by_seed(members: Sequence[Run], m: Metric) -> dict[int, float]:
+    per: dict[int, list[float]] = {}
+    for r in members:
+        per.setdefault(r.seed, []).append(metric_value(r, m))
+    return {seed: float(np.mean(v)) for seed, v in per.items()}
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """``row`` minus ``reference`` seed by seed, over the seeds both have."""
+
+    row: TableRow
+    reference: TableRow
+    seeds: tuple[int, ...]
+    values: dict[str, MeanCI]
+
+
+def paired_differences(rows: Sequence[TableRow], reference: str = "proposed") -> list[PairedDifference]:
+    """Every row against the ``reference`` policy's row of the same variant, paired by seed.
+
+    A seed fixes the requests (times, origins, destinations, willingness to share) whatever the
+    policy, so the per-seed difference removes the demand's variation from the comparison and
+    its interval is much narrower than the two rows' intervals side by side. Rows with fewer
+    than two seeds in common with the reference are left out.
+    """
+    out = []
+    for ref in rows:
+        if ref.policy != reference:
+            continue
+        for r in rows:
+            if r is ref or r.variant != ref.variant:
+                continue
+            common = tuple(sorted(set(r.seeds) & set(ref.seeds)))
+            if len(common) < 2:
+                continue
+            values = {m.key: mean_ci([r.by_seed[m.key][s] - ref.by_seed[m.key][s] for s in common])
+                      for m in DIFFERENCE_METRICS}
+            out.append(PairedDifference(r, ref, common, values))
+    return out
 
 
 def _short(v) -> str:
@@ -226,9 +271,23 @@ def _blocks(rows: Sequence[TableRow]) -> list[tuple[str, list[str], list[list[st
     head2 = ["policy", "fleet", "n seeds"] + [m.heading for m in EXTRA_METRICS]
     body2 = [[r.name, str(r.fleet), _n(r)] + [_cell(r.values[m.key], m) for m in EXTRA_METRICS]
              for r in rows]
-    return [("The paper's metrics (mean ± 95 % CI half-width over seeds; paper: one run)",
-             head1, body1),
-            ("More metrics (mean ± 95 % CI half-width over seeds)", head2, body2)]
+    blocks = [("The paper's metrics (mean ± 95 % CI half-width over seeds; paper: one run)",
+               head1, body1),
+              ("More metrics (mean ± 95 % CI half-width over seeds)", head2, body2)]
+    diffs = paired_differences(rows)
+    if diffs:
+        head3 = ["policy", "fleet", "n seeds", "minus"] + [f"Δ {m.heading}" for m in DIFFERENCE_METRICS]
+        body3 = [[d.row.name, str(d.row.fleet), str(len(d.seeds)),
+                  f"{d.reference.name} (fleet {d.reference.fleet})"]
+                 + [_signed(d.values[m.key], m) for m in DIFFERENCE_METRICS] for d in diffs]
+        blocks.append(("Paired by seed (same requests): difference from the reference, "
+                       "mean ± 95 % CI half-width", head3, body3))
+    return blocks
+
+
+def _signed(v: MeanCI, m: Metric) -> str:
+    s = v.format(m.fmt)
+    return s if s == "–" or s.startswith("-") else "+" + s
 
 
 def format_text(rows: Sequence[TableRow], notes: Sequence[str] = ()) -> str:

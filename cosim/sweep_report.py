@@ -132,9 +132,15 @@ def fleet_report(result: StudyRun) -> tuple[list[dict], str] | None:
                    "fleet": f_star, "fleet_low": lo, "fleet_high": hi,
                    "increase_pct": 100.0 * (f_star / f_ref - 1) if f_star is not None else None}
             matches.append(row)
+            row["at_or_below_smallest"] = f_star is not None and ys[0] >= m_ref
             if f_star is None:
                 lines.append(f"{sp} does not reach {rp}'s answer rate ({_fmt(m_ref, h_ref)} %) "
                              f"within fleets {xs[0]}–{xs[-1]}")
+            elif row["at_or_below_smallest"]:
+                lines.append(f"{sp} is at or above {rp}'s answer rate ({_fmt(m_ref, h_ref)} %) "
+                             f"already at its smallest fleet, {xs[0]} taxis (≤ "
+                             f"{row['increase_pct']:+.0f} % over {f_ref}): sweep smaller fleets "
+                             f"to find the match; paper: +{PAPER_FLEET_INCREASE_PCT:.0f} %")
             else:
                 rng = "" if lo is None or hi is None else f", CI of {rp} → {lo:.0f}–{hi:.0f}"
                 lines.append(f"{sp} reaches {rp}'s answer rate ({_fmt(m_ref, h_ref)} %) at ≈ "

@@ -21,7 +21,7 @@ from analysis.fakeruns import write_fake_comparison, write_fake_run, write_fake_
 from analysis.mfdcompare import compare_modes, prediction_errors
 from analysis.report import build_report
 from analysis.runs import RunError, find_runs, latest_comparison, load_run, require_runs
-from analysis.table import PAPER_TABLE, build_table, format_table, mean_ci
+from analysis.table import PAPER_TABLE, build_table, format_table, mean_ci, paired_differences
 
 T_975_DF1 = 12.706204736174698  # Student t, 97.5 % quantile, 1 degree of freedom
 T_975_DF2 = 4.302652729749464  # 2 degrees of freedom
@@ -90,6 +90,26 @@ def test_table_numbers_by_hand(tmp_path, world):
     assert p.answer_rate_pct_ci95_low == pytest.approx(82.0 - 2 * T_975_DF1, abs=1e-3)
     assert p.answer_rate_pct_ci95_high == pytest.approx(82.0 + 2 * T_975_DF1, abs=1e-3)
     assert p.paper_answer_rate_pct == 81.4 and p.n_seeds == 2
+
+
+def test_paired_differences_by_hand(tmp_path, world):
+    _two_by_two(tmp_path, world)
+    rows = build_table(require_runs(find_runs([tmp_path])))
+    (d,) = paired_differences(rows)
+    assert (d.row.policy, d.reference.policy, d.seeds) == ("shortest", "proposed", (1, 2))
+    # answer rate: 78 − 80 = −2, 79 − 84 = −5 → mean −3.5, s = 3/√2, s/√2 = 1.5
+    assert d.values["answer_rate_pct"].mean == pytest.approx(-3.5)
+    assert d.values["answer_rate_pct"].half_width == pytest.approx(1.5 * T_975_DF1)
+    # empty km: 1600 − 1500 = 100, 1610 − 1540 = 70 → mean 85, s/√2 = 15
+    assert d.values["empty_km"].mean == pytest.approx(85.0)
+    assert d.values["empty_km"].half_width == pytest.approx(15.0 * T_975_DF1)
+    text = format_table(rows, "text")
+    assert "Paired by seed" in text and f"-3.5 ± {1.5 * T_975_DF1:.1f}" in text
+    assert f"+85.0 ± {15 * T_975_DF1:.1f}" in text
+    # one seed in common is not a paired comparison
+    one = build_table([r for r in find_runs([tmp_path]).runs
+                       if not (r.policy == "shortest" and r.seed == 2)])
+    assert paired_differences(one) == []
 
 
 def test_one_seed_says_n1_and_no_interval(tmp_path, world, capsys):

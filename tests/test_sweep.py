@@ -281,8 +281,16 @@ seed = [1, 2, 3]
     match = json.loads((result.out / "fleet_match.json").read_text())["matches"][0]
     assert match["policy"] == "noshare" and match["matches"] == "proposed"
     assert match["fleet"] == pytest.approx(122.5) and match["increase_pct"] == pytest.approx(22.5)
-    assert "noshare reaches proposed's answer rate" in text
+    assert "noshare reaches proposed's answer rate" in text and not match["at_or_below_smallest"]
     assert (result.out / "fleet.png").read_bytes()[:4] == b"\x89PNG"
+    # noshare already above proposed at its smallest fleet: a bound, not a crossing
+    for r in result.records.values():
+        if r["values"]["policy"] == "noshare":
+            r["answer_rate_pct"] += 20.0
+    text = report(result)
+    match = json.loads((result.out / "fleet_match.json").read_text())["matches"][0]
+    assert match["at_or_below_smallest"] and match["fleet"] == 100
+    assert "already at its smallest fleet, 100 taxis" in text
 
 
 def test_mean_ci_and_crossing():
