@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from analysis.network import OBSERVED_CSV, load_network_tables
+from analysis.network import OBSERVED_CSV, load_network, shortest_walk
 
 SCENARIO = {
     "name": "fake", "net": "", "duration_s": 7200.0, "step_length_s": 1.0, "seed": 1,
@@ -143,7 +143,7 @@ def write_fake_run(root: str | Path, world: FakeWorld, policy: str = "proposed",
     digest = hashlib.sha256(json.dumps(sc, sort_keys=True).encode()).hexdigest()[:10]
     run = Path(root) / f"{sc['name']}-{policy}-s{seed}-{digest}"
     run.mkdir(parents=True, exist_ok=True)
-    net = load_network_tables(world.network_dir)
+    net = load_network(world.network_dir)
     files = {
         "scenario.toml": _toml(sc),
         "requests.csv": _requests(rng, n_requests, duration_s, policy),
@@ -200,12 +200,12 @@ def _plans(rng, net, duration_s: float, policy: str) -> str:
     rows = []
     for k, t in enumerate(np.sort(rng.uniform(30, duration_s * 0.95, 40))):
         o, d = rng.choice(n_edges, 2, replace=False)
-        short, short_len = net.shortest_route(int(o), int(d))
+        short, short_len = shortest_walk(net, int(o), int(d))
         route, length = short, short_len
         if policy == "proposed" and k % 3:
             via = int(rng.integers(n_edges))
-            a, _ = net.shortest_route(int(o), via)
-            b, _ = net.shortest_route(via, int(d))
+            a, _ = shortest_walk(net, int(o), via)
+            b, _ = shortest_walk(net, via, int(d))
             route = np.concatenate([a, b[1:]])
             length = float(net.edge_length_m[route].sum())
         proposed = policy == "proposed"

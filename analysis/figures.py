@@ -25,8 +25,10 @@ from matplotlib.figure import Figure
 from analysis.network import (
     OBSERVED_CSV,
     attraction_per_s,
-    load_network_tables,
+    edge_indices,
+    load_network,
     load_od_share,
+    shortest_walk,
 )
 from analysis.runs import MissingInputError, Run, RunError, as_runs
 from analysis.table import POLICY_ORDER, build_table
@@ -162,7 +164,7 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
                        "planned routes)")
     run = candidates[0]
     plans = run.read_csv("plans.csv", "the route map")
-    net = load_network_tables(network_dir, "the route map")
+    net = load_network(network_dir, "the route map")
     demand = run.scenario.get("demand", {})
     od = None
     if not demand.get("trips_csv") and not demand.get("synthetic_uniform"):
@@ -186,7 +188,7 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
         if p is None or od is None:
             values.append(None)
             continue
-        e = net.edges(str(p.edges).split(), f"{run.path / 'plans.csv'} ({p.request_id})")
+        e = edge_indices(net, str(p.edges).split(), f"{run.path / 'plans.csv'} ({p.request_id})")
         rate = rph[h] / 3600.0 if h < len(rph) else rph[-1] / 3600.0
         att = attraction_per_s(net, od, rate, int(net.edge_to[e[0]]), int(net.edge_from[e[-1]]))
         values.append(3600.0 * 0.5 * (att[net.edge_from[first]] + att[net.edge_to[first]]))
@@ -215,8 +217,8 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
                     va="center", fontsize=11, bbox={"fc": "white", "ec": "0.5"})
             ax.autoscale_view()
             continue
-        planned = net.edges(str(p.edges).split(), f"{run.path / 'plans.csv'} ({p.request_id})")
-        shortest, short_len, how = _shortest(net, network_dir, int(planned[0]), int(planned[-1]))
+        planned = edge_indices(net, str(p.edges).split(), f"{run.path / 'plans.csv'} ({p.request_id})")
+        shortest, short_len, how = _shortest(net, int(planned[0]), int(planned[-1]))
         if abs(short_len - float(p.shortest_length_m)) > 1.0:
             log.warning("%s: drawn shortest route %.0f m (%s), plans.csv shortest_length_m %.0f m",
                         p.request_id, short_len, how, p.shortest_length_m)
@@ -245,26 +247,20 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
     return _save(fig, out_dir, name)
 
 
-def _shortest(net, network_dir, origin: int, dest: int) -> tuple[np.ndarray, float, str]:
+def _shortest(net, origin: int, dest: int) -> tuple[np.ndarray, float, str]:
     """The shortest route as the planner defines it (simple: no junction twice, so no U-turn),
-    from :class:`planner.RoutePlanner` on the same tables; else the shortest drivable walk."""
+    from :class:`planner.RoutePlanner` on the same network; else the shortest drivable walk."""
+    from planner import PlannerError, RoutePlanner
+
     try:
-        from planner import PlannerError, RoutePlanner
-        from sumo_net.network import Network
-
-        key = str(Path(network_dir) if network_dir else "")
-        if _PLANNERS.get("key") != key:
-            from analysis.network import DEFAULT_NETWORK_DIR
-
-            _PLANNERS.update(key=key, planner=RoutePlanner(
-                Network.read_tables(Path(network_dir) if network_dir else DEFAULT_NETWORK_DIR)))
-        rp = _PLANNERS["planner"]
-        plan = rp.shortest(str(net.edge_ids[origin]), str(net.edge_ids[dest]))
-        route = net.edges([str(rp.net.edge_ids[e]) for e in plan.edges], "planner's route")
+        if _PLANNERS.get("net") is not net:
+            _PLANNERS.update(net=net, planner=RoutePlanner(net))
+        plan = _PLANNERS["planner"].shortest(str(net.edge_ids[origin]), str(net.edge_ids[dest]))
+        route = np.asarray(plan.edges, dtype=np.int64)
         return route, float(net.edge_length_m[route].sum()), "planner"
-    except (ImportError, PlannerError, ValueError) as exc:
+    except (PlannerError, ValueError) as exc:
         log.warning("planner's shortest route unavailable (%s); drawing the shortest walk", exc)
-        route, length = net.shortest_route(origin, dest)
+        route, length = shortest_walk(net, origin, dest)
         return route, length, "shortest walk, U-turns allowed"
 
 
@@ -385,7 +381,7 @@ def simplified_edge_speeds(runs: Sequence[Run], network_dir=None, observed_csv=N
     need = ["smoothed_edge", "orig_link_ids", "D7_mps", "D8_mps", "D9_mps"]
     if missing := [c for c in need if c not in obs.columns]:
         raise RunError(f"{path} lacks the column(s) {', '.join(missing)}")
-    net = load_network_tables(network_dir, "the edge-speed figure")
+    net = load_network(network_dir, "the edge-speed figure")
     speeds = pd.concat([r.read_csv("edge_speeds.csv", "the edge-speed figure") for r in runs])
     link = speeds.edge.astype(str).str.extract(r"^l(\d+)[fr]$")[0]
     speeds = speeds.assign(link=pd.to_numeric(link), nv=speeds.vehicles_mean * speeds.speed_mps)

@@ -83,13 +83,13 @@ def test_edge_speeds_by_hand(world, tmp_path):
     """Link 1 pooled over both directions, link 2 alone; combined as Σ L / Σ (L / v)."""
     import pandas as pd
 
-    from analysis.network import load_network_tables
+    from analysis.network import load_network
 
     run = write_fake_run(tmp_path / "r", world, "shortest", 1)
     pd.DataFrame({"time_s": [60, 60, 120, 60], "edge": ["l1f", "l1r", "l1f", "l2f"],
                   "vehicles_mean": [1.0, 1.0, 2.0, 1.0], "speed_mps": [10.0, 6.0, 7.0, 12.0]}
                  ).to_csv(run / "edge_speeds.csv", index=False)
-    net = load_network_tables(world.network_dir)
+    net = load_network(world.network_dir)
     length = {int(e[1:-1]): float(x) for e, x in zip(net.edge_ids, net.edge_data_length_m,
                                                      strict=True)}
     v1 = (10 + 6 + 2 * 7) / 4.0
