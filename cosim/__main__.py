@@ -71,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     from cosim import sweep
 
     sweep.add_arguments(sub.add_parser("sweep", help="run a study (grid of scenarios) on dask"))
-    sweep.add_arguments(sub.add_parser("tune", help="grid search over planner.zeta × eta"))
+    sweep.add_arguments(sub.add_parser("tune", help="grid search over planner.zeta × eta"),
+                        tune=True)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

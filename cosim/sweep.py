@@ -671,7 +671,7 @@ def default_out(study: Study) -> Path:
 
 # ----------------------------------------------------------------------------- command line
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_arguments(p: argparse.ArgumentParser, tune: bool = False) -> None:
     p.add_argument("--config", type=Path, required=True, help="study TOML (see cosim/sweep.py)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="an existing dask scheduler, e.g. tcp://host:8786 (default: a local "
@@ -682,6 +682,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true",
                    help="print the grid points and how many are complete; run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    if tune:
+        p.add_argument("--screen", type=int, metavar="TRIPS", default=0,
+                       help="no simulation: plan TRIPS real trips at every (ζ, η) of the grid "
+                            "and print how the routes differ (see cosim/tune_screen.py)")
 
 
 def dry_run(study: Study, out: Path, workers: int) -> str:
@@ -760,6 +764,15 @@ def main(args: argparse.Namespace, tune: bool = False) -> int:
     except StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if getattr(args, "screen", 0):
+        from cosim.tune_screen import format_screen, screen
+
+        try:
+            print(format_screen(screen(study, args.screen)))
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     out = Path(args.out or default_out(study)).resolve()
     if args.dry_run:
         print(dry_run(study, out, args.workers))

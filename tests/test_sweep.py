@@ -193,6 +193,37 @@ seed = [1, 2]
     assert (out / "tune_heatmap.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_tune_screen_plans_every_grid_point_without_simulating(grid_net, tmp_path, capsys):
+    from cosim.tune_screen import screen
+
+    grid = """
+[grid]
+"demand.synthetic_uniform" = [true]
+policy = ["proposed"]
+"planner.zeta" = [0.5, 1.0]
+"planner.eta" = [0.001, 0.01]
+seed = [1]
+"""
+    path = write_study(tmp_path, grid_net, grid)
+    path.write_text(path.read_text().replace("duration_s = 150", "duration_s = 3600"))
+    df = screen(load_study(path), n_trips=15, hour=0, empty_taxis=2, min_length_m=0.0)
+    assert [(r.zeta, r.eta) for r in df.itertuples()] == [(0.5, 0.001), (0.5, 0.01),
+                                                          (1.0, 0.001), (1.0, 0.01)]
+    assert df.attrs["reference"] == (1.0, 0.001) and (df.trips == 15).all()
+    row = df.set_index(["zeta", "eta"])
+    assert row.loc[(1.0, 0.001), "same_route_as_reference_pct"] == 100.0
+    # p_node = 1 − ζ·exp(−λ/(η n)) grows as η or ζ shrinks, on the same shortest routes
+    assert row.loc[(1.0, 0.01), "J_shortest_median"] < row.loc[(1.0, 0.001), "J_shortest_median"]
+    assert row.loc[(0.5, 0.01), "J_shortest_median"] >= row.loc[(1.0, 0.01), "J_shortest_median"]
+    # the plan is optimal, so never worse than the shortest route, and within α = 1.2
+    assert (df.J_median >= df.J_shortest_median).all()
+    assert ((df.length_ratio_mean >= 1.0) & (df.length_ratio_mean <= 1.2 + 1e-9)).all()
+    # the default screen (second hour, trips of 1 km) finds nothing on 150 s of a tiny grid
+    short = write_study(tmp_path, grid_net, grid, name="short")
+    assert cli(["tune", "--config", str(short), "--screen", "5"]) == 2
+    assert "no request of at least 1000 m in hour 2" in capsys.readouterr().err
+
+
 def test_tuning_a_study_that_varies_other_fields_is_refused(grid_net, tmp_path):
     path = write_study(tmp_path, grid_net, UNIFORM_GRID.replace(
         "seed = [1, 2]", 'seed = [1]\n"planner.zeta" = [1.0]\n"planner.eta" = [0.001]'))
