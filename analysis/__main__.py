@@ -3,6 +3,7 @@
   python -m analysis table RUN_DIR...        the paper's Table I, mean ± 95 % CI over seeds
   python -m analysis figures RUN_DIR...      every figure as PNG and SVG
   python -m analysis mfd-compare RUN_DIR...  measured vs mfd travel times
+  python -m analysis detours RUN_DIR...      riders' detours; simple vs drivable shortest routes
   python -m analysis report                  HTML report of the latest comparison in runs/
 
 A RUN_DIR is a run directory (runs/<run_id>/) or a folder of them (runs/). Complete runs are
@@ -60,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
                        description=MFD_HELP)
     _runs_arg(m)
     m.add_argument("--format", choices=["text", "markdown", "csv"], default="text")
+    d = sub.add_parser("detours", help="riders' ride vs direct distance; simple vs drivable "
+                                       "shortest routes of the plans")
+    _runs_arg(d)
+    d.add_argument("--network-dir", type=Path, help="network tables (default build/shenzhen)")
     r = sub.add_parser("report", help="HTML report of the latest comparison")
     r.add_argument("--runs", type=Path, default=DEFAULT_RUNS, help="runs folder (default runs/)")
     r.add_argument("--out", type=Path, help="output folder (default <runs>/report)")
@@ -91,6 +96,11 @@ def _dispatch(args) -> int:
         from analysis.table import build_table, comparability_notes, format_table
 
         print(format_table(build_table(runs), args.format, comparability_notes(runs)), end="")
+        return 0
+    if args.command == "detours":
+        from analysis.detours import detour_table, format_detours
+
+        print(format_detours(detour_table(runs, args.network_dir)), end="")
         return 0
     if args.command == "mfd-compare":
         from analysis.mfdcompare import compare_modes, format_comparison

@@ -290,3 +290,33 @@ def test_analysis_never_imports_sumo_or_cosim(tmp_path):
         "{'cosim', 'libsumo', 'sumolib', 'traci'})\n"
         "assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parent.parent)
+
+
+def test_detours_by_hand(tmp_path, world):
+    from analysis.detours import detour_table, run_detours
+    from analysis.network import load_network
+
+    run = write_fake_run(tmp_path, world, "proposed", 1)
+    req = pd.read_csv(run / "requests.csv").head(6).copy()
+    req["status"] = ["completed"] * 5 + ["cancelled"]
+    req["shared"] = [False, False, False, False, True, False]
+    req["direct_distance_m"] = 1000.0
+    req["ride_distance_m"] = [1000.0, 1100.0, 1300.0, 1500.0, 3000.0, float("nan")]
+    req.to_csv(run / "requests.csv", index=False)
+    plans = pd.read_csv(run / "plans.csv")
+    got = run_detours(load_run(run), load_network(world.network_dir))
+    # riders alone: 1.0, 1.1, 1.3, 1.5 (the shared and the cancelled rider do not count)
+    assert got["alone_ride_over_direct_mean"] == pytest.approx(1.225)
+    assert got["alone_ride_over_direct_p90"] == pytest.approx(1.3 + 0.7 * 0.2)
+    assert got["alone_over_alpha_pct"] == pytest.approx(50.0)
+    # the fake plans' shortest is the shortest walk on a grid where every turn is allowed
+    assert got["walk_not_simple_pct"] == 0.0
+    assert got["simple_over_walk"] == pytest.approx(1.0)
+    assert got["planned_over_walk"] == pytest.approx(plans.length_m.sum()
+                                                     / plans.shortest_length_m.sum())
+    # a policy without plans has only the riders' figures
+    write_fake_run(tmp_path, world, "shortest", 1)
+    rows = detour_table(find_runs([tmp_path]).runs, world.network_dir)
+    assert [r.policy for r in rows] == ["proposed", "shortest"]
+    assert math.isnan(rows[1].values["planned_over_walk"].mean)
+    assert main(["detours", str(tmp_path), "--network-dir", str(world.network_dir)]) == 0

@@ -1,0 +1,115 @@
+"""How much farther riders travel than they must, and why: ``python -m analysis detours RUNS``.
+
+Per run:
+
+- **riders alone**: completed requests that never shared the car, ``ride_distance_m`` (odometer
+  from pick-up to drop-off) over ``direct_distance_m`` (the shortest drivable distance between
+  the same two positions, loops and U-turns allowed, as the matching's α check measures it):
+  the mean ratio, its 90th percentile, and the share of riders over α.
+- **plans** (``plans.csv``, policy ``proposed``): between a plan's first and last edge (whole
+  edges, as the planner counts length), the shortest drivable walk, the shortest *simple* route
+  (no junction twice, SPEC §planning 2–3; the planner's budget is α times its length) and the
+  planned route. Reported: how often the walk repeats a junction, so that the planner may not
+  drive it, and the length ratios summed over the run's plans.
+
+Groups are policy × fleet × the other scenario fields, as in the table; mean ± 95 % CI over seeds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from analysis.network import edge_indices, load_network, shortest_walk
+from analysis.runs import Run, scenario_key
+from analysis.table import POLICY_ORDER, MeanCI, mean_ci
+
+
+@dataclass(frozen=True)
+class DetourMetric:
+    key: str
+    heading: str
+    fmt: str
+
+
+DETOUR_METRICS: tuple[DetourMetric, ...] = (
+    DetourMetric("alone_ride_over_direct_mean", "alone: ride / direct, mean", ".3f"),
+    DetourMetric("alone_ride_over_direct_p90", "alone: ride / direct, p90", ".3f"),
+    DetourMetric("alone_over_alpha_pct", "alone: riders over α (%)", ".1f"),
+    DetourMetric("walk_not_simple_pct", "plans: shortest walk repeats a junction (%)", ".1f"),
+    DetourMetric("simple_over_walk", "plans: Σ shortest simple / Σ shortest walk", ".3f"),
+    DetourMetric("planned_over_walk", "plans: Σ planned / Σ shortest walk", ".3f"),
+)
+
+
+def run_detours(run: Run, net) -> dict[str, float]:
+    """The run's figures of :data:`DETOUR_METRICS` (NaN where the run has none)."""
+    from planner.graph import is_simple
+
+    out = {m.key: math.nan for m in DETOUR_METRICS}
+    req = run.read_csv("requests.csv", "the detour figures")
+    alone = req[(req.status == "completed") & ~req.shared.astype(bool)]
+    alone = alone[alone.direct_distance_m > 0]
+    if len(alone):
+        ratio = (alone.ride_distance_m / alone.direct_distance_m).to_numpy(float)
+        alpha = float(run.scenario.get("matching", {}).get("alpha", 1.2))
+        out["alone_ride_over_direct_mean"] = float(ratio.mean())
+        out["alone_ride_over_direct_p90"] = float(np.percentile(ratio, 90))
+        out["alone_over_alpha_pct"] = 100.0 * float(np.mean(ratio > alpha + 1e-9))
+    if run.policy != "proposed":
+        return out
+    plans = run.read_csv("plans.csv", "the detour figures")
+    walk_m, simple_m, planned_m, not_simple = [], [], [], []
+    for p in plans.itertuples():
+        edges = edge_indices(net, str(p.edges).split(), f"{run.path / 'plans.csv'} ({p.request_id})")
+        walk, length = shortest_walk(net, int(edges[0]), int(edges[-1]))
+        walk_m.append(length)
+        simple_m.append(float(p.shortest_length_m))
+        planned_m.append(float(p.length_m))
+        not_simple.append(not is_simple(net, walk))
+    if walk_m:
+        total = sum(walk_m)
+        out["walk_not_simple_pct"] = 100.0 * float(np.mean(not_simple))
+        out["simple_over_walk"] = sum(simple_m) / total
+        out["planned_over_walk"] = sum(planned_m) / total
+    return out
+
+
+@dataclass(frozen=True)
+class DetourRow:
+    policy: str
+    fleet: int
+    seeds: tuple[int, ...]
+    values: dict[str, MeanCI]
+
+
+def detour_table(runs: Sequence[Run], network_dir: str | Path | None = None) -> list[DetourRow]:
+    """One row per policy × fleet × scenario variant: mean and CI over seeds."""
+    net = load_network(network_dir, "the detour figures")
+    groups: dict[tuple, list[tuple[Run, dict]]] = {}
+    for r in runs:
+        key = (r.policy, r.fleet, scenario_key(r, ("policy", "fleet.size", "seed")))
+        groups.setdefault(key, []).append((r, run_detours(r, net)))
+    rows = [DetourRow(policy, fleet, tuple(sorted(r.seed for r, _ in members)),
+                      {m.key: mean_ci([v[m.key] for _, v in members]) for m in DETOUR_METRICS})
+            for (policy, fleet, _), members in groups.items()]
+    rows.sort(key=lambda t: (POLICY_ORDER.get(t.policy, 9), t.fleet))
+    return rows
+
+
+def format_detours(rows: Sequence[DetourRow]) -> str:
+    """Fixed-width text: one line per metric, one column per group."""
+    heads = [f"{r.policy} {r.fleet} (n={len(r.seeds)})" for r in rows]
+    width = max(len(m.heading) for m in DETOUR_METRICS)
+    cells = [[r.values[m.key].format(m.fmt) for r in rows] for m in DETOUR_METRICS]
+    colw = [max(len(h), *(len(c[k]) for c in cells)) for k, h in enumerate(heads)]
+    lines = ["  ".join([" " * width] + [h.rjust(w) for h, w in zip(heads, colw, strict=True)])]
+    for m, row in zip(DETOUR_METRICS, cells, strict=True):
+        lines.append("  ".join([m.heading.ljust(width)]
+                               + [c.rjust(w) for c, w in zip(row, colw, strict=True)]))
+    lines.append("mean ± 95 % CI half-width over seeds; – where the policy has no such figure")
+    return "\n".join(lines) + "\n"
