@@ -167,7 +167,8 @@ def build_table(runs: Sequence[Run]) -> list[TableRow]:
             seeds=tuple(sorted(r.seed for r in members)),
             run_ids=tuple(sorted(r.run_id for r in members)),
             values={m.key: mean_ci([metric_value(r, m) for r in members]) for m in METRICS},
-            paper=PAPER_TABLE.get(label),
+            # the paper ran each policy at fleet 100, and noshare also at +20 %; no other fleet
+            paper=PAPER_TABLE.get(label) if fleet == base or label != policy else None,
             includes_interrupted=any(r.status == "interrupted" for r in members),
             includes_check_failed=any(r.status == "check_failed" for r in members),
             by_seed={m.key: _by_seed(members, m) for m in DIFFERENCE_METRICS}))

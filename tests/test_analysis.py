@@ -131,6 +131,11 @@ def test_noshare_plus_20_and_variants_kept_apart(tmp_path, world):
     assert ("proposed", 100, "travel_time.mode=measured") in labels
     plus = next(r for r in rows if r.label == "noshare +20%")
     assert plus.paper == PAPER_TABLE["noshare +20%"]
+    # a fleet the paper did not run has no paper row
+    write_fake_run(tmp_path, world, "noshare", 1, fleet=110)
+    rows = build_table(find_runs([tmp_path]).runs)
+    other = next(r for r in rows if r.fleet == 110)
+    assert other.label == "noshare" and other.paper is None
     assert "–" in format_table(rows, "text")  # the paper has no shared km for noshare
 
 
