@@ -204,6 +204,7 @@ def tune_report(result: StudyRun, metric: str = "answer_rate_pct") -> str:
             rows.append({"zeta": z, "eta": e, "runs": len(recs), "complete": n, metric: m,
                          "ci95": h, "std": s, "min": min(vals) if vals else math.nan,
                          "max": max(vals) if vals else math.nan})
+    _paired_with_default(rows, summaries, values, metric)
     _write_csv(result.out / "tune.csv", rows)
     ranked = sorted((r for r in rows if math.isfinite(r[metric])), key=lambda r: -r[metric])
     best = ranked[0] if ranked else None
@@ -227,7 +228,27 @@ def tune_report(result: StudyRun, metric: str = "answer_rate_pct") -> str:
                         else "not separated at 95 % (add seeds to tell them apart)"))
     if paper is not None:
         lines.append(f"      paper's zeta = 1, eta = 0.001: {_fmt(paper[metric], paper['ci95'])}")
+        d, h = best["minus_paper_default"], best["minus_paper_default_ci95"]
+        if best is not paper and math.isfinite(d):
+            lines.append(f"      best minus the paper's values, paired by seed: {_fmt(d, h, 2)}"
+                         + (" (beyond its CI)" if math.isfinite(h) and abs(d) > h
+                            else " (within its CI: no better than the paper's values)"))
     return "\n".join(lines)
+
+
+def _paired_with_default(rows: list[dict], summaries: dict, values: dict, metric: str) -> None:
+    """Add each grid point's ``metric`` minus the paper's ζ = 1, η = 0.001, paired by seed
+    (a seed fixes the requests, so the pairing removes the demand's variation)."""
+    def by_seed(z, e) -> dict:
+        return {r["values"].get("seed", 0): values[r["run_id"]] for r in summaries.values()
+                if r["status"] == "complete" and r["values"]["planner.zeta"] == z
+                and r["values"]["planner.eta"] == e and values[r["run_id"]] is not None}
+
+    ref = by_seed(1.0, 0.001)
+    for row in rows:
+        mine = by_seed(row["zeta"], row["eta"])
+        m, h, _, _ = mean_ci(mine[k] - ref[k] for k in mine.keys() & ref.keys())
+        row["minus_paper_default"], row["minus_paper_default_ci95"] = m, h
 
 
 def _summary_field(run_dir: Path, name: str):

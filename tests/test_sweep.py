@@ -190,6 +190,14 @@ seed = [1, 2]
     assert set(grid_rows[0]) >= {"zeta", "eta", "answer_rate_pct", "ci95"}
     best = json.loads((out / "tune_best.json").read_text())
     assert best["best"]["answer_rate_pct"] == max(float(r["answer_rate_pct"]) for r in grid_rows)
+    # each point minus the paper's ζ = 1, η = 0.001, paired by seed, from study.csv by hand
+    with open(out / "study.csv") as fh:
+        runs = {(r["planner.zeta"], r["planner.eta"], r["seed"]): float(r["answer_rate_pct"])
+                for r in csv.DictReader(fh)}
+    for r in grid_rows:
+        diffs = [runs[r["zeta"], r["eta"], s] - runs["1.0", "0.001", s] for s in ("1", "2")]
+        assert float(r["minus_paper_default"]) == pytest.approx(sum(diffs) / 2, abs=1e-9)
+    assert float(grid_rows[2]["minus_paper_default"]) == 0.0
     assert (out / "tune_heatmap.png").read_bytes()[:4] == b"\x89PNG"
 
 
