@@ -682,6 +682,8 @@ def add_arguments(p: argparse.ArgumentParser, tune: bool = False) -> None:
     p.add_argument("--dry-run", action="store_true",
                    help="print the grid points and how many are complete; run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--report", action="store_true",
+                   help="write and print the report of the runs already on disk; run nothing")
     if tune:
         p.add_argument("--screen", type=int, metavar="TRIPS", default=0,
                        help="no simulation: plan TRIPS real trips at every (ζ, η) of the grid "
@@ -776,6 +778,11 @@ def main(args: argparse.Namespace, tune: bool = False) -> int:
     out = Path(args.out or default_out(study)).resolve()
     if args.dry_run:
         print(dry_run(study, out, args.workers))
+        return 0
+    if args.report:
+        out.mkdir(parents=True, exist_ok=True)
+        result = StudyRun(study, out, {p.run_id: _record(study, p, out) for p in study.points})
+        print(sweep_report.report(result, tune=tune or study.tune is not None))
         return 0
     if args.scheduler and args.workers != 2:
         print("note: --workers applies to the local cluster only", file=sys.stderr)

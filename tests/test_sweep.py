@@ -198,6 +198,11 @@ seed = [1, 2]
         diffs = [runs[r["zeta"], r["eta"], s] - runs["1.0", "0.001", s] for s in ("1", "2")]
         assert float(r["minus_paper_default"]) == pytest.approx(sum(diffs) / 2, abs=1e-9)
     assert float(grid_rows[2]["minus_paper_default"]) == 0.0
+    # --report rebuilds the same grid from the runs on disk, running nothing
+    (out / "tune.csv").unlink()
+    assert cli(["tune", "--config", str(path), "--out", str(out), "--report"]) == 0
+    with open(out / "tune.csv") as fh:
+        assert list(csv.DictReader(fh)) == grid_rows
     assert (out / "tune_heatmap.png").read_bytes()[:4] == b"\x89PNG"
 
 
