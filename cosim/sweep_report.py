@@ -230,9 +230,11 @@ def tune_report(result: StudyRun, metric: str = "answer_rate_pct") -> str:
         lines.append(f"      paper's zeta = 1, eta = 0.001: {_fmt(paper[metric], paper['ci95'])}")
         d, h = best["minus_paper_default"], best["minus_paper_default_ci95"]
         if best is not paper and math.isfinite(d):
+            verdict = (" (one seed in common: no interval)" if not math.isfinite(h)
+                       else " (beyond its CI)" if abs(d) > h
+                       else " (within its CI: no better than the paper's values)")
             lines.append(f"      best minus the paper's values, paired by seed: {_fmt(d, h, 2)}"
-                         + (" (beyond its CI)" if math.isfinite(h) and abs(d) > h
-                            else " (within its CI: no better than the paper's values)"))
+                         + verdict)
     return "\n".join(lines)
 
 
