@@ -26,23 +26,15 @@ import numpy as np
 
 from analysis.network import edge_indices, load_network, shortest_walk
 from analysis.runs import Run, scenario_key
-from analysis.table import POLICY_ORDER, MeanCI, mean_ci
+from analysis.table import POLICY_ORDER, MeanCI, Metric, mean_ci
 
-
-@dataclass(frozen=True)
-class DetourMetric:
-    key: str
-    heading: str
-    fmt: str
-
-
-DETOUR_METRICS: tuple[DetourMetric, ...] = (
-    DetourMetric("alone_ride_over_direct_mean", "alone: ride / direct, mean", ".3f"),
-    DetourMetric("alone_ride_over_direct_p90", "alone: ride / direct, p90", ".3f"),
-    DetourMetric("alone_over_alpha_pct", "alone: riders over α (%)", ".1f"),
-    DetourMetric("walk_not_simple_pct", "plans: shortest walk repeats a junction (%)", ".1f"),
-    DetourMetric("simple_over_walk", "plans: Σ shortest simple / Σ shortest walk", ".3f"),
-    DetourMetric("planned_over_walk", "plans: Σ planned / Σ shortest walk", ".3f"),
+DETOUR_METRICS: tuple[Metric, ...] = (
+    Metric("alone_ride_over_direct_mean", "alone: ride / direct, mean", ".3f"),
+    Metric("alone_ride_over_direct_p90", "alone: ride / direct, p90", ".3f"),
+    Metric("alone_over_alpha_pct", "alone: riders over α (%)", ".1f"),
+    Metric("walk_not_simple_pct", "plans: shortest walk repeats a junction (%)", ".1f"),
+    Metric("simple_over_walk", "plans: Σ shortest simple / Σ shortest walk", ".3f"),
+    Metric("planned_over_walk", "plans: Σ planned / Σ shortest walk", ".3f"),
 )
 
 

@@ -5,6 +5,7 @@ tables (``build/shenzhen/*.csv``, no SUMO file), the demand build's ``od_share.c
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,12 +60,19 @@ def edge_indices(net: Network, ids, what: str = "route") -> np.ndarray:
                        "(was the run made on another network?)") from None
 
 
+@functools.lru_cache(maxsize=2)
+def _walk_graph(net: Network) -> sp.csr_matrix:
+    """Edge-to-edge graph weighted by the length of the edge entered (one per network)."""
+    n = net.n_edges
+    return sp.csr_matrix((net.edge_length_m[net.conn_to], (net.conn_from, net.conn_to)),
+                         shape=(n, n))
+
+
 def shortest_walk(net: Network, origin_edge: int, dest_edge: int) -> tuple[np.ndarray, float]:
     """Shortest drivable walk from ``origin_edge`` to ``dest_edge`` over the connections
     (both edges included whole, U-turns allowed), and its length (m)."""
-    n = net.n_edges
-    g = sp.csr_matrix((net.edge_length_m[net.conn_to], (net.conn_from, net.conn_to)), shape=(n, n))
-    dist, pred = dijkstra(g, directed=True, indices=origin_edge, return_predecessors=True)
+    dist, pred = dijkstra(_walk_graph(net), directed=True, indices=origin_edge,
+                          return_predecessors=True)
     if not np.isfinite(dist[dest_edge]):
         raise RunError(f"no drivable route from {net.edge_ids[origin_edge]} to "
                        f"{net.edge_ids[dest_edge]} in {net.source}")

@@ -169,8 +169,7 @@ def test_a_lost_worker_loses_only_its_own_run(grid_net, tmp_path, monkeypatch):
     assert attempts == [1, 1, 1, 2]  # the killed worker's run was launched again
 
 
-def test_tune_writes_the_grid_the_best_values_and_a_heat_map(grid_net, tmp_path):
-    grid = """
+TUNE_GRID = """
 [grid]
 "demand.synthetic_uniform" = [true]
 policy = ["proposed"]
@@ -178,6 +177,10 @@ policy = ["proposed"]
 "planner.eta" = [0.001, 0.01]
 seed = [1, 2]
 """
+
+
+def test_tune_writes_the_grid_the_best_values_and_a_heat_map(grid_net, tmp_path):
+    grid = TUNE_GRID
     path = write_study(tmp_path, grid_net, grid, extra="[tune]\nmetric = \"answer_rate_pct\"")
     path.write_text(path.read_text().replace("duration_s = 150", "duration_s = 120"))
     out = tmp_path / "out"
@@ -209,14 +212,7 @@ seed = [1, 2]
 def test_tune_screen_plans_every_grid_point_without_simulating(grid_net, tmp_path, capsys):
     from cosim.tune_screen import screen
 
-    grid = """
-[grid]
-"demand.synthetic_uniform" = [true]
-policy = ["proposed"]
-"planner.zeta" = [0.5, 1.0]
-"planner.eta" = [0.001, 0.01]
-seed = [1]
-"""
+    grid = TUNE_GRID.replace("seed = [1, 2]", "seed = [1]")
     path = write_study(tmp_path, grid_net, grid)
     path.write_text(path.read_text().replace("duration_s = 150", "duration_s = 3600"))
     df = screen(load_study(path), n_trips=15, hour=0, empty_taxis=2, min_length_m=0.0)
