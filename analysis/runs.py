@@ -64,6 +64,11 @@ class Run:
         return str(self.summary.get("status", ""))
 
     @property
+    def model_version(self) -> int:
+        """The simulator's model version (cosim.MODEL_VERSION) that made the run; 1 if unset."""
+        return int(self.summary.get("model_version", 1))
+
+    @property
     def policy(self) -> str:
         return str(self.scenario.get("policy", self.summary.get("policy", "")))
 
@@ -226,6 +231,11 @@ def find_runs(paths: Iterable[str | Path], include_interrupted: bool = False,
                                    if run.summary.get("error") else "")))
     for p, why in skipped:
         log.warning("left out %s: %s", p, why)
+    versions = sorted({r.model_version for r in runs})
+    if len(versions) > 1:
+        log.warning("these runs come from %d model versions (%s; summary.json model_version): "
+                    "a run's outcome depends on it, so compare runs of one version only",
+                    len(versions), ", ".join(map(str, versions)))
     return RunSet(tuple(runs), tuple(skipped))
 
 

@@ -1,0 +1,8 @@
+"""The co-simulation: SUMO (through :mod:`cosim.world`) driven by the taxi controller."""
+
+#: What a run simulates for a given scenario, as a number kept in every summary.json. Bump it
+#: when a change alters the outcome of a run (the same scenario and seed giving other requests,
+#: routes or metrics): the sweep then redoes complete runs of an older version instead of
+#: skipping them, and the analysis warns when it mixes versions.
+#: 1: up to commit 01500bc. 2: a stop less than the taxi's braking distance ahead is behind it.
+MODEL_VERSION = 2

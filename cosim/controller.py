@@ -399,8 +399,9 @@ class Controller:
         v = self.tt.edge_speed_mps
         edges, positions, _ = self._where(snap)
         e, pos = edges[candidates], positions[candidates]
-        ahead = (e == o) & (pos <= trip.depart_pos_m)
-        # a taxi past the pickup point on its edge goes round the block: cycle time, not 0
+        # a taxi past the pickup point on its edge, or too close to stop there, goes round the
+        # block: cycle time, not 0
+        ahead = (e == o) & (trip.depart_pos_m - pos >= snap.brake_gap_m[candidates])
         to_end = np.where(e == o, tt.cycle_s, tt.seconds[e])
         back = (self.net.edge_length_m[o] - trip.depart_pos_m) / v[o]
         return np.where(ahead, (trip.depart_pos_m - pos) / v[o],
@@ -437,7 +438,8 @@ class Controller:
         e, pos = self._position(k, snap)
         # to the pickup along the fastest route (what the ETA assumed), then the shortest ride
         to_pickup = self._times_to(trip.request.origin_edge).path_from(
-            e, behind=e == trip.request.origin_edge and pos > trip.depart_pos_m)
+            e, behind=e == trip.request.origin_edge
+            and trip.depart_pos_m - pos < snap.brake_gap_m[k])
         ride = self.graph.path_through([self._pickup(trip), self._dropoff(trip)])
         self._apply_route(k, snap, to_pickup + ride[1:],
                           fallback=[(e, pos), self._pickup(trip), self._dropoff(trip)])
@@ -468,7 +470,7 @@ class Controller:
         self.world.dispatch(taxi.id, taxi.dispatch_order)
         self._apply_route(k, snap, self.graph.path_through(
             [self._position(k, snap), self._pickup(trip), self._dropoff(first),
-             self._dropoff(second)]))
+             self._dropoff(second)], stop_gap_m=snap.brake_gap_m[k]))
         return True
 
     def _pooling_orders(self, partial: list[int], b: Trip, snap: TaxiSnapshot):
@@ -481,7 +483,7 @@ class Controller:
         ob, pb = b.request.origin_edge, b.depart_pos_m
         db, pdb = b.request.destination_edge, b.arrival_pos_m
         ride = self.graph.ride_lengths
-        to_b = ride(e, pos, ob, pb)
+        to_b = ride(e, pos, ob, pb, snap.brake_gap_m[partial])
         b_to_da, b_to_db = ride(ob, pb, da, pa), ride(ob, pb, db, pdb)
         da_to_db, db_to_da = ride(da, pa, db, pdb), ride(db, pdb, da, pa)
         order_a = b_to_da + da_to_db <= b_to_db + db_to_da
@@ -523,7 +525,7 @@ class Controller:
             trip = self.trips[taxi.aboard[0]]
             e, pos = self._position(k, snap)
             dest = trip.request.destination_edge
-            if e == dest and pos <= trip.arrival_pos_m:
+            if e == dest and trip.arrival_pos_m - pos >= snap.brake_gap_m[k]:
                 continue  # drop-off ahead on this very edge
             t0 = time.perf_counter()
             plan = None
@@ -545,7 +547,8 @@ class Controller:
                        "probabilities_ms": plan.timings.probabilities_ms,
                        "solve_ms": plan.timings.solve_ms}
             else:
-                edges = self.graph.path_through([self._position(k, snap), self._dropoff(trip)])
+                edges = self.graph.path_through([self._position(k, snap), self._dropoff(trip)],
+                                                stop_gap_m=snap.brake_gap_m[k])
                 length = float(self.net.edge_length_m[edges].sum())
                 status = "shortest" if self.s.policy is not Policy.PROPOSED else "planner_error"
                 row = {"backend": "shortest", "status": status, "J": "", "J_shortest": "",
@@ -608,7 +611,7 @@ class Controller:
             self.world.dispatch(taxi.id, taxi.dispatch_order)  # restores stops, SUMO's route
             route = []
             if fallback:
-                alt = self.graph.path_through(fallback)
+                alt = self.graph.path_through(fallback, stop_gap_m=snap.brake_gap_m[k])
                 if self.world.set_route(taxi.id, self._ids(prefix + alt)) is None \
                         and self.world.stop_count(taxi.id) >= stops:
                     route = alt

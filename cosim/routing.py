@@ -42,20 +42,25 @@ class RoadGraph:
         """Metres from the end of edge ``a`` to the end of edge ``b``."""
         return float(self.dist_m[a, b])
 
-    def ride_length(self, a: int, pos_a: float, b: int, pos_b: float) -> float:
-        """Metres from position ``pos_a`` on edge ``a`` to position ``pos_b`` on edge ``b``."""
+    def ride_length(self, a: int, pos_a: float, b: int, pos_b: float,
+                    stop_gap_m: float = 0.0) -> float:
+        """Metres from position ``pos_a`` on edge ``a`` to position ``pos_b`` on edge ``b``.
+
+        ``stop_gap_m``: the distance the vehicle needs to stop; a point on its own edge less than
+        that far ahead is reached only round the block."""
         if a == b:
-            # ahead on the same edge, or round the block back onto it
-            return float(pos_b - pos_a if pos_b >= pos_a else pos_b - pos_a + self.cycle_m[a])
+            return float(pos_b - pos_a if pos_b - pos_a >= stop_gap_m
+                         else pos_b - pos_a + self.cycle_m[a])
         la, lb = self.net.edge_length_m[a], self.net.edge_length_m[b]
         return float((la - pos_a) + self.dist_m[a, b] - (lb - pos_b))
 
-    def ride_lengths(self, a, pos_a, b, pos_b) -> np.ndarray:
+    def ride_lengths(self, a, pos_a, b, pos_b, stop_gap_m=0.0) -> np.ndarray:
         """:meth:`ride_length` element-wise over arrays (scalars broadcast)."""
         a, b = np.broadcast_arrays(np.asarray(a), np.asarray(b))
         pos_a, pos_b = np.asarray(pos_a, float), np.asarray(pos_b, float)
         length = self.net.edge_length_m
-        same = np.where(pos_b >= pos_a, pos_b - pos_a, pos_b - pos_a + self.cycle_m[a])
+        ahead = pos_b - pos_a
+        same = np.where(ahead >= stop_gap_m, ahead, ahead + self.cycle_m[a])
         other = (length[a] - pos_a) + self.dist_m[a, b] - (length[b] - pos_b)
         return np.where(a == b, same, other)
 
@@ -94,21 +99,24 @@ class RoadGraph:
         return float(self.net.edge_length_m[route[0]] - pos_start + arcs
                      - (self.net.edge_length_m[route[-1]] - pos_end))
 
-    def path_through(self, points: list[tuple[int, float]]) -> list[int]:
+    def path_through(self, points: list[tuple[int, float]], stop_gap_m: float = 0.0) -> list[int]:
         """Shortest route from the first (edge, position) through the others in order.
 
         A point on the current edge but behind the current position needs a loop round the
-        block; a point ahead on the same edge needs nothing more.
+        block; a point ahead on the same edge needs nothing more. ``stop_gap_m`` is the distance
+        the vehicle needs to stop at the first point after its own (it is standing at the
+        others): a point less than that far ahead counts as behind.
         """
         route = [points[0][0]]
         pos = points[0][1]
+        gap = stop_gap_m
         for edge, p in points[1:]:
             if edge == route[-1]:
-                if p + 1e-6 < pos:
+                if p - pos < gap - 1e-6:
                     route += self.loop(edge)[1:]
             else:
                 route += self.shortest_path(route[-1], edge)[1:]
-            pos = p
+            pos, gap = p, 0.0
         return route
 
     def reverse_time_graph(self, edge_time_s: np.ndarray) -> sp.csr_matrix:

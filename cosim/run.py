@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import records
+from cosim import MODEL_VERSION, records
 from cosim.controller import Controller, Trip, TripStatus
 from cosim.records import CsvLog
 from cosim.routing import RoadGraph
@@ -160,7 +160,7 @@ def open_run(scenario: Scenario, net_path: Path, net: Network, demand, run_dir: 
     """Write the run's header files, start SUMO and return a controller ready to step."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "scenario.toml").write_text(scenario_to_toml(scenario))
-    _write_json(run_dir / "summary.json", {"status": "running",
+    _write_json(run_dir / "summary.json", {"status": "running", "model_version": MODEL_VERSION,
                                            "scenario": scenario_to_dict(scenario)})
     graph = RoadGraph(net)
     planner = None
@@ -200,7 +200,8 @@ def close_run(controller: Controller, run_dir: Path, status: str, extra: dict,
     controller.world.close()
     for lg in controller.logs.values():
         lg.close()
-    summary = {"status": status, **summarise(controller.trips, controller, controller.s),
+    summary = {"status": status, "model_version": MODEL_VERSION,
+               **summarise(controller.trips, controller, controller.s),
                **extra, "simulated_s": simulated_s, "scenario": scenario_to_dict(controller.s)}
     _write_json(run_dir / "summary.json", summary)
     _write_json(run_dir / "timing.json", timing)

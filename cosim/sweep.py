@@ -55,7 +55,8 @@ Execution, retry and resume
 ---------------------------
 The run id is :meth:`Scenario.run_id` of the resolved grid point (a hash of the scenario). A run
 whose ``summary.json`` says ``complete`` is skipped; any other run found on disk (``failed``,
-``check_failed``, ``interrupted``, or ``running`` left by a process that died) is cleared and redone.
+``check_failed``, ``interrupted``, ``running`` left by a process that died, or ``outdated``: complete
+but simulated by an older :data:`cosim.MODEL_VERSION`) is cleared and redone.
 If nothing is left to run, no cluster is started.
 
 Each run is one dask task (:func:`cosim.sweep_child.execute_run`), and the task runs the simulation

@@ -34,6 +34,8 @@ import time
 import traceback
 from pathlib import Path
 
+from cosim import MODEL_VERSION
+
 FINAL = ("complete", "check_failed", "failed", "interrupted")
 FAULT_ENV = "COSIM_SWEEP_TEST_FAULT"
 LOCK_WAIT_S = 600.0  # how long a task waits for an orphaned copy of its run to finish
@@ -44,14 +46,19 @@ def sweep_dir(run_dir: Path) -> Path:
 
 
 def read_status(run_dir: Path) -> str:
-    """The ``status`` in the run's summary.json; ``missing`` if none, ``unreadable`` if broken."""
+    """The ``status`` in the run's summary.json; ``missing`` if none, ``unreadable`` if broken,
+    ``outdated`` if it is complete but simulated by another :data:`cosim.MODEL_VERSION`."""
     path = run_dir / "summary.json"
     if not path.is_file():
         return "missing"
     try:
-        return str(json.loads(path.read_text()).get("status", "unreadable"))
+        summary = json.loads(path.read_text())
     except (OSError, ValueError):
         return "unreadable"
+    status = str(summary.get("status", "unreadable"))
+    if status == "complete" and summary.get("model_version", 1) != MODEL_VERSION:
+        return "outdated"
+    return status
 
 
 def read_summary(run_dir: Path) -> dict:

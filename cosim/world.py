@@ -34,6 +34,7 @@ class TaxiSnapshot:
     odometer_m: np.ndarray
     persons: np.ndarray  #: riders aboard
     route_index: np.ndarray  #: index of the current edge in the taxi's route
+    brake_gap_m: np.ndarray  #: metres the taxi needs to stop: a stop on its edge nearer is behind it
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,16 @@ class EdgeSample:
     time_s: float
     vehicles: np.ndarray
     mean_speed_mps: np.ndarray
+
+
+def brake_gap_m(speed_mps: np.ndarray, decel_mps2: float, step_s: float) -> np.ndarray:
+    """Metres a vehicle at ``speed_mps`` covers while braking at ``decel_mps2`` under SUMO's
+    default (semi-implicit Euler) update: SUMO's ``brakeGap`` with no headway, the distance it
+    checks a new stop against ("too close to brake")."""
+    v = np.asarray(speed_mps, dtype=float)
+    reduction = decel_mps2 * step_s
+    steps = np.floor(v / reduction)
+    return step_s * (steps * v - reduction * steps * (steps + 1) / 2)
 
 
 def taxi_additional_xml(capacity: int, pickup_s: float, dropoff_s: float) -> str:
@@ -101,7 +112,9 @@ class SumoWorld:
             raise SumoError(f"SUMO did not start: {exc}") from exc
         c = libsumo.constants
         self._taxi_vars = [c.VAR_ROAD_ID, c.VAR_LANEPOSITION, c.VAR_DISTANCE,
-                           c.VAR_PERSON_NUMBER, c.VAR_ROUTE_INDEX]
+                           c.VAR_PERSON_NUMBER, c.VAR_ROUTE_INDEX, c.VAR_SPEED]
+        self._taxi_decel = float(libsumo.vehicletype.getDecel(TAXI_TYPE))
+        self._step_s = float(libsumo.simulation.getDeltaT())
 
     # -- time ------------------------------------------------------------------------------
     @property
@@ -148,6 +161,11 @@ class SumoWorld:
             odometer_m=np.array([r[c.VAR_DISTANCE] for r in rows]),
             persons=np.array([r[c.VAR_PERSON_NUMBER] for r in rows], dtype=int),
             route_index=np.array([r[c.VAR_ROUTE_INDEX] for r in rows], dtype=int),
+            # SUMO checks the gap only against stops on the vehicle's current (normal) edge; on a
+            # junction a stop anywhere on the next edge is accepted (and braked for hard)
+            brake_gap_m=np.where([r[c.VAR_ROAD_ID].startswith(":") for r in rows], 0.0,
+                                 brake_gap_m(np.array([r[c.VAR_SPEED] for r in rows]),
+                                             self._taxi_decel, self._step_s)),
         )
 
     def route(self, taxi_id: str) -> tuple[str, ...]:

@@ -325,3 +325,15 @@ def test_detours_by_hand(tmp_path, world):
     assert [r.policy for r in rows] == ["proposed", "shortest"]
     assert math.isnan(rows[1].values["planned_over_walk"].mean)
     assert main(["detours", str(tmp_path), "--network-dir", str(world.network_dir)]) == 0
+
+
+def test_runs_of_two_model_versions_are_flagged(tmp_path, world, caplog):
+    """A run without model_version is version 1; mixing versions warns, one version does not."""
+    _two_by_two(tmp_path, world)
+    caplog.set_level("WARNING", logger="analysis.runs")
+    runs = find_runs([tmp_path]).runs
+    assert {r.model_version for r in runs} == {1} and "model versions" not in caplog.text
+    path = runs[0].path / "summary.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "model_version": 2}))
+    assert sorted(r.model_version for r in find_runs([tmp_path]).runs) == [1, 1, 1, 2]
+    assert "2 model versions (1, 2;" in caplog.text

@@ -132,12 +132,13 @@ def test_shortest_route_is_driven(grid, tmp_path):
     close_run(ctl, tmp_path / "run", "complete", {})
 
 
-def _snapshot(road, pos):
-    from cosim.world import TaxiSnapshot
+def _snapshot(road, pos, speed_mps=0.0, odometer_m=0.0, persons=0):
+    from cosim.world import TaxiSnapshot, brake_gap_m
 
     return TaxiSnapshot(ids=("taxi0",), road=(road,), lane_pos_m=np.array([pos]),
-                        odometer_m=np.zeros(1), persons=np.zeros(1, int),
-                        route_index=np.zeros(1, int))
+                        odometer_m=np.array([odometer_m]), persons=np.array([persons]),
+                        route_index=np.zeros(1, int),
+                        brake_gap_m=brake_gap_m(np.array([speed_mps]), 4.5, 1.0))
 
 
 def test_eta_on_the_pickup_edge_by_hand(grid, tmp_path):
@@ -156,6 +157,13 @@ def test_eta_on_the_pickup_edge_by_hand(grid, tmp_path):
     block_m = ctl.graph.cycle_m[o]  # round the block from the end of A0B0 to its end
     assert block_m > 720  # four 200 m sides (edges end at the junction shapes)
     assert behind == pytest.approx((50 + block_m - 100) / v, rel=1e-3)
+    # 5 m short of the pickup: reached straight when standing, round the block at 13 m/s (it
+    # needs 12.5 m to stop: 13 + 8.5 + 4 m in three 1 s steps at 4.5 m/s²)
+    ctl._where_now = None
+    assert ctl._etas(trip, _snapshot("A0B0", 95.0), [0])[0] == pytest.approx(5 / v)
+    ctl._where_now = None
+    moving = ctl._etas(trip, _snapshot("A0B0", 95.0, speed_mps=13.0), [0])[0]
+    assert moving == pytest.approx((5 + block_m) / v, rel=1e-3)
     loop = ctl._times_to(o).path_from(o, behind=True)
     assert loop[0] == loop[-1] == o and len(loop) == 5
     assert ctl.graph.route_ride_length(loop, 0.0, net.edge_length_m[o]) == pytest.approx(
@@ -315,6 +323,14 @@ def test_ride_lengths_match_the_scalar_form(grid):
     pb = rng.random(400) * net.edge_length_m[b]
     want = [g.ride_length(int(x), p, int(y), q) for x, p, y, q in zip(a, pa, b, pb, strict=True)]
     assert np.array_equal(g.ride_lengths(a, pa, b, pb), want)
+    gap = rng.random(400) * 30
+    want = [g.ride_length(int(x), p, int(y), q, s) for x, p, y, q, s in zip(a, pa, b, pb, gap,
+                                                                              strict=True)]
+    assert np.array_equal(g.ride_lengths(a, pa, b, pb, gap), want)
+    same = (a == b) & (pb >= pa) & (pb - pa < gap)  # ahead, but too close to stop
+    assert same.any()
+    assert np.allclose(g.ride_lengths(a, pa, b, pb, gap)[same],
+                       (pb - pa + g.cycle_m[a])[same])
     assert np.array_equal(g.ride_lengths(a, pa, int(b[0]), float(pb[0])),
                           [g.ride_length(int(x), p, int(b[0]), pb[0]) for x, p in zip(a, pa,
                                                                                       strict=True)])
@@ -350,3 +366,78 @@ def test_eta_factor_is_learnt_from_pickups_and_gates_t_w(grid, tmp_path):
         off._learn_eta(40.0, 20.0)
     assert off.eta_factor == 1.0
     off.world.close()
+
+
+def test_brake_gap_is_sumos_too_close_to_brake_threshold(grid, tmp_path):
+    """The snapshot's brake gap is where SUMO starts refusing a stop on the taxi's own edge
+    ("too close to brake"), at several speeds; on a junction it is 0, as SUMO then takes a stop
+    anywhere on the next edge."""
+    import libsumo  # only to probe SUMO here; the project reaches it through SumoWorld
+
+    from cosim.world import brake_gap_m
+
+    net = grid[1]
+    ctl = start(grid, tmp_path, scenario(policy="noshare"), [], ["A1A0"])
+    seen = junctions = 0
+    for _ in range(400):
+        if seen >= 3 and junctions >= 2:
+            break
+        ctl.step()
+        snap = ctl.world.taxis()
+        road, pos, gap = snap.road[0], snap.lane_pos_m[0], snap.brake_gap_m[0]
+        if road.startswith(":"):
+            assert gap == 0.0
+            left = libsumo.lane.getLength(libsumo.vehicle.getLaneID("taxi0")) - pos
+            if left + 0.5 >= brake_gap_m(libsumo.vehicle.getSpeed("taxi0"), 4.5, 1.0):
+                continue  # the next edge's first 0.5 m is beyond its brake gap anyway
+            route = ctl.world.route("taxi0")
+            ahead = route[int(snap.route_index[0]) + 1]
+            n_stops = len(libsumo.vehicle.getStops("taxi0"))
+            libsumo.vehicle.setStop("taxi0", ahead, pos=0.5, duration=1)
+            assert len(libsumo.vehicle.getStops("taxi0")) == n_stops + 1
+            libsumo.vehicle.replaceStop("taxi0", n_stops, "")
+            junctions += 1
+            continue
+        if road not in net.edge_index or gap <= 1.0 \
+                or pos + gap + 1.0 > net.edge_length_m[net.edge(road)]:
+            continue
+        with pytest.raises(libsumo.TraCIException, match="too close to brake"):
+            libsumo.vehicle.setStop("taxi0", road, pos=pos + gap - 0.3, duration=1)
+        n_stops = len(libsumo.vehicle.getStops("taxi0"))
+        libsumo.vehicle.setStop("taxi0", road, pos=pos + gap + 0.05, duration=1)
+        assert len(libsumo.vehicle.getStops("taxi0")) == n_stops + 1
+        libsumo.vehicle.replaceStop("taxi0", n_stops, "")  # remove it again
+        seen += 1
+    assert seen >= 3 and junctions >= 2
+    ctl.world.close()
+
+
+def test_pooling_counts_the_loop_when_the_partial_taxi_cannot_stop(grid, tmp_path):
+    """A rides A0B0 → E0E1; its taxi is on C0D0, 5 m short of where B waits, and B goes to
+    D0E0, on A's way. Standing, the taxi takes B straight on (A rides its direct distance);
+    at 13 m/s it needs 12.5 m to stop, so it must come back (a U-turn at D0) and A would
+    break α."""
+    net = grid[1]
+    sc = scenario(policy="shortest")
+    ctl = start(grid, tmp_path, sc, [request(net, "A", 1, "A0B0", "E0E1"),
+                                     request(net, "B", 2, "C0D0", "D0E0")], ["A1A0"])
+    a, b = ctl.trips
+    g = ctl.graph
+    for trip in (a, b):
+        o, d = trip.request.origin_edge, trip.request.destination_edge
+        trip.depart_pos_m, trip.arrival_pos_m = net.edge_length_m[o] / 2, net.edge_length_m[d] / 2
+        trip.direct_m = g.ride_length(o, trip.depart_pos_m, d, trip.arrival_pos_m)
+    ctl.taxis[0].aboard = [0]
+    a.odometer_pickup_m = 0.0
+    c0d0 = net.edge("C0D0")
+    pos = b.depart_pos_m - 5.0
+    done = g.ride_length(a.request.origin_edge, a.depart_pos_m, c0d0, pos)
+    for speed, extra in ((0.0, 0.0), (13.0, g.cycle_m[c0d0])):
+        ctl._where_now = None
+        snap = _snapshot("C0D0", pos, speed_mps=speed, odometer_m=done, persons=1)
+        order_a, ride_a, ride_b, ok = ctl._pooling_orders([0], b, snap)
+        assert not order_a[0]  # B's drop-off comes first on A's way
+        assert ride_a[0] == pytest.approx(a.direct_m + extra, abs=0.01)
+        assert ride_b[0] == pytest.approx(b.direct_m, abs=0.01)
+        assert bool(ok[0]) == (extra == 0.0)
+    ctl.world.close()

@@ -9,6 +9,7 @@ import time
 import psutil
 import pytest
 
+from cosim import MODEL_VERSION
 from cosim.__main__ import main as cli
 from cosim.sweep import StudyError, StudyRun, check_tunable, field_value, load_study, run_study
 from cosim.sweep_child import FAULT_ENV
@@ -131,7 +132,7 @@ seed = [1]
     assert str(tmp_path / "no/such/trips.csv") in summary["error"]
 
 
-def test_runs_killed_or_interrupted_are_redone_on_rerun(grid_net, tmp_path, monkeypatch):
+def test_runs_killed_or_interrupted_are_redone_on_rerun(grid_net, tmp_path, monkeypatch, capsys):
     path = write_study(tmp_path, grid_net, UNIFORM_GRID, extra="retries = 0")
     out = tmp_path / "out"
     monkeypatch.setenv(FAULT_ENV, f"kill-run:{tmp_path / 'fault-marker'}")
@@ -142,17 +143,28 @@ def test_runs_killed_or_interrupted_are_redone_on_rerun(grid_net, tmp_path, monk
     assert killed[0]["attempts"] == 1 and "SIGKILL" in killed[0]["error"]  # retries = 0
     assert json.loads((out / killed[0]["run_id"] / "summary.json").read_text())["status"] \
         == "failed"
-    # two more runs left as a dead sweep leaves them: "running" (process gone) and "interrupted"
+    # two more runs left as a dead sweep leaves them: "running" (process gone) and "interrupted";
+    # the third complete, but by an older model (code that simulated it differently)
     done = sorted(r["run_id"] for r in first.records.values() if r["status"] == "complete")
-    for run_id, status in zip(done[:2], ("running", "interrupted"), strict=True):
+    assert len(done) == 3
+    changes = ({"status": "running"}, {"status": "interrupted"},
+               {"model_version": MODEL_VERSION - 1})
+    for run_id, change in zip(done, changes, strict=True):
         p = out / run_id / "summary.json"
-        p.write_text(json.dumps({**json.loads(p.read_text()), "status": status}))
+        summary = json.loads(p.read_text())
+        assert summary["model_version"] == MODEL_VERSION
+        p.write_text(json.dumps({**summary, **change}))
     before = mtimes(out)
+    capsys.readouterr()
+    assert cli(["sweep", "--config", str(path), "--out", str(out), "--dry-run"]) == 0
+    assert "on disk: dead 1, failed 1, interrupted 1, outdated 1" in capsys.readouterr().out
 
     second = run_study(load_study(path), out, workers=2, progress=False)
-    assert second.all_complete and second.executed == 3
+    assert second.all_complete and second.executed == 4
     after = mtimes(out)
-    redone = {killed[0]["run_id"], *done[:2]}
+    redone = {killed[0]["run_id"], *done}
+    assert json.loads((out / done[2] / "summary.json").read_text())["model_version"] \
+        == MODEL_VERSION
     for run_id, rec in second.records.items():
         if run_id in redone:
             assert rec["attempts"] == 1 and after[run_id] != before[run_id]
