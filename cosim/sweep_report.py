@@ -22,6 +22,13 @@ from cosim.sweep import METRICS, StudyRun, jsonable
 PAPER_FLEET_INCREASE_PCT = 20.0  #: the paper: noshare matches proposed with 20 % more taxis
 
 
+def _state(rec: dict) -> str:
+    """A record's status, or what is on disk for a point a report-only call found pending."""
+    on_disk = rec.get("on_disk") or ""
+    return on_disk if rec["status"] == "pending" and on_disk not in ("", "missing") else \
+        rec["status"]
+
+
 def mean_ci(values) -> tuple[float, float, int, float]:
     """(mean, 95 % CI half-width, n, sample std) of the finite values; NaN where undefined."""
     a = np.array([float(v) for v in values if v is not None and math.isfinite(float(v))])
@@ -310,9 +317,12 @@ def report(result: StudyRun, tune: bool = False) -> str:
              "mean ± 95 % CI half-width over seeds (Student's t); groups.csv, study.csv"]
     bad = [r for r in result.records.values() if r["status"] != "complete"]
     for r in bad[:10]:
-        parts.append(f"  {r['status']:<12} {r['run_id']}  {r['overrides']}  {r['error']}")
+        parts.append(f"  {_state(r):<12} {r['run_id']}  {r['overrides']}  {r['error']}")
     if len(bad) > 10:
         parts.append(f"  … and {len(bad) - 10} more not complete (study.csv)")
+    if any(_state(r) == "outdated" for r in bad):
+        parts.append("  outdated: complete, but simulated by an older model version "
+                     "(cosim.MODEL_VERSION); running the study redoes them")
     fleet = fleet_report(result)
     if fleet is not None:
         parts += ["", fleet[1], f"figure: {result.out / 'fleet.png'}"]

@@ -158,6 +158,10 @@ def test_runs_killed_or_interrupted_are_redone_on_rerun(grid_net, tmp_path, monk
     capsys.readouterr()
     assert cli(["sweep", "--config", str(path), "--out", str(out), "--dry-run"]) == 0
     assert "on disk: dead 1, failed 1, interrupted 1, outdated 1" in capsys.readouterr().out
+    cli(["sweep", "--config", str(path), "--out", str(out), "--report"])
+    printed = capsys.readouterr().out
+    assert f"outdated     {done[2]}" in printed and "older model version" in printed
+    assert mtimes(out) == before  # a report runs nothing
 
     second = run_study(load_study(path), out, workers=2, progress=False)
     assert second.all_complete and second.executed == 4
