@@ -154,16 +154,17 @@ class SumoWorld:
             raise SumoError(f"taxi {missing[0]} vanished from the simulation at "
                             f"t={self.time_s:.0f} s")
         rows = [res[t] for t in self._taxis]
+        road = tuple(r[c.VAR_ROAD_ID] for r in rows)
         return TaxiSnapshot(
             ids=tuple(self._taxis),
-            road=tuple(r[c.VAR_ROAD_ID] for r in rows),
+            road=road,
             lane_pos_m=np.array([r[c.VAR_LANEPOSITION] for r in rows]),
             odometer_m=np.array([r[c.VAR_DISTANCE] for r in rows]),
             persons=np.array([r[c.VAR_PERSON_NUMBER] for r in rows], dtype=int),
             route_index=np.array([r[c.VAR_ROUTE_INDEX] for r in rows], dtype=int),
             # SUMO checks the gap only against stops on the vehicle's current (normal) edge; on a
             # junction a stop anywhere on the next edge is accepted (and braked for hard)
-            brake_gap_m=np.where([r[c.VAR_ROAD_ID].startswith(":") for r in rows], 0.0,
+            brake_gap_m=np.where([r.startswith(":") for r in road], 0.0,
                                  brake_gap_m(np.array([r[c.VAR_SPEED] for r in rows]),
                                              self._taxi_decel, self._step_s)),
         )

@@ -196,8 +196,7 @@ seed = [1, 2]
 
 
 def test_tune_writes_the_grid_the_best_values_and_a_heat_map(grid_net, tmp_path):
-    grid = TUNE_GRID
-    path = write_study(tmp_path, grid_net, grid, extra="[tune]\nmetric = \"answer_rate_pct\"")
+    path = write_study(tmp_path, grid_net, TUNE_GRID, extra="[tune]\nmetric = \"answer_rate_pct\"")
     path.write_text(path.read_text().replace("duration_s = 150", "duration_s = 120"))
     out = tmp_path / "out"
     assert cli(["tune", "--config", str(path), "--out", str(out), "--no-progress"]) == 0
