@@ -134,6 +134,7 @@ class TaxiState:
     to_pick: list[int] = field(default_factory=list)
     pooled: bool = False  # a second rider joined during the current occupied spell
     planned_route: list[int] = field(default_factory=list)  # SUMO route of the current plan
+    planned_route_start: int = 0  # the world's route index of planned_route[0]
     replan_at_s: float = float("inf")  # proposed-aware: when to plan the route again
     dispatch_order: list[str] = field(default_factory=list)  # reservations, in stop order
     km_by_occupancy: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -723,7 +724,8 @@ class Controller:
                 d = self.trips[taxi.aboard[0]].request.destination_edge
                 drop.append(xy[self.net.edge_from[d]])
             elif taxi.is_partial and taxi.planned_route:
-                idx = min(int(snap.route_index[k]), len(taxi.planned_route) - 1)
+                idx = int(snap.route_index[k]) - taxi.planned_route_start
+                idx = min(max(idx, 0), len(taxi.planned_route) - 1)
                 routes.append(np.asarray(taxi.planned_route[idx:], dtype=int))
         return FleetSnapshot(empty_xy=np.array(empty).reshape(-1, 2),
                              drop_xy=np.array(drop).reshape(-1, 2), partial_routes=tuple(routes))
@@ -756,6 +758,10 @@ class Controller:
                 else:
                     self.world.dispatch(taxi.id, taxi.dispatch_order)
         taxi.planned_route = prefix + route if planned and route else []
+        if taxi.planned_route:
+            # SUMO keeps the edges already driven in front of a replaced route (the route
+            # index goes on counting from them); the paper world starts the route anew
+            taxi.planned_route_start = len(self.world.route(taxi.id)) - len(taxi.planned_route)
         return refusal
 
     def _ids(self, edges: list[int]) -> list[str]:

@@ -472,6 +472,9 @@ def _points(where: str, scenario_path: Path, fixed: dict, grids: list[dict], gri
                 continue
             seen.add(s.run_id())
             points.append(Point(values=values, overrides=over, scenario=s))
+    # seed by seed across all grids (file order within a seed): a study stopped half-way has
+    # every policy and every rung at the same seeds, so its partial results are still paired
+    points.sort(key=lambda p: p.scenario.seed)
     return points, keys, dups, rungs
 
 

@@ -563,3 +563,29 @@ def test_partial_stage_diagnostics_on_a_scripted_run(grid, tmp_path):
     for r in rows.values():
         assert float(r["ride_bound_m"]) == pytest.approx(1.2 * float(r["direct_distance_m"]),
                                                          rel=1e-5)
+
+
+def test_other_taxis_see_a_partial_taxis_remaining_planned_route(grid, tmp_path):
+    """n(i) counts partial taxis along the rest of their planned routes. SUMO keeps the edges
+    already driven in front of a replaced route, so the remaining route is cut at SUMO's route
+    index less the driven edges: at every step of A's ride it starts on the taxi's edge and
+    ends at A's drop-off edge."""
+    net = grid[1]
+    sc = scenario(policy="shortest", fleet__size=2)
+    ctl = start(grid, tmp_path, sc, [request(net, "A", 1, "B0C0", "E2E3")], ["A0B0", "E4D4"])
+    while trips_by_id(ctl)["A"].status is not TripStatus.RIDING:
+        ctl.step()
+    ctl.step()  # the plan is applied in the step after the pickup is seen
+    checked = 0
+    while trips_by_id(ctl)["A"].status is TripStatus.RIDING:
+        snap = ctl.world.taxis()
+        ctl._where_now = None
+        edge, _ = ctl._position(0, snap)
+        if snap.road[0] in net.edge_index:  # on an edge, not inside a junction
+            (route,) = ctl._fleet_snapshot(1, snap).partial_routes
+            assert int(route[0]) == edge and net.edge_ids[route[-1]] == "E2E3"
+            checked += 1
+        ctl.step()
+    assert checked > 20
+    ctl.finish()
+    close_run(ctl, tmp_path / "run", "complete", {})
