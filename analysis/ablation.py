@@ -8,7 +8,8 @@ module reports
 
 - the paper's five metrics per policy and fleet, mean ± 95 % CI over seeds (:mod:`analysis.table`);
 - ``proposed − shortest`` and ``proposed − noshare`` (at proposed's fleet), paired by seed: a seed
-  fixes the requests whatever the policy, so the difference's interval is narrow;
+  fixes the requests whatever the policy, so the difference's interval is narrow; and
+  ``proposed-aware − shortest`` where the rung has ``proposed-aware`` (issue: Beyond the paper);
 - the fleet at which ``noshare`` answers as many requests as ``proposed`` (linear interpolation
   between the swept fleets; the paper: +20 %);
 - the sign of ``proposed − shortest`` in answer rate (``+``/``−`` when the CI excludes zero,
@@ -59,6 +60,7 @@ class RungResult:
     rows: tuple[TableRow, ...]
     vs_shortest: dict[str, MeanCI]  #: proposed − shortest, paired by seed, per metric
     vs_noshare: dict[str, MeanCI]  #: proposed − noshare at proposed's fleet
+    aware_vs_shortest: dict[str, MeanCI]  #: proposed-aware − shortest (empty: no such runs)
     noshare_match_fleet: float | None
     noshare_match_pct: float | None  #: the match fleet over proposed's fleet, in % (+20 = paper)
     match_note: str  #: "", "bound" (noshare already there at its smallest fleet) or "beyond"
@@ -142,6 +144,8 @@ def analyse(rungs: Sequence[Rung]) -> list[RungResult]:
         fleet = prop.fleet if prop else None
         vs_s = _paired(rung.runs, ("proposed", fleet), ("shortest", fleet)) if prop else {}
         vs_n = _paired(rung.runs, ("proposed", fleet), ("noshare", fleet)) if prop else {}
+        aware = _row(rows, "proposed-aware", fleet)
+        vs_a = _paired(rung.runs, ("proposed-aware", fleet), ("shortest", fleet)) if aware else {}
         match = pct = None
         note = ""
         noshare = sorted((r for r in rows if r.policy == "noshare"), key=lambda r: r.fleet)
@@ -162,7 +166,7 @@ def analyse(rungs: Sequence[Rung]) -> list[RungResult]:
             change = f"{previous} → {sign}"
         if sign != "?":
             previous = sign
-        out.append(RungResult(rung, rows, vs_s, vs_n, match, pct, note, sign, change))
+        out.append(RungResult(rung, rows, vs_s, vs_n, vs_a, match, pct, note, sign, change))
     return out
 
 
@@ -197,7 +201,8 @@ def _answer(r: RungResult, policy: str) -> str:
 
 
 HEADINGS = ("rung", "seeds", "proposed %", "shortest %", "noshare %", "proposed − shortest pts",
-            "proposed − noshare pts", "noshare matches proposed at", "sign of P − S")
+            "proposed − noshare pts", "noshare matches proposed at", "sign of P − S",
+            "proposed-aware − shortest pts")
 
 
 def table_cells(results: Sequence[RungResult]) -> list[list[str]]:
@@ -211,7 +216,8 @@ def table_cells(results: Sequence[RungResult]) -> list[list[str]]:
         sign = r.sign + (f", changes here ({r.sign_change})" if r.sign_change else "")
         rows.append([r.rung.label, n, _answer(r, "proposed"), _answer(r, "shortest"),
                      _answer(r, "noshare"), _fmt(r.vs_shortest.get("answer_rate_pct"), 2, True),
-                     _fmt(r.vs_noshare.get("answer_rate_pct"), 2, True), _match_cell(r), sign])
+                     _fmt(r.vs_noshare.get("answer_rate_pct"), 2, True), _match_cell(r), sign,
+                     _fmt(r.aware_vs_shortest.get("answer_rate_pct"), 2, True)])
     return rows
 
 
@@ -257,14 +263,15 @@ def write_csvs(results: Sequence[RungResult], out: Path) -> list[Path]:
     with open(pairs, "w", newline="") as fh:
         w = csv.writer(fh)
         diff_cols = [f"{name}_{k}{suffix}" for name in ("proposed_minus_shortest",
-                                                         "proposed_minus_noshare")
+                                                         "proposed_minus_noshare",
+                                                         "proposed_aware_minus_shortest")
                      for k in PAIRED_KEYS for suffix in ("", "_ci95")]
         w.writerow(["rung_index", "rung", "paired_seeds", "runs_missing", *diff_cols,
                     "noshare_match_fleet", "noshare_match_increase_pct", "noshare_match_note",
                     "sign_proposed_minus_shortest", "sign_change"])
         for i, r in enumerate(results):
             vals = []
-            for d in (r.vs_shortest, r.vs_noshare):
+            for d in (r.vs_shortest, r.vs_noshare, r.aware_vs_shortest):
                 for k in PAIRED_KEYS:
                     v = d.get(k)
                     vals += [_num(v.mean), _num(v.half_width)] if v else ["", ""]

@@ -171,7 +171,9 @@ def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
                      _signed(p["proposed_minus_shortest_answer_rate_pct"],
                              p["proposed_minus_shortest_answer_rate_pct_ci95"]),
                      _signed(p["proposed_minus_noshare_answer_rate_pct"],
-                             p["proposed_minus_noshare_answer_rate_pct_ci95"]), match, sign])
+                             p["proposed_minus_noshare_answer_rate_pct_ci95"]), match, sign,
+                     _signed(p.get("proposed_aware_minus_shortest_answer_rate_pct", ""),
+                             p.get("proposed_aware_minus_shortest_answer_rate_pct_ci95", ""))])
     return _markdown(head, body)
 
 
