@@ -42,7 +42,7 @@ $(DEMAND): $(NET) $(wildcard cosim/demand/*.py) $(wildcard $(SHENZHEN_DATA_DIR)/
 cosim: $(NET) $(DEMAND)
 	$(PY) -m cosim compare --out $(RUNS_DIR) $(COSIM_ARGS)
 
-# The paper's study (hours of CPU: see cosim/sweep.py): 10 seeds per policy and a noshare
+# The paper's study (hours of CPU: see cosim/experiments/sweep.py): 10 seeds per policy and a noshare
 # fleet sweep, resumable; then the table with CIs. SWEEP_ARGS="--scheduler tcp://HOST:8786".
 .PHONY: paper
 paper: $(NET)

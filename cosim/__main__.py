@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="only the controlled run: wall times, peak memory, planner p50/p95")
     f = sub.add_parser("fit-mfd", help="fit v = v_free (1 - n / n_jam) to runs' network.csv")
     f.add_argument("run_dirs", type=Path, nargs="+", help="run or calibration folders")
-    from cosim import sweep
+    from cosim.experiments import sweep
 
     sweep.add_arguments(sub.add_parser("sweep", help="run a study (grid of scenarios) on dask"))
     sweep.add_arguments(sub.add_parser("tune", help="grid search over planner.zeta × eta"),
@@ -148,7 +148,7 @@ def _command(args) -> int:
     out = args.out or DEFAULT_RUNS
     check_out_dir(Path(out))
     if args.command == "bench":
-        from cosim.bench import bench, bench_controlled
+        from cosim.experiments.bench import bench, bench_controlled
 
         if args.repeat < 1:
             raise ScenarioError(f"--repeat {args.repeat}: expected at least 1")
@@ -168,7 +168,7 @@ def _command(args) -> int:
         return _run(args, scenario, out)
     if args.workers < 1:
         raise ScenarioError(f"--workers {args.workers}: expected at least 1 process")
-    from cosim.compare import compare
+    from cosim.experiments.compare import compare
 
     return compare(scenario, out, workers=args.workers)
 
@@ -223,7 +223,7 @@ def _input_notes(summary: dict) -> list[str]:
                                                      TripFilters(max_snap_m=max_snap_m))]
     return lines
 def _calibrate_fit(scenario, out: Path, args) -> int:
-    from cosim.calibrate import DAYS, DEFAULT_CALIBRATION_DIR, fit
+    from cosim.experiments.calibrate import DAYS, DEFAULT_CALIBRATION_DIR, fit
 
     checks = [(args.heldout_day in DAYS, "--heldout-day", args.heldout_day, ", ".join(DAYS)),
               (args.iterations >= 0, "--iterations", args.iterations, "an integer >= 0"),
@@ -249,7 +249,7 @@ def _calibrate(scenario, out: Path, volumes: str, as_json: bool) -> int:
     import dataclasses
     import math
 
-    from cosim.calibrate import bare_run
+    from cosim.experiments.calibrate import bare_run
 
     try:
         vols = [float(v) for v in volumes.split(",") if v.strip()]

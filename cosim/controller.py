@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from cosim.demand.source import Request
 from cosim.records import CsvLog, PositionLog
 from cosim.routing import RoadGraph
 from cosim.scenario import PLANNING_POLICIES, DetourRule, Policy, Scenario
@@ -40,19 +41,6 @@ from planner.errors import PlannerError
 from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Request:
-    """A passenger request: when, from which junction/edge to which, and whether they share."""
-
-    id: str
-    time_s: float
-    origin: int
-    destination: int
-    origin_edge: int
-    destination_edge: int
-    shares: bool = True
 
 
 class TripStatus(StrEnum):

@@ -537,7 +537,7 @@ def _step(controller: Controller, screenshot: Path | None) -> None:
 
 def _prepare_world_demand(scenario: Scenario, net: Network, net_path: Path | None, run_dir: Path):
     """The run's requests (and background routes in a SUMO world)."""
-    from cosim.demand_source import prepare_demand
+    from cosim.demand.source import prepare_demand
 
     if scenario.world is not WorldKind.PAPER:
         return prepare_demand(scenario, net, net_path, run_dir)

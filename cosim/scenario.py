@@ -99,7 +99,7 @@ class DemandSettings:
     max_snap_m: float = 300.0
     trips_csv: str = ""  #: replay a user's trip CSV instead of sampling λ (columns: [trips_columns])
     #: a SUMO route/person file: every <person> with one taxi ride (<ride lines="taxi"/> or
-    #: <personTrip modes="taxi"/>) is a request (see cosim.demand_source)
+    #: <personTrip modes="taxi"/>) is a request (see cosim.demand.source)
     persons_file: str = ""
     synthetic_uniform: bool = False  #: uniform OD over junctions (for user networks without data)
 

@@ -275,7 +275,7 @@ def uniform_rates(net, rate=1e-5):
 
 def _grid_run(grid, tmp_path, sc, requests, taxi_edges, rates_at=None):
     """A scripted run; λ(t) = ``rates_at(t)`` (default :func:`uniform_rates`)."""
-    from cosim.demand_source import DemandInputs
+    from cosim.demand.source import DemandInputs
     from cosim.run import open_run
 
     net_path, net = grid

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cosim.calibrate import (
+from cosim.experiments.calibrate import (
     Split,
     agreement,
     edge_targets,

@@ -12,8 +12,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from cosim.controller import Request, TripStatus
-from cosim.demand_source import DemandInputs
+from cosim.controller import TripStatus
+from cosim.demand.source import DemandInputs, Request
 from cosim.run import RunInputError, close_run, open_run, run, run_checks
 from cosim.scenario import DetourRule, ScenarioError, load_scenario
 from sumo_net.network import load_network

@@ -524,7 +524,7 @@ def test_name_traversal_in_a_scenario_file_writes_nothing(world, grid_net, capsy
 
 
 def test_sweep_leaves_a_foreign_folder_at_a_runs_place_alone(tmp_path):
-    from cosim.sweep_child import execute_run
+    from cosim.experiments.sweep_child import execute_run
 
     run_dir = tmp_path / "out" / "t-shortest-s1-0123456789"
     run_dir.mkdir(parents=True)
@@ -551,7 +551,7 @@ def _fake_run_folder(path: Path, status: str, version: int = MODEL_VERSION) -> P
     ("running", "complete", "new"),
 ])
 def test_sweep_installs_a_redo_without_losing_a_complete_run(old, new, kept, tmp_path):
-    from cosim.sweep_child import _install, read_status
+    from cosim.experiments.sweep_child import _install, read_status
 
     out = tmp_path / "out"
     run_dir = out / "t-shortest-s1-0123456789"
@@ -574,8 +574,8 @@ def test_sweep_installs_a_redo_without_losing_a_complete_run(old, new, kept, tmp
 def test_sweep_does_not_take_a_folder_a_live_run_holds(tmp_path):
     import fcntl
 
+    from cosim.experiments.sweep_child import execute_run
     from cosim.run import LOCK_FILE
-    from cosim.sweep_child import execute_run
 
     run_dir = _fake_run_folder(tmp_path / "out" / "t-shortest-s1-0123456789", "failed")
     fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT)
@@ -640,18 +640,18 @@ def test_rerun_of_a_failed_run_redoes_it_in_its_folder(grid_net, world, capsys):
 ])
 def test_signal_at_every_phase_leaves_a_consistent_run(phase, sig, grid_net, world, capsys,
                                                        monkeypatch):
-    import cosim.demand_source
+    import cosim.demand.source
     import cosim.run
     from cosim.controller import Controller
 
     if phase == "setup":
-        real = cosim.demand_source.prepare_demand
+        real = cosim.demand.source.prepare_demand
 
         def hit(*a, **k):
             os.kill(os.getpid(), sig)
             return real(*a, **k)
 
-        monkeypatch.setattr(cosim.demand_source, "prepare_demand", hit)
+        monkeypatch.setattr(cosim.demand.source, "prepare_demand", hit)
     elif phase == "stepping":
         real_step = Controller.step
 

@@ -15,9 +15,8 @@ import numpy as np
 import pytest
 
 from cosim.__main__ import main as cosim_cli
-from cosim.controller import Request
 from cosim.demand.__main__ import main as demand_cli
-from cosim.demand_source import DemandInputs, uniform_demand
+from cosim.demand.source import DemandInputs, Request, uniform_demand
 from cosim.run import COMPONENT_NET, close_run, open_run, run, run_checks
 from cosim.scenario import load_scenario
 from sumo_net.binaries import sumo_binary, sumo_env

@@ -9,12 +9,19 @@ import time
 import psutil
 import pytest
 
+from analysis.sweep_report import mean_ci, report
 from analysis.table import crossing
 from cosim import MODEL_VERSION
 from cosim.__main__ import main as cli
-from cosim.sweep import StudyError, StudyRun, check_tunable, field_value, load_study, run_study
-from cosim.sweep_child import FAULT_ENV
-from cosim.sweep_report import mean_ci, report
+from cosim.experiments.sweep import (
+    StudyError,
+    StudyRun,
+    check_tunable,
+    field_value,
+    load_study,
+    run_study,
+)
+from cosim.experiments.sweep_child import FAULT_ENV
 
 
 @pytest.fixture(autouse=True)
@@ -231,7 +238,7 @@ def test_tune_writes_the_grid_the_best_values_and_a_heat_map(grid_net, tmp_path)
 
 
 def test_tune_screen_plans_every_grid_point_without_simulating(grid_net, tmp_path, capsys):
-    from cosim.tune_screen import screen
+    from cosim.experiments.tune_screen import screen
 
     grid = TUNE_GRID.replace("seed = [1, 2]", "seed = [1]")
     path = write_study(tmp_path, grid_net, grid)

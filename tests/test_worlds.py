@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from cosim.controller import Request, TripStatus
-from cosim.demand_source import DemandInputs
+from cosim.controller import TripStatus
+from cosim.demand.source import DemandInputs, Request
 from cosim.paper_world import PaperWorld, as_paper_network, junction_stop_edges, paper_speed_mps
 from cosim.routing import RoadGraph
 from cosim.run import close_run, open_run, run, run_checks

@@ -34,7 +34,7 @@ def screen(study, n_trips: int = 60, hour: int = 1, empty_taxis: int = 40, seed:
     """One row per (ζ, η) of ``study``: how its planned routes compare with the reference's
     (``attrs["reference"]``), over the first ``n_trips`` requests of hour ``hour`` (0-based)
     whose shortest route is at least ``min_length_m``."""
-    from cosim.demand_source import prepare_demand
+    from cosim.demand.source import prepare_demand
     from cosim.run import resolve_net
     from cosim.scenario import PlannerSettings
     from planner import FleetSnapshot, PlannerParams, RoutePlanner

@@ -61,14 +61,15 @@ whose ``summary.json`` says ``complete`` is skipped; any other run found on disk
 ``check_failed``, ``interrupted``, ``running`` left by a process that died, or ``outdated``: complete
 but simulated by an older :data:`cosim.MODEL_VERSION`) is redone in ``.sweep/new/<run_id>/`` and
 swapped in when it ends; an outdated run is replaced only by a finished one, so a complete summary
-never turns into ``running`` (see :mod:`cosim.sweep_child`). A folder at a run's place that is not
-a run folder, or that a live ``python -m cosim run`` holds, is left alone and the run fails saying
-so. ``name`` must match :data:`cosim.scenario.NAME_PATTERN` (one path component).
+never turns into ``running`` (see :mod:`cosim.experiments.sweep_child`). A folder at a run's
+place that is not a run folder, or that a live ``python -m cosim run`` holds, is left alone and the
+run fails saying so. ``name`` must match :data:`cosim.scenario.NAME_PATTERN` (one path component).
 If nothing is left to run, no cluster is started.
 
-Each run is one dask task (:func:`cosim.sweep_child.execute_run`), and the task runs the simulation
-in a fresh ``python -m cosim.sweep_child`` subprocess. libsumo holds global state per process, so
-the fresh process is the only way to be sure one run cannot leak into the next; a SUMO crash kills
+Each run is one dask task (:func:`cosim.experiments.sweep_child.execute_run`), and the task runs
+the simulation in a fresh ``python -m cosim.experiments.sweep_child`` subprocess. libsumo holds
+global state per process, so the fresh process is the only way to be sure one run cannot leak into
+the next; a SUMO crash kills
 only the subprocess (the worker records "killed by SIGSEGV" in ``summary.json`` and goes on); and
 the per-run cost of a new process (about 1 s of imports) is nothing next to a 5-minute run. The
 local cluster is a ``LocalCluster(processes=True, threads_per_worker=1, n_workers=--workers)``: one
@@ -140,6 +141,14 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+from cosim.experiments.sweep_child import (
+    error_line,
+    execute_run,
+    read_attempts,
+    read_status,
+    read_summary,
+    reset_attempts,
+)
 from cosim.scenario import (
     DEFAULT_SCENARIO,
     NAME_PATTERN,
@@ -149,14 +158,7 @@ from cosim.scenario import (
     scenario_to_toml,
     valid_name,
 )
-from cosim.sweep_child import (
-    error_line,
-    execute_run,
-    read_attempts,
-    read_status,
-    read_summary,
-    reset_attempts,
-)
+from cosim.schema import METRICS, jsonable
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +167,6 @@ TUNE_FIELDS = ("metric",)
 RUNG_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9 _.+=,()-]{0,59}")
 PATH_KEYS = ("net", "demand.trips_csv")  #: relative values are relative to the study file
 RETRY_STATUSES = ("failed", "interrupted", "timeout", "lost")
-METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
 MINUTES_PER_3H_RUN = 5.5  #: rough CPU cost of one default run, for --dry-run's estimate
 TUNE_KEYS = ("planner.zeta", "planner.eta")
 #: the numeric summary.json fields a tuning may maximise (cosim.run.summarise)
@@ -705,17 +706,6 @@ def write_study_files(result: StudyRun) -> None:
     tmp.replace(result.out / "study.json")
 
 
-def jsonable(o):
-    """NaN/inf → None, so the JSON files are strict JSON."""
-    if isinstance(o, dict):
-        return {k: jsonable(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [jsonable(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
-
-
 def stale_runs(study: Study, out: Path) -> list[str]:
     """Run folders in ``out`` that are no grid point of the study (e.g. from before the base
     scenario changed, which changes every run id): an analysis of the folder would count them."""
@@ -755,7 +745,7 @@ def add_arguments(p: argparse.ArgumentParser, tune: bool = False) -> None:
 
 def dry_run(study: Study, out: Path, workers: int) -> str:
     """The grid points, their state on disk and a rough cost estimate."""
-    from cosim.sweep_child import sweep_dir
+    from cosim.experiments.sweep_child import sweep_dir
 
     lines = [f"study {study.name}: {len(study.points)} runs from {len(study.grids)} grid(s)"
              + (f" ({study.duplicates} duplicate points dropped)" if study.duplicates else ""),
@@ -814,7 +804,7 @@ def _locked(path: Path) -> bool:
 
 def main(args: argparse.Namespace, tune: bool = False) -> int:
     """``python -m cosim sweep`` / ``tune``; exit 0 when every run is complete."""
-    from cosim import sweep_report
+    from analysis import sweep_report
 
     if not getattr(args, "verbose", False):  # dask's INFO lines would bury the progress bar
         import distributed  # noqa: F401 - importing it sets up its loggers (at INFO)
@@ -830,7 +820,7 @@ def main(args: argparse.Namespace, tune: bool = False) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if getattr(args, "screen", 0):
-        from cosim.tune_screen import format_screen, screen
+        from cosim.experiments.tune_screen import format_screen, screen
 
         try:
             print(format_screen(screen(study, args.screen)))

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from cosim.records import CsvLog
-from cosim.scenario import Scenario
+from cosim.scenario import PROJECT_ROOT, Scenario
 from sumo_net.data import data_dir, verified_file
 from sumo_net.network import Network, load_network
 
@@ -90,7 +90,7 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True,
     """The scenario's SUMO simulation with its taxis cruising and no controller decisions.
 
     Edge speeds are averaged over the samples from ``warmup_s`` on (the network fills first)."""
-    from cosim.demand_source import prepare_demand
+    from cosim.demand.source import prepare_demand
     from cosim.run import resolve_net, routable_network, sumo_setup
     from cosim.world import SumoWorld
 
@@ -162,7 +162,7 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True,
 # scored against the held-out day on the held-out edges.
 
 DAYS = ("D7", "D8", "D9")
-DEFAULT_CALIBRATION_DIR = Path(__file__).resolve().parent.parent / "build" / "calibration"
+DEFAULT_CALIBRATION_DIR = PROJECT_ROOT / "build" / "calibration"
 KNN_CHOICES = (3, 5, 8, 12)
 KNN_OFFSET_M = 50.0  # inverse-distance weights 1 / (d + offset): a neighbour at 0 m is not infinite
 FACTOR_BOUNDS = (0.25, 2.0)

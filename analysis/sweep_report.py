@@ -13,11 +13,26 @@ import csv
 import json
 import math
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
 from analysis.table import crossing
-from cosim.sweep import METRICS, StudyRun, jsonable
+from cosim.schema import METRICS, jsonable
+
+
+class StudyResult(Protocol):
+    """What a sweep did (:class:`cosim.experiments.sweep.StudyRun`): the study (its ``name``,
+    ``tune`` and ``varied()`` keys), one record per grid point (as in study.csv), the folder."""
+
+    study: Any
+    out: Path
+    records: dict[str, dict]
+    wall_s: float
+    executed: int
+
+    def counts(self) -> dict[str, int]: ...
+
 
 PAPER_FLEET_INCREASE_PCT = 20.0  #: the paper: noshare matches proposed with 20 % more taxis
 
@@ -43,15 +58,15 @@ def mean_ci(values) -> tuple[float, float, int, float]:
     return float(a.mean()), float(stats.t.ppf(0.975, n - 1) * s / math.sqrt(n)), n, s
 
 
-def _complete(result: StudyRun) -> list[dict]:
+def _complete(result: StudyResult) -> list[dict]:
     return [r for r in result.records.values() if r["status"] == "complete"]
 
 
-def group_keys(result: StudyRun) -> list[str]:
+def group_keys(result: StudyResult) -> list[str]:
     return [k for k in result.study.varied() if k != "seed"]
 
 
-def groups(result: StudyRun, metrics=METRICS) -> list[dict]:
+def groups(result: StudyResult, metrics=METRICS) -> list[dict]:
     """One row per combination of the varied keys (seed excepted): counts, means, CIs."""
     keys = group_keys(result)
     by: dict[str, list[dict]] = {}
@@ -97,7 +112,7 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
                         for k, v in r.items()})
 
 
-def fleet_report(result: StudyRun) -> tuple[list[dict], str] | None:
+def fleet_report(result: StudyResult) -> tuple[list[dict], str] | None:
     """Answer rate vs fleet (fleet.png) and where each swept policy meets each fixed-fleet one."""
     recs = _complete(result)
     if "fleet.size" not in result.study.varied() or not recs:
@@ -176,7 +191,7 @@ def _fleet_figure(path: Path, swept: dict, fixed: dict, title: str) -> None:
     plt.close(fig)
 
 
-def tune_report(result: StudyRun, metric: str = "answer_rate_pct") -> str:
+def tune_report(result: StudyResult, metric: str = "answer_rate_pct") -> str:
     """The ζ × η grid: tune.csv, tune_best.json, tune_heatmap.png; returns the printed lines."""
     zetas = sorted({r["values"]["planner.zeta"] for r in result.records.values()})
     etas = sorted({r["values"]["planner.eta"] for r in result.records.values()})
@@ -290,7 +305,7 @@ def _heatmap(path: Path, rows: list[dict], zetas, etas, metric: str, best) -> No
     plt.close(fig)
 
 
-def report(result: StudyRun, tune: bool = False) -> str:
+def report(result: StudyResult, tune: bool = False) -> str:
     """Write groups.csv (and the fleet / tuning outputs); return the text to print."""
     c = result.counts()
     n = len(result.records)

@@ -16,9 +16,22 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from cosim.controller import Request
 from cosim.scenario import Scenario
 from sumo_net.network import Network
+
+
+@dataclass(frozen=True)
+class Request:
+    """A passenger request: when, from which junction/edge to which, and whether they share."""
+
+    id: str
+    time_s: float
+    origin: int
+    destination: int
+    origin_edge: int
+    destination_edge: int
+    shares: bool = True
+
 
 MIN_STOP_EDGE_M = 10.0  # a pickup/drop-off edge shorter than this is avoided where possible
 

@@ -27,7 +27,7 @@ def _cpu_s() -> float:
 
 
 def _bare(scenario: Scenario, out: str) -> tuple[float, float, float]:
-    from cosim.calibrate import bare_run
+    from cosim.experiments.calibrate import bare_run
 
     c0 = _cpu_s()
     r = bare_run(scenario, Path(out), sample=False)

@@ -2,9 +2,10 @@
 
 :func:`execute_run` is the dask task. It takes the run's lock, skips the run if its
 ``summary.json`` already says ``complete``, otherwise writes the resolved ``scenario.toml`` into a
-fresh work folder ``<study out>/.sweep/new/<run_id>/`` and starts ``python -m cosim.sweep_child
-WORK_DIR RUN_ID PARENT_PID``, which loads that scenario and calls :func:`cosim.run.run`. When the
-run process has ended, the work folder replaces the run folder (the old one is moved to
+fresh work folder ``<study out>/.sweep/new/<run_id>/`` and starts
+``python -m cosim.experiments.sweep_child WORK_DIR RUN_ID PARENT_PID``, which loads that scenario
+and calls :func:`cosim.run.run`. When the run process has ended, the work folder replaces the run
+folder (the old one is moved to
 ``.sweep/old/`` and then removed), except that a run that is complete under an older model version
 (``outdated``) is replaced only by a finished run (``complete`` or ``check_failed``): a failed or
 interrupted attempt is kept in ``.sweep/failed/<run_id>/`` and the outdated result stays. So a
@@ -252,7 +253,7 @@ def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
         shutil.rmtree(work)
     work.mkdir(parents=True)
     (work / "scenario.toml").write_text(spec["scenario_toml"])
-    cmd = [sys.executable, "-m", "cosim.sweep_child", str(work), run_id, str(os.getpid())]
+    cmd = [sys.executable, "-m", "cosim.experiments.sweep_child", str(work), run_id, str(os.getpid())]
     timeout = float(spec.get("timeout_s") or 0) or None
     t0 = time.perf_counter()
     started_at = time.time()

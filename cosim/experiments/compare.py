@@ -15,6 +15,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from cosim.scenario import Policy, Scenario
+from cosim.schema import METRICS
 
 #: Table I of the paper (one run each): answer rate %, av. wait s, shared orders, shared km,
 #: empty km.
@@ -24,7 +25,6 @@ PAPER_TABLE = {
     "noshare": (72.2, 162.3, 0, None, 1917.0),
     "noshare +20%": (80.4, 148.8, 0, None, 3026.3),
 }
-METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
 
 
 def comparison_scenarios(base: Scenario) -> dict[str, Scenario]:
@@ -89,7 +89,7 @@ def compare(base: Scenario, out: Path, workers: int = 2) -> int:
 
     A run already complete in ``out`` (same scenario, same model version) is not run again: its
     summary is reused and the line says so."""
-    from cosim.sweep_child import read_status, read_summary
+    from cosim.experiments.sweep_child import read_status, read_summary
 
     scenarios = comparison_scenarios(base)
     results: dict[str, tuple] = {}
