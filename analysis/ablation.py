@@ -38,6 +38,7 @@ from analysis.table import (
     mean_ci,
     metric_value,
 )
+from cosim.schema import RunStatus
 
 PAIRED_KEYS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "empty_km")
 
@@ -89,7 +90,7 @@ def load_ladder(study_dir: str | Path) -> list[Rung]:
         run = None
         if (run_dir / "summary.json").is_file():
             run = load_run(run_dir)
-            if run.status != "complete":
+            if run.status != RunStatus.COMPLETE:
                 run = None
         for r in rungs:
             if r not in members:

@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from analysis.network import OBSERVED_CSV, load_network, shortest_walk
+from cosim.schema import RunStatus
 
 SCENARIO = {
     "name": "fake", "net": "", "duration_s": 7200.0, "step_length_s": 1.0, "seed": 1,
@@ -136,7 +137,7 @@ def _toml(sc: dict) -> str:
 
 
 def write_fake_run(root: str | Path, world: FakeWorld, policy: str = "proposed", seed: int = 1,
-                   fleet: int = 100, mode: str = "measured", status: str = "complete",
+                   fleet: int = 100, mode: str = "measured", status: str = RunStatus.COMPLETE,
                    metrics: dict | None = None, plan_ms: tuple[float, float] | None = None,
                    n_requests: int = 120, duration_s: float = 7200.0,
                    skip_files: tuple[str, ...] = (), **changes) -> Path:
@@ -167,7 +168,7 @@ def write_fake_run(root: str | Path, world: FakeWorld, policy: str = "proposed",
                                                           "cancelled": m["cancelled"]},
                "plans": len(plans), "policy": policy, "fleet": fleet, "seed": seed,
                "failed_checks": {"detour": "1 shared riders rode too far"}
-               if status == "check_failed" else {},
+               if status == RunStatus.CHECK_FAILED else {},
                "error": "", "simulated_s": duration_s, "scenario": sc}
     p50, p95 = plan_ms if plan_ms else np.percentile(plans.plan_time_ms, [50, 95])
     timing = {"wall_time_s": 12.5, "setup_time_s": 1.0, "plan_ms_p50": float(p50),

@@ -22,6 +22,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
+from analysis import edge_speeds, mfd
 from analysis.network import (
     OBSERVED_CSV,
     attraction_per_s,
@@ -88,12 +89,9 @@ def _run_label(r: Run) -> str:
 
 # -- MFD fit --------------------------------------------------------------------------------------
 def fit_mfd(accumulation, speed_mps):
-    """cosim's least-squares MFD (:func:`cosim.traveltime.fit_mfd`), failing as a
-    :class:`RunError`."""
-    from cosim.traveltime import fit_mfd as cosim_fit_mfd
-
+    """The least-squares MFD (:func:`analysis.mfd.fit_mfd`), failing as a :class:`RunError`."""
     try:
-        return cosim_fit_mfd(accumulation, speed_mps)
+        return mfd.fit_mfd(accumulation, speed_mps)
     except ValueError as exc:
         raise RunError(str(exc)) from None
 
@@ -378,31 +376,18 @@ def simplified_edge_speeds(runs: Sequence[Run], network_dir=None, observed_csv=N
     if not path.is_file():
         raise MissingInputError(f"{path} not found: the edge-speed figure needs the observed "
                                 "Shenzhen speeds (set SHENZHEN_DATA_DIR)")
-    obs = pd.read_csv(path)
-    need = ["smoothed_edge", "orig_link_ids", "D7_mps", "D8_mps", "D9_mps"]
-    if missing := [c for c in need if c not in obs.columns]:
+    need = edge_speeds.OBSERVED_COLUMNS
+    if missing := [c for c in need if c not in pd.read_csv(path, nrows=0).columns]:
         raise RunError(f"{path} lacks the column(s) {', '.join(missing)}")
     net = load_network(network_dir, "the edge-speed figure")
     speeds = pd.concat([r.read_csv("edge_speeds.csv", "the edge-speed figure") for r in runs])
-    link = speeds.edge.astype(str).str.extract(r"^l(\d+)[fr]$")[0]
-    speeds = speeds.assign(link=pd.to_numeric(link), nv=speeds.vehicles_mean * speeds.speed_mps)
-    per_link = speeds.dropna(subset=["link"]).groupby("link")[["vehicles_mean", "nv"]].sum()
-    per_link = per_link[(per_link.vehicles_mean > 0) & (per_link.nv > 0)]
-    v_link = (per_link.nv / per_link.vehicles_mean).to_dict()
-    lengths = {}
-    for eid, length in zip(net.edge_ids, net.edge_data_length_m, strict=True):
-        if eid.startswith("l") and eid[1:-1].isdigit():
-            lengths[int(eid[1:-1])] = float(length)
-    rows = []
-    for se, ids, d7, d8, d9 in obs[need].itertuples(index=False):
-        num = den = 0.0
-        for k in (int(x) for x in str(ids).split()):
-            if k in v_link:
-                length = lengths.get(k, 1.0)
-                num += length
-                den += length / v_link[k]
-        rows.append((se, float(np.mean([d7, d8, d9])), num / den if den > 0 else math.nan))
-    return pd.DataFrame(rows, columns=["smoothed_edge", "observed_mps", "sumo_mps"])
+    per_edge = speeds.assign(nv=speeds.vehicles_mean * speeds.speed_mps).groupby(
+        "edge", sort=False)[["vehicles_mean", "nv"]].sum()
+    v_link = edge_speeds.link_speeds(per_edge.index.astype(str), per_edge.vehicles_mean,
+                                     per_edge.nv)
+    return edge_speeds.simplified_speeds(
+        edge_speeds.read_observed(path), v_link,
+        edge_speeds.link_lengths(net.edge_ids, net.edge_data_length_m))
 
 
 @_print_style

@@ -18,46 +18,18 @@ from pathlib import Path
 
 import pandas as pd
 
+from cosim.schema import COLUMNS, NUMERIC_COLUMNS, RunStatus
+
 log = logging.getLogger(__name__)
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_RUNS = PROJECT_ROOT / "runs"
-STATUSES = ("running", "complete", "interrupted", "failed", "check_failed")
-
-#: Columns each record must have (a subset of cosim/records.py; extra columns are fine).
-COLUMNS = {
-    "requests.csv": ["request_id", "request_time_s", "status", "match_time_s", "pickup_time_s",
-                     "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "predicted_ride_m",
-                     "direct_distance_m", "detour_ratio"],
-    "plans.csv": ["time_s", "taxi", "request_id", "policy", "backend", "status", "plan_time_ms",
-                  "J", "J_shortest", "length_m", "shortest_length_m", "edges", "applied"],
-    "network.csv": ["time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps",
-                    "taxis_empty", "taxis_one_aboard", "taxis_two_aboard"],
-    "edge_speeds.csv": ["time_s", "edge", "vehicles_mean", "speed_mps"],
-    "taxi_distance.csv": ["taxi", "km_empty", "km_one_aboard", "km_two_aboard"],
-}
-
+#: what summary.json may say
+STATUSES = (RunStatus.RUNNING, RunStatus.COMPLETE, RunStatus.INTERRUPTED, RunStatus.FAILED,
+            RunStatus.CHECK_FAILED)
 
 class RunError(ValueError):
     """A run directory is missing, incomplete or malformed."""
-
-
-#: Columns that hold numbers (empty = not applicable); reading a record refuses anything else.
-NUMERIC_COLUMNS = {
-    "requests.csv": ["request_time_s", "match_time_s", "predicted_pickup_s", "pickup_time_s",
-                     "dropoff_time_s", "wait_s", "ride_distance_m", "predicted_ride_m",
-                     "direct_distance_m", "detour_ratio"],
-    "plans.csv": ["time_s", "plan_time_ms", "probabilities_ms", "solve_ms", "J",
-                  "J_shortest", "objective", "length_m", "shortest_length_m"],
-    "network.csv": ["time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps",
-                    "mfd_speed_mps", "teleports_total", "taxis_empty", "taxis_one_aboard",
-                    "taxis_two_aboard", "requests_waiting", "requests_total", "completed_total",
-                    "cancelled_total", "taxi_km_empty", "taxi_km_one", "taxi_km_two",
-                    "eta_factor"],
-    "edge_speeds.csv": ["time_s", "vehicles_mean", "speed_mps"],
-    "taxi_distance.csv": ["km_empty", "km_one_aboard", "km_two_aboard", "km_total",
-                          "odometer_km"],
-}
 
 
 class RecordError(RunError):
@@ -268,12 +240,13 @@ def find_runs(paths: Iterable[str | Path], include_interrupted: bool = False,
             except RunError as exc:
                 skipped.append((cand, str(exc)))
                 continue
-            if run.status == "complete" or (run.status == "interrupted" and include_interrupted) \
-                    or (run.status == "check_failed" and include_check_failed):
+            if run.status == RunStatus.COMPLETE \
+                    or (run.status == RunStatus.INTERRUPTED and include_interrupted) \
+                    or (run.status == RunStatus.CHECK_FAILED and include_check_failed):
                 runs.append(run)
-            elif run.status == "interrupted":
+            elif run.status == RunStatus.INTERRUPTED:
                 skipped.append((cand, "status interrupted (use --include-interrupted to use it)"))
-            elif run.status == "check_failed":
+            elif run.status == RunStatus.CHECK_FAILED:
                 checks = "; ".join(f"{k}: {v}" for k, v in
                                    (run.summary.get("failed_checks") or {}).items())
                 skipped.append((cand, f"status check_failed ({checks or 'no detail'}; use "

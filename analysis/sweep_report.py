@@ -17,8 +17,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from analysis.table import crossing
-from cosim.schema import METRICS, jsonable
+from analysis.table import crossing, mean_ci
+from cosim.schema import METRICS, RunStatus, jsonable
 
 
 class StudyResult(Protocol):
@@ -40,26 +40,13 @@ PAPER_FLEET_INCREASE_PCT = 20.0  #: the paper: noshare matches proposed with 20 
 def _state(rec: dict) -> str:
     """A record's status, or what is on disk for a point a report-only call found pending."""
     on_disk = rec.get("on_disk") or ""
-    return on_disk if rec["status"] == "pending" and on_disk not in ("", "missing") else \
+    pending = rec["status"] == RunStatus.PENDING
+    return on_disk if pending and on_disk not in ("", RunStatus.MISSING) else \
         rec["status"]
 
 
-def mean_ci(values) -> tuple[float, float, int, float]:
-    """(mean, 95 % CI half-width, n, sample std) of the finite values; NaN where undefined."""
-    a = np.array([float(v) for v in values if v is not None and math.isfinite(float(v))])
-    n = len(a)
-    if n == 0:
-        return math.nan, math.nan, 0, math.nan
-    if n == 1:
-        return float(a[0]), math.nan, 1, math.nan
-    from scipy import stats
-
-    s = float(a.std(ddof=1))
-    return float(a.mean()), float(stats.t.ppf(0.975, n - 1) * s / math.sqrt(n)), n, s
-
-
 def _complete(result: StudyResult) -> list[dict]:
-    return [r for r in result.records.values() if r["status"] == "complete"]
+    return [r for r in result.records.values() if r["status"] == RunStatus.COMPLETE]
 
 
 def group_keys(result: StudyResult) -> list[str]:
@@ -74,12 +61,12 @@ def groups(result: StudyResult, metrics=METRICS) -> list[dict]:
         by.setdefault(json.dumps([r["values"][k] for k in keys]), []).append(r)
     rows = []
     for ident, recs in by.items():
-        done = [r for r in recs if r["status"] == "complete"]
+        done = [r for r in recs if r["status"] == RunStatus.COMPLETE]
         row = {**dict(zip(keys, json.loads(ident), strict=True)), "runs": len(recs),
                "complete": len(done)}
         for m in metrics:
-            mean, half, _, _ = mean_ci(r.get(m) for r in done)
-            row[m], row[f"{m}_ci95"] = mean, half
+            ci = mean_ci([r.get(m) for r in done])
+            row[m], row[f"{m}_ci95"] = ci.mean, ci.half_width
         rows.append(row)
     return rows
 
@@ -123,10 +110,10 @@ def fleet_report(result: StudyResult) -> tuple[list[dict], str] | None:
                          if r["values"].get("policy", "") == pol})
         curves[pol] = []
         for f in fleets:
-            m, h, n, _ = mean_ci(r["answer_rate_pct"] for r in recs
-                                 if r["values"].get("policy", "") == pol
-                                 and r["values"]["fleet.size"] == f)
-            curves[pol].append((f, m, h, n))
+            ci = mean_ci([r["answer_rate_pct"] for r in recs
+                          if r["values"].get("policy", "") == pol
+                          and r["values"]["fleet.size"] == f])
+            curves[pol].append((f, ci.mean, ci.half_width, ci.n))
     swept = {p: c for p, c in curves.items() if len(c) > 1}
     fixed = {p: c[0] for p, c in curves.items() if len(c) == 1}
     matches, lines = [], []
@@ -199,7 +186,7 @@ def tune_report(result: StudyResult, metric: str = "answer_rate_pct") -> str:
     values: dict[str, float | None] = {}
     for rid, r in summaries.items():  # any numeric summary.json field, not only the five metrics
         v = r.get(metric)
-        if v is None and r["status"] == "complete":
+        if v is None and r["status"] == RunStatus.COMPLETE:
             v = _summary_field(Path(r["run_dir"]), metric)
         values[rid] = v
     rows = []
@@ -207,11 +194,12 @@ def tune_report(result: StudyResult, metric: str = "answer_rate_pct") -> str:
         for e in etas:
             recs = [r for r in summaries.values() if r["values"]["planner.zeta"] == z
                     and r["values"]["planner.eta"] == e]
-            done = [r for r in recs if r["status"] == "complete"]
-            m, h, n, s = mean_ci(values[r["run_id"]] for r in done)
+            done = [r for r in recs if r["status"] == RunStatus.COMPLETE]
+            ci = mean_ci([values[r["run_id"]] for r in done])
             vals = [values[r["run_id"]] for r in done if values[r["run_id"]] is not None]
-            rows.append({"zeta": z, "eta": e, "runs": len(recs), "complete": n, metric: m,
-                         "ci95": h, "std": s, "min": min(vals) if vals else math.nan,
+            rows.append({"zeta": z, "eta": e, "runs": len(recs), "complete": ci.n,
+                         metric: ci.mean, "ci95": ci.half_width, "std": ci.sd,
+                         "min": min(vals) if vals else math.nan,
                          "max": max(vals) if vals else math.nan})
     _paired_with_default(rows, summaries, values, metric)
     _write_csv(result.out / "tune.csv", rows)
@@ -252,14 +240,14 @@ def _paired_with_default(rows: list[dict], summaries: dict, values: dict, metric
     (a seed fixes the requests, so the pairing removes the demand's variation)."""
     def by_seed(z, e) -> dict:
         return {r["values"].get("seed", 0): values[r["run_id"]] for r in summaries.values()
-                if r["status"] == "complete" and r["values"]["planner.zeta"] == z
+                if r["status"] == RunStatus.COMPLETE and r["values"]["planner.zeta"] == z
                 and r["values"]["planner.eta"] == e and values[r["run_id"]] is not None}
 
     ref = by_seed(1.0, 0.001)
     for row in rows:
         mine = by_seed(row["zeta"], row["eta"])
-        m, h, _, _ = mean_ci(mine[k] - ref[k] for k in mine.keys() & ref.keys())
-        row["minus_paper_default"], row["minus_paper_default_ci95"] = m, h
+        ci = mean_ci([mine[k] - ref[k] for k in mine.keys() & ref.keys()])
+        row["minus_paper_default"], row["minus_paper_default_ci95"] = ci.mean, ci.half_width
 
 
 def _summary_field(run_dir: Path, name: str):
@@ -310,19 +298,19 @@ def report(result: StudyResult, tune: bool = False) -> str:
     c = result.counts()
     n = len(result.records)
     head = (f"study {result.study.name}: {c.get('complete', 0)}/{n} runs complete"
-            + "".join(f", {k} {v}" for k, v in sorted(c.items()) if k != "complete")
+            + "".join(f", {k} {v}" for k, v in sorted(c.items()) if k != RunStatus.COMPLETE)
             + f"; {result.executed} executed in {result.wall_s:.0f} s; outputs in {result.out}")
     keys = group_keys(result)
     rows = groups(result)
     _write_csv(result.out / "groups.csv", rows)
     parts = [head, "", format_groups(rows, keys), "",
              "mean ± 95 % CI half-width over seeds (Student's t); groups.csv, study.csv"]
-    bad = [r for r in result.records.values() if r["status"] != "complete"]
+    bad = [r for r in result.records.values() if r["status"] != RunStatus.COMPLETE]
     for r in bad[:10]:
         parts.append(f"  {_state(r):<12} {r['run_id']}  {r['overrides']}  {r['error']}")
     if len(bad) > 10:
         parts.append(f"  … and {len(bad) - 10} more not complete (study.csv)")
-    if any(_state(r) == "outdated" for r in bad):
+    if any(_state(r) == RunStatus.OUTDATED for r in bad):
         parts.append("  outdated: complete, but simulated by an older model version "
                      "(cosim.MODEL_VERSION); running the study redoes them")
     fleet = fleet_report(result)

@@ -20,6 +20,7 @@ import numpy as np
 from scipy import stats
 
 from analysis.runs import Run, RunError, flatten, is_recording_field, later_fields
+from cosim.schema import RunStatus
 
 #: Table I of the paper (one run each; copied from SPEC.md): answer rate %, average waiting
 #: time s, shared orders, total shared distance km, total empty distance km.
@@ -218,8 +219,8 @@ def build_table(runs: Sequence[Run], by_variant: bool = True) -> list[TableRow]:
             values={m.key: mean_ci([metric_value(r, m) for r in members]) for m in METRICS},
             # the paper ran each policy at fleet 100, and noshare also at +20 %; no other fleet
             paper=PAPER_TABLE.get(label) if fleet == base or label != policy else None,
-            includes_interrupted=any(r.status == "interrupted" for r in members),
-            includes_check_failed=any(r.status == "check_failed" for r in members),
+            includes_interrupted=any(r.status == RunStatus.INTERRUPTED for r in members),
+            includes_check_failed=any(r.status == RunStatus.CHECK_FAILED for r in members),
             by_seed={m.key: _by_seed(members, m) for m in DIFFERENCE_METRICS},
             variant_fields=fields))
     rows.sort(key=lambda t: (t.variant, POLICY_ORDER.get(t.policy, 9), t.fleet))
@@ -292,10 +293,10 @@ def comparability_notes(runs: Sequence[Run]) -> list[str]:
     if any(d != (400.0, 800.0, 400.0) for d in demands):
         notes.append("demand " + "; ".join("/".join(f"{x:g}" for x in d) for d in demands)
                      + " requests per hour (paper 400/800/400)")
-    if any(r.status == "interrupted" for r in runs):
+    if any(r.status == RunStatus.INTERRUPTED for r in runs):
         notes.append("* the row includes interrupted runs (partial durations)")
     for r in runs:
-        if r.status == "check_failed":
+        if r.status == RunStatus.CHECK_FAILED:
             checks = "; ".join(f"{k}: {v}" for k, v in (r.summary.get("failed_checks") or {}).items())
             notes.append(f"! the row includes {r.run_id}, which failed an end-of-run check "
                          f"({checks or 'no detail'})")

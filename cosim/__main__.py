@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from cosim.scenario import DEFAULT_SCENARIO, Policy, ScenarioError, load_scenario
+from cosim.schema import RunStatus
 from sumo_net.cli import ArgumentParser
 
 
@@ -197,11 +198,11 @@ def _run(args, scenario, out) -> int:
         print(f"answer rate {s['answer_rate_pct']:.1f} %  avg wait {s['avg_wait_s']:.1f} s  "
               f"shared orders {s['shared_orders']}  shared {s['shared_km']:.1f} km  "
               f"empty {s['empty_km']:.1f} km  ({s['requests']} requests)")
-    if result.status == "failed":
+    if result.status == RunStatus.FAILED:
         lines = [ln for ln in str(s.get("error", "")).splitlines() if ln.strip()]
         print(f"error: the run failed: {lines[-1].strip() if lines else 'no detail'} "
               f"(traceback in {result.run_dir / 'summary.json'})", file=sys.stderr)
-    return 0 if result.status == "complete" else 1
+    return 0 if result.status == RunStatus.COMPLETE else 1
 
 
 def _input_notes(summary: dict) -> list[str]:
@@ -286,8 +287,8 @@ def _calibrate(scenario, out: Path, volumes: str, as_json: bool) -> int:
 def _fit_mfd(run_dirs: list[Path]) -> int:
     import pandas as pd
 
+    from analysis.mfd import fit_mfd
     from analysis.runs import read_record
-    from cosim.traveltime import fit_mfd
 
     frames = []
     cols = ["accumulation_veh", "space_mean_speed_mps"]

@@ -46,6 +46,7 @@ from cosim.scenario import (
     scenario_to_dict,
     scenario_to_toml,
 )
+from cosim.schema import RunStatus
 from cosim.world import (
     MESO_OPTIONS,
     SumoMesoWorld,
@@ -285,7 +286,7 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
     controller ready to step."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "scenario.toml").write_text(scenario_to_toml(scenario))
-    _write_json(run_dir / "summary.json", {"status": "running", "model_version": MODEL_VERSION,
+    _write_json(run_dir / "summary.json", {"status": RunStatus.RUNNING, "model_version": MODEL_VERSION,
                                            "scenario": scenario_to_dict(scenario)})
     graph = RoadGraph(net)
     planner = None
@@ -412,7 +413,7 @@ def run_lock(run_dir: Path):
             raise RunRefused(f"run folder {run_dir} is in use by another run ({LOCK_FILE} is "
                              "locked); nothing was written") from None
         state = _existing_state(run_dir)  # again, now that no one else can change it
-        if state == "complete":
+        if state == RunStatus.COMPLETE:
             raise RunRefused(f"run folder {run_dir} holds a complete run, which is never "
                              "overwritten: refused; move it away or change the scenario "
                              "(e.g. --set name=NEW) to run it again")
@@ -452,7 +453,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
                 screenshot: Path | None = None) -> RunResult:
 
     t_setup = time.perf_counter()
-    header = {"status": "running", "model_version": MODEL_VERSION,
+    header = {"status": RunStatus.RUNNING, "model_version": MODEL_VERSION,
               "scenario": scenario_to_dict(scenario)}
     controller = None
     component = None
@@ -471,7 +472,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
         else:
             _close_stray_sumo()
         interrupted = isinstance(exc, KeyboardInterrupt | RunInterrupted)
-        status = "interrupted" if interrupted else "failed"
+        status = RunStatus.INTERRUPTED if interrupted else RunStatus.FAILED
         error = "".join(traceback.format_exception(exc))
         summary = {**header, "status": status, "phase": "setup", "error": error}
         _write_final_summary(run_dir, summary)
@@ -479,7 +480,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
             return RunResult(run_dir, status, summary)
         raise
     setup_s = time.perf_counter() - t_setup
-    status, error, failed = "complete", "", {}
+    status, error, failed = RunStatus.COMPLETE, "", {}
     t0 = time.perf_counter()
     bar = None
     try:
@@ -500,13 +501,13 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
         controller.finish()
         failed = run_checks(controller, scenario)
         if failed:
-            status = "check_failed"
+            status = RunStatus.CHECK_FAILED
             log.error("run %s failed its checks: %s", run_dir.name, failed)
     except (KeyboardInterrupt, RunInterrupted):
-        status = "interrupted"
+        status = RunStatus.INTERRUPTED
         _finish_quietly(controller)
     except Exception as exc:
-        status, error = "failed", "".join(traceback.format_exception(exc))
+        status, error = RunStatus.FAILED, "".join(traceback.format_exception(exc))
         log.error("run %s failed: %s", run_dir.name, exc)
         _finish_quietly(controller)
     finally:
@@ -522,7 +523,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
     except Exception as exc:  # the outputs could not be written (disk full, ...)
         log.error("run %s: writing its outputs failed: %s", run_dir.name, exc)
         controller.world.close()
-        summary = {**header, "status": "failed", "phase": "writing",
+        summary = {**header, "status": RunStatus.FAILED, "phase": "writing",
                    "error": error + "".join(traceback.format_exception(exc))}
         _write_final_summary(run_dir, summary)
     return RunResult(run_dir, str(summary["status"]), summary)
@@ -613,7 +614,7 @@ def _write_taxi_distance(run_dir: Path, controller: Controller) -> None:
 
 def _write_json(path: Path, obj: dict) -> None:
     text = json.dumps(_finite(obj), indent=2, default=_json_default, allow_nan=False)
-    if obj.get("status") == "running":  # room for an in-place "failed" should the disk fill up
+    if obj.get("status") == RunStatus.RUNNING:  # room for an in-place "failed" should the disk fill up
         text += " " * max(0, SUMMARY_ROOM - len(text.encode()))
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(text)

@@ -4,6 +4,37 @@ imports nothing of cosim (``analysis`` may import it and nothing else of cosim).
 from __future__ import annotations
 
 import math
+from enum import StrEnum
+
+#: Columns each record must have (a subset of what cosim writes; extra columns are fine).
+COLUMNS = {
+    "requests.csv": ["request_id", "request_time_s", "status", "match_time_s", "pickup_time_s",
+                     "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "predicted_ride_m",
+                     "direct_distance_m", "detour_ratio"],
+    "plans.csv": ["time_s", "taxi", "request_id", "policy", "backend", "status", "plan_time_ms",
+                  "J", "J_shortest", "length_m", "shortest_length_m", "edges", "applied"],
+    "network.csv": ["time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps",
+                    "taxis_empty", "taxis_one_aboard", "taxis_two_aboard"],
+    "edge_speeds.csv": ["time_s", "edge", "vehicles_mean", "speed_mps"],
+    "taxi_distance.csv": ["taxi", "km_empty", "km_one_aboard", "km_two_aboard"],
+}
+
+#: Columns that hold numbers (empty = not applicable); reading a record refuses anything else.
+NUMERIC_COLUMNS = {
+    "requests.csv": ["request_time_s", "match_time_s", "predicted_pickup_s", "pickup_time_s",
+                     "dropoff_time_s", "wait_s", "ride_distance_m", "predicted_ride_m",
+                     "direct_distance_m", "detour_ratio"],
+    "plans.csv": ["time_s", "plan_time_ms", "probabilities_ms", "solve_ms", "J",
+                  "J_shortest", "objective", "length_m", "shortest_length_m"],
+    "network.csv": ["time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps",
+                    "mfd_speed_mps", "teleports_total", "taxis_empty", "taxis_one_aboard",
+                    "taxis_two_aboard", "requests_waiting", "requests_total", "completed_total",
+                    "cancelled_total", "taxi_km_empty", "taxi_km_one", "taxi_km_two",
+                    "eta_factor"],
+    "edge_speeds.csv": ["time_s", "vehicles_mean", "speed_mps"],
+    "taxi_distance.csv": ["km_empty", "km_one_aboard", "km_two_aboard", "km_total",
+                          "odometer_km"],
+}
 
 #: the paper's five metrics, as summary.json names them
 METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
@@ -18,3 +49,18 @@ def jsonable(o):
     if isinstance(o, float) and not math.isfinite(o):
         return None
     return o
+
+
+class RunStatus(StrEnum):
+    """A run's ``status`` in summary.json (the first five) and in a sweep's study.csv (all)."""
+
+    RUNNING = "running"  #: still stepping, or killed without a word
+    COMPLETE = "complete"
+    INTERRUPTED = "interrupted"  #: Ctrl-C / SIGTERM; what it wrote is kept
+    FAILED = "failed"  #: an exception (traceback in ``error``)
+    CHECK_FAILED = "check_failed"  #: an end-of-run invariant did not hold
+    PENDING = "pending"  #: a sweep point not run yet
+    TIMEOUT = "timeout"  #: the sweep stopped it after ``timeout_s``
+    LOST = "lost"  #: its dask worker died
+    MISSING = "missing"  #: no summary.json where the run should be
+    OUTDATED = "outdated"  #: complete under an older cosim.MODEL_VERSION

@@ -282,7 +282,8 @@ def test_report_cli_without_runs(tmp_path, capsys):
 
 
 def test_analysis_never_imports_sumo_or_cosim(tmp_path):
-    """Loading every module and drawing the route map (which uses planner) pulls in no SUMO."""
+    """Loading every module and drawing the route map (which uses planner) pulls in no SUMO, and
+    of cosim only its plain run-file schema."""
     code = (
         "import sys\n"
         "import analysis.__main__, analysis.report, analysis.mfdcompare\n"
@@ -292,7 +293,8 @@ def test_analysis_never_imports_sumo_or_cosim(tmp_path):
         f"figures.plot_route_map(run, {str(tmp_path / 'fig')!r}, w.network_dir, w.demand_dir)\n"
         "assert 'planner' in sys.modules\n"
         "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
-        "{'cosim', 'libsumo', 'sumolib', 'traci'})\n"
+        "{'cosim', 'libsumo', 'sumolib', 'traci'} and m not in {'cosim', 'cosim.schema'})\n"
+        "assert 'cosim.schema' in sys.modules\n"
         "assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parent.parent)
 

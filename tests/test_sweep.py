@@ -9,7 +9,7 @@ import time
 import psutil
 import pytest
 
-from analysis.sweep_report import mean_ci, report
+from analysis.sweep_report import report
 from analysis.table import crossing
 from cosim import MODEL_VERSION
 from cosim.__main__ import main as cli
@@ -361,10 +361,7 @@ seed = [1, 2, 3]
     assert "already at its smallest fleet, 100 taxis" in text
 
 
-def test_mean_ci_and_crossing():
-    m, h, n, s = mean_ci([1.0, 2.0, 3.0, None, float("nan")])
-    assert (m, n) == (2.0, 3) and h == pytest.approx(4.303 * 1.0 / 3 ** 0.5, rel=1e-3)
-    assert mean_ci([5.0])[:3][2] == 1
+def test_crossing():
     assert crossing([100, 110], [70.0, 80.0], 75.0) == pytest.approx(105.0)
     assert crossing([100, 110], [70.0, 80.0], 90.0) is None
     assert crossing([100, 110], [70.0, 80.0], 60.0) == 100.0

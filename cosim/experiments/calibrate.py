@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from analysis.edge_speeds import link_lengths, link_speeds, read_observed, simplified_speeds
 from cosim.records import CsvLog
 from cosim.scenario import PROJECT_ROOT, Scenario
 from sumo_net.data import data_dir, verified_file
@@ -31,42 +32,17 @@ OBSERVED_CSV = "sz_smoothed_edge_speeds_5to8h.csv"
 
 def observed_speeds(directory: Path | None = None) -> pd.DataFrame:
     """smoothed_edge, links (list of 1-based LINKS.mat rows), observed_mps (mean of 3 days)."""
-    path = verified_file(OBSERVED_CSV, data_dir(directory))
-    df = pd.read_csv(path)
-    df["links"] = df["orig_link_ids"].astype(str).str.split().apply(lambda xs: [int(x) for x in xs])
-    df["observed_mps"] = df[["D7_mps", "D8_mps", "D9_mps"]].mean(axis=1)
-    return df[["smoothed_edge", "links", "observed_mps"]]
+    return read_observed(verified_file(OBSERVED_CSV, data_dir(directory)))
 
 
 def simplified_edge_speeds(net: Network, vehicles: np.ndarray, vehicle_speed: np.ndarray,
                            observed: pd.DataFrame) -> pd.DataFrame:
-    """SUMO speed per simplified edge beside the observed one.
+    """SUMO speed per simplified edge beside the observed one (:mod:`analysis.edge_speeds`).
 
     ``vehicles[e]`` and ``vehicle_speed[e]`` are Σ n and Σ n·v over the samples of edge e.
     """
-    link_n: dict[int, float] = {}
-    link_nv: dict[int, float] = {}
-    for e, eid in enumerate(net.edge_ids):
-        if not (eid.startswith("l") and eid[-1] in "fr" and eid[1:-1].isdigit()):
-            continue
-        k = int(eid[1:-1])
-        link_n[k] = link_n.get(k, 0.0) + vehicles[e]
-        link_nv[k] = link_nv.get(k, 0.0) + vehicle_speed[e]
-    lengths = {}
-    if net.edge_data_length_m is not None:
-        for e, eid in enumerate(net.edge_ids):
-            lengths[int(eid[1:-1])] = float(net.edge_data_length_m[e])
-    rows = []
-    for se, links, obs in observed.itertuples(index=False):
-        num = den = 0.0
-        for k in links:
-            n = link_n.get(k, 0.0)
-            if n > 0 and link_nv[k] > 0:
-                length = lengths.get(k, 1.0)
-                num += length
-                den += length / (link_nv[k] / n)
-        rows.append((se, obs, num / den if den > 0 else np.nan))
-    return pd.DataFrame(rows, columns=["smoothed_edge", "observed_mps", "sumo_mps"])
+    return simplified_speeds(observed, link_speeds(net.edge_ids, vehicles, vehicle_speed),
+                             link_lengths(net.edge_ids, net.edge_data_length_m))
 
 
 @dataclass(frozen=True)

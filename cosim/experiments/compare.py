@@ -14,17 +14,9 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from analysis.table import PAPER_TABLE
 from cosim.scenario import Policy, Scenario
-from cosim.schema import METRICS
-
-#: Table I of the paper (one run each): answer rate %, av. wait s, shared orders, shared km,
-#: empty km.
-PAPER_TABLE = {
-    "proposed": (81.4, 151.3, 656, 865.6, 1772.8),
-    "shortest": (80.0, 153.8, 614, 771.9, 1845.1),
-    "noshare": (72.2, 162.3, 0, None, 1917.0),
-    "noshare +20%": (80.4, 148.8, 0, None, 3026.3),
-}
+from cosim.schema import METRICS, RunStatus
 
 
 def comparison_scenarios(base: Scenario) -> dict[str, Scenario]:
@@ -97,8 +89,8 @@ def compare(base: Scenario, out: Path, workers: int = 2) -> int:
     todo = {}
     for name, s in scenarios.items():
         run_dir = Path(out) / s.run_id()
-        if read_status(run_dir) == "complete":
-            results[name] = (run_dir, "complete", read_summary(run_dir))
+        if read_status(run_dir) == RunStatus.COMPLETE:
+            results[name] = (run_dir, RunStatus.COMPLETE, read_summary(run_dir))
             print(f"[{0:7.0f} s] {name}: complete already, reused {run_dir}", flush=True)
         else:
             todo[name] = s
@@ -124,7 +116,7 @@ def compare(base: Scenario, out: Path, workers: int = 2) -> int:
     for name in scenarios:
         run_dir, status, _ = results[name]
         print(f"{name:<14} {status:<12} {run_dir or ''}")
-    bad = [n for n in scenarios if results[n][1] != "complete"]
+    bad = [n for n in scenarios if results[n][1] != RunStatus.COMPLETE]
     if bad:
         print(f"not complete: {', '.join(bad)}", file=sys.stderr)
     print()

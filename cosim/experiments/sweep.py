@@ -158,7 +158,7 @@ from cosim.scenario import (
     scenario_to_toml,
     valid_name,
 )
-from cosim.schema import METRICS, jsonable
+from cosim.schema import METRICS, RunStatus, jsonable
 
 log = logging.getLogger(__name__)
 
@@ -166,7 +166,7 @@ STUDY_FIELDS = ("name", "description", "scenario", "retries", "timeout_s", "set"
 TUNE_FIELDS = ("metric",)
 RUNG_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9 _.+=,()-]{0,59}")
 PATH_KEYS = ("net", "demand.trips_csv")  #: relative values are relative to the study file
-RETRY_STATUSES = ("failed", "interrupted", "timeout", "lost")
+RETRY_STATUSES = (RunStatus.FAILED, RunStatus.INTERRUPTED, RunStatus.TIMEOUT, RunStatus.LOST)
 MINUTES_PER_3H_RUN = 5.5  #: rough CPU cost of one default run, for --dry-run's estimate
 TUNE_KEYS = ("planner.zeta", "planner.eta")
 #: the numeric summary.json fields a tuning may maximise (cosim.run.summarise)
@@ -240,7 +240,7 @@ class StudyRun:
 
     @property
     def all_complete(self) -> bool:
-        return all(r["status"] == "complete" for r in self.records.values())
+        return all(r["status"] == RunStatus.COMPLETE for r in self.records.values())
 
 
 # ----------------------------------------------------------------------------- the study file
@@ -517,12 +517,13 @@ def _record(study: Study, p: Point, out: Path) -> dict:
     run_dir = out / p.run_id
     summary = read_summary(run_dir)
     status = read_status(run_dir)
-    rec = {"run_id": p.run_id, "status": "complete" if status == "complete" else "pending",
+    rec = {"run_id": p.run_id,
+           "status": RunStatus.COMPLETE if status == RunStatus.COMPLETE else RunStatus.PENDING,
            "on_disk": status, "attempts": 0,
            "values": {k: field_value(p.scenario, k) for k in study.keys},
            "overrides": p.label(), "error": error_line(str(summary.get("error") or "")),
            "wall_s": None, "cpu_s": None, "host": "", "run_dir": str(run_dir)}
-    if status == "complete":  # how the earlier sweep ran it
+    if status == RunStatus.COMPLETE:  # how the earlier sweep ran it
         try:
             info = json.loads((run_dir / "sweep.json").read_text())
             rec.update(wall_s=info.get("wall_s"), cpu_s=info.get("cpu_s"),
@@ -580,7 +581,7 @@ def run_study(study: Study, out: Path | None = None, scheduler: str | None = Non
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.toml").write_text(study.text)
     result = StudyRun(study, out, {p.run_id: _record(study, p, out) for p in study.points})
-    todo = [p for p in study.points if result.records[p.run_id]["status"] != "complete"]
+    todo = [p for p in study.points if result.records[p.run_id]["status"] != RunStatus.COMPLETE]
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -639,13 +640,13 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
             try:
                 res = fut.result()
             except Exception as exc:  # the task itself failed: lost workers, a lock timeout
-                res = {"status": "lost", "error": "".join(traceback.format_exception(exc)),
+                res = {"status": RunStatus.LOST, "error": "".join(traceback.format_exception(exc)),
                        "attempts": read_attempts(result.out / p.run_id), "wall_s": None,
                        "host": "", "summary": {}, "skipped": False}
             result.executed += 0 if res.get("skipped") else 1
             # metrics of finished runs only: an interrupted or failed run's are partial
-            summary = (res.get("summary") or {}) if res["status"] in ("complete", "check_failed") \
-                else {}
+            finished = res["status"] in (RunStatus.COMPLETE, RunStatus.CHECK_FAILED)
+            summary = (res.get("summary") or {}) if finished else {}
             rec.update(status=res["status"], attempts=res["attempts"], host=res.get("host", ""),
                        wall_s=res.get("wall_s"), cpu_s=res.get("cpu_s"),
                        error=error_line(res.get("error", "")),
@@ -668,7 +669,7 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
         for rec in result.records.values():
             if rec["status"] in ("queued", "retrying"):
                 rec["attempts"] = read_attempts(Path(rec["run_dir"]))
-                rec["status"] = "interrupted" if rec["attempts"] else "pending"
+                rec["status"] = RunStatus.INTERRUPTED if rec["attempts"] else RunStatus.PENDING
                 rec["error"] = "sweep interrupted (Ctrl-C)"
         raise
 
@@ -761,14 +762,14 @@ def dry_run(study: Study, out: Path, workers: int) -> str:
     cost_min = 0.0
     for p in study.points:
         state = read_status(out / p.run_id)
-        if state == "running":
-            state = "running" if _locked(sweep_dir(out / p.run_id) / f"{p.run_id}.lock") \
+        if state == RunStatus.RUNNING:
+            state = RunStatus.RUNNING if _locked(sweep_dir(out / p.run_id) / f"{p.run_id}.lock") \
                 else "dead"
         states[state] = states.get(state, 0) + 1
-        if state != "complete":
+        if state != RunStatus.COMPLETE:
             cost_min += MINUTES_PER_3H_RUN * p.scenario.duration_s / 10800.0
         lines.append(f"{state:<12} {p.run_id:<{width}}  {p.label()}")
-    todo = len(study.points) - states.get("complete", 0)
+    todo = len(study.points) - states.get(RunStatus.COMPLETE, 0)
     lines += ["", "on disk: " + ", ".join(f"{k} {v}" for k, v in sorted(states.items())),
               f"complete {states.get('complete', 0)} of {len(study.points)}; to run {todo}",
               *_stale_note(study, out),

@@ -43,8 +43,9 @@ import traceback
 from pathlib import Path
 
 from cosim import MODEL_VERSION
+from cosim.schema import RunStatus
 
-FINAL = ("complete", "check_failed", "failed", "interrupted")
+FINAL = (RunStatus.COMPLETE, RunStatus.CHECK_FAILED, RunStatus.FAILED, RunStatus.INTERRUPTED)
 FAULT_ENV = "COSIM_SWEEP_TEST_FAULT"
 LOCK_WAIT_S = 600.0  # how long a task waits for an orphaned copy of its run to finish
 
@@ -58,14 +59,14 @@ def read_status(run_dir: Path) -> str:
     ``outdated`` if it is complete but simulated by another :data:`cosim.MODEL_VERSION`."""
     path = run_dir / "summary.json"
     if not path.is_file():
-        return "missing"
+        return RunStatus.MISSING
     try:
         summary = json.loads(path.read_text())
     except (OSError, ValueError):
         return "unreadable"
     status = str(summary.get("status", "unreadable"))
-    if status == "complete" and summary.get("model_version", 1) != MODEL_VERSION:
-        return "outdated"
+    if status == RunStatus.COMPLETE and summary.get("model_version", 1) != MODEL_VERSION:
+        return RunStatus.OUTDATED
     return status
 
 
@@ -197,8 +198,9 @@ def _install(run_dir: Path, work: Path, status: str,
                 reason = f"{run_dir} is in use by another run ({LOCK_FILE}); left alone"
         if reason:
             _replace_dir(aside, work, meta / "old" / f"{run_dir.name}.failed")
-            return "failed", "", f"{reason}; this attempt is in {aside}"
-        if read_status(run_dir) == "outdated" and status not in ("complete", "check_failed"):
+            return RunStatus.FAILED, "", f"{reason}; this attempt is in {aside}"
+        if read_status(run_dir) == RunStatus.OUTDATED \
+                and status not in (RunStatus.COMPLETE, RunStatus.CHECK_FAILED):
             _replace_dir(aside, work, meta / "old" / f"{run_dir.name}.failed")
             return status, (f"{run_dir} (complete under an older model version) was kept; this "
                             f"attempt is in {aside}"), ""
@@ -220,20 +222,20 @@ def execute_run(spec: dict) -> dict:
     meta = sweep_dir(run_dir)
     with _run_lock(meta / f"{run_id}.lock") as fd:
         host = os.uname().nodename
-        if read_status(run_dir) == "complete":
-            return {"run_id": run_id, "status": "complete", "error": "", "skipped": True,
+        if read_status(run_dir) == RunStatus.COMPLETE:
+            return {"run_id": run_id, "status": RunStatus.COMPLETE, "error": "", "skipped": True,
                     "attempts": read_attempts(run_dir), "wall_s": 0.0, "host": host,
                     "summary": read_summary(run_dir)}
         from cosim.run import LOCK_FILE
 
         if run_dir.exists() and not _is_run_folder(run_dir):
-            return {"run_id": run_id, "status": "failed", "skipped": True, "host": host,
+            return {"run_id": run_id, "status": RunStatus.FAILED, "skipped": True, "host": host,
                     "error": f"{run_dir} exists and is not a run folder (no summary.json or "
                              "scenario.toml): left alone; move it away",
                     "attempts": read_attempts(run_dir), "wall_s": 0.0, "summary": {}}
         held = _try_lock(run_dir / LOCK_FILE) if run_dir.exists() else None
         if run_dir.exists() and held is None:
-            return {"run_id": run_id, "status": "failed", "skipped": True, "host": host,
+            return {"run_id": run_id, "status": RunStatus.FAILED, "skipped": True, "host": host,
                     "error": f"{run_dir} is in use by another run ({LOCK_FILE} is locked): "
                              "left alone", "attempts": read_attempts(run_dir), "wall_s": 0.0,
                     "summary": {}}
@@ -279,17 +281,17 @@ def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
     wall = time.perf_counter() - t0
     cpu = _children_cpu_s() - cpu0  # one task at a time per worker: this run's CPU time
     summary = read_summary(work)
-    status = str(summary.get("status", "missing"))
+    status = str(summary.get("status", RunStatus.MISSING))
     error = str(summary.get("error") or "")
     if status not in FINAL:  # the process died without writing its end: record why
         tail = _log_tail(work / "sweep.log")
         error = f"run process {_describe_exit(rc)} (summary.json said {status!r})\n{tail}"
-        status = "failed"
+        status = RunStatus.FAILED
         summary = {**summary, "status": status, "error": error}
         _write_json(work / "summary.json", summary)
     if timed_out:
         error = f"{error}\ntimed out after {timeout:g} s (study timeout_s)".strip()
-        status = "timeout"
+        status = RunStatus.TIMEOUT
     _write_json(work / "sweep.json", {"run_id": run_id, "status": status,
                                       "attempt": attempts, "wall_s": wall, "cpu_s": cpu,
                                          "host": host, "exit": _describe_exit(rc),
@@ -341,7 +343,7 @@ def _test_fault(run_dir: Path, parent_pid: int) -> None:
     except FileExistsError:
         return  # the fault has happened already, in another run
     if kind == "kill-run":
-        _write_json(run_dir / "summary.json", {"status": "running"})
+        _write_json(run_dir / "summary.json", {"status": RunStatus.RUNNING})
         os.kill(os.getpid(), signal.SIGKILL)
     elif kind == "kill-worker":
         os.kill(parent_pid, signal.SIGKILL)
@@ -366,14 +368,14 @@ def main(argv: list[str]) -> int:
             raise RuntimeError(f"the resolved scenario reloads as run {scenario.run_id()}, "
                                f"not {run_id}")
         result = run(scenario, run_dir.parent, progress=False, run_dir=run_dir)
-        return 0 if result.status == "complete" else 1
+        return 0 if result.status == RunStatus.COMPLETE else 1
     except BaseException as exc:  # noqa: BLE001 - anything before run()'s own handler
         from cosim.scenario import scenario_to_dict
 
         interrupted = (isinstance(exc, KeyboardInterrupt | Terminated)
                        or type(exc).__name__ == "RunInterrupted")
         _write_json(run_dir / "summary.json", {
-            "status": "interrupted" if interrupted else "failed",
+            "status": RunStatus.INTERRUPTED if interrupted else RunStatus.FAILED,
             "error": "".join(traceback.format_exception(exc)),
             "scenario": scenario_to_dict(scenario) if scenario is not None else None})
         return 1

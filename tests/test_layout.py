@@ -1,0 +1,129 @@
+"""The code's rooms (README: Layout): every module imports, analysis reads cosim only through
+its run-file schema, and no cosim module imports itself back through others."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("sumo_net", "cosim", "planner", "analysis")
+#: the one cosim module analysis may import: plain names of the run files, columns, statuses
+ANALYSIS_MAY_IMPORT = {"cosim", "cosim.schema"}
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def all_modules() -> dict[str, Path]:
+    return {module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))}
+
+
+def imports_of(name: str, path: Path, known: set[str]) -> set[str]:
+    """The project modules ``name`` imports anywhere in its file (functions included), with the
+    packages Python imports on the way (``a.b.c`` imports ``a`` and ``a.b`` first) other than
+    the module's own."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*up, base] if base else up)
+            # `from pkg import sub` imports the submodule pkg.sub
+            targets = [base] + [f"{base}.{a.name}" for a in node.names]
+        else:
+            continue
+        for t in targets:
+            parts = t.split(".")
+            found.update(m for i in range(1, len(parts) + 1)
+                         if (m := ".".join(parts[:i])) in known)
+    # a module's own packages are imported before it anyway (and may import it: __init__.py)
+    own = {".".join(name.split(".")[:i]) for i in range(1, name.count(".") + 2)}
+    return found - own
+
+
+def import_graph() -> dict[str, set[str]]:
+    mods = all_modules()
+    return {name: imports_of(name, path, set(mods)) for name, path in mods.items()}
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle per strongly connected group of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                found.append(sorted(group))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_graph_walk_sees_imports_and_cycles():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert cycles(graph) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+    mods = all_modules()
+    got = imports_of("cosim.experiments.sweep", mods["cosim.experiments.sweep"], set(mods))
+    assert {"cosim.scenario", "cosim.experiments.sweep_child", "analysis.sweep_report",
+            "cosim.schema", "analysis"} <= got
+    assert "cosim.experiments" not in got  # its own package
+
+
+@pytest.mark.parametrize("name", sorted(all_modules()))
+def test_every_module_imports(name):
+    importlib.import_module(name)
+
+
+def test_analysis_reads_cosim_only_through_the_schema():
+    graph = import_graph()
+    bad = {m: sorted(d for d in deps if d.split(".")[0] == "cosim" and d not in ANALYSIS_MAY_IMPORT)
+           for m, deps in graph.items() if m.split(".")[0] == "analysis"}
+    assert {m: d for m, d in bad.items() if d} == {}
+
+
+def test_no_import_cycle_among_cosim_modules():
+    graph = import_graph()
+    cosim = {m: {d for d in deps if d.startswith("cosim")} for m, deps in graph.items()
+             if m.startswith("cosim")}
+    assert cycles(cosim) == []
+
+
+def test_the_schema_module_is_plain():
+    graph = import_graph()
+    assert graph["cosim.schema"] == set()
+    assert graph["cosim"] == set()
