@@ -4,18 +4,19 @@ One call of :meth:`Controller.step` does, in this order:
 
 1. read state      taxi positions, odometers, who boarded and who arrived (SUMO snapshot);
 2. inject          requests whose time has come become SUMO persons with a taxi ride;
-3. match (FCFS)    each waiting request, oldest first: nearest empty taxi (by travel time)
-                   within T_w, else the nearest partially occupied taxi that keeps both riders
-                   within α (``matching.detour_rule``: rider A's whole ride ≤ α × A's direct
-                   distance, or A's ride from here ≤ α × A's shortest distance from here;
-                   B's ride ≤ α × B's direct distance), else it waits; after T_m it cancels;
+3. match (FCFS)    :func:`cosim.matching.match` decides on plain data (the pool, where every
+                   taxi is, who is empty or partial): each waiting request, oldest first:
+                   nearest empty taxi (by travel time) within T_w, else the nearest partially
+                   occupied taxi that keeps both riders within α (``matching.detour_rule``),
+                   else it waits; after T_m it cancels. The decisions (values) are then
+                   applied in their order: bookings, and dispatches and routes to the world;
 4. plan            every taxi that just picked up its first passenger gets its route to that
                    passenger's destination (planner for ``proposed`` and ``proposed-aware``,
                    within ``planner.budget_factor`` × the rider's direct distance; shortest
                    path otherwise); ``proposed-aware`` also plans every partially occupied
                    taxi again every ``planner.replan_interval_s`` (plans.csv ``kind``);
-5. apply           dispatches and routes go to SUMO (a refused route falls back to the
-                   shortest path and the refusal is recorded);
+5. apply           routes go to SUMO (a refused route falls back to the shortest path and
+                   the refusal is recorded);
 6. advance SUMO    one step;
 7. record          distances by occupancy every step, network and edge figures every interval.
 """
@@ -27,11 +28,23 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import NamedTuple
 
 import numpy as np
 
 from cosim.demand.source import Request
+from cosim.matching import (
+    AssignEmpty,
+    Cancel,
+    Decision,
+    Fleet,
+    MatchParams,
+    PartialChecked,
+    PartialStage,
+    Pool,
+    Rider,
+    Waiting,
+    match,
+)
 from cosim.records import CsvLog, PositionLog
 from cosim.routing import RoadGraph
 from cosim.scenario import PLANNING_POLICIES, DetourRule, Policy, Scenario
@@ -81,36 +94,6 @@ class Trip:
     # the partial-taxi stage at the last step it had a partial taxi to check (else all zero)
     partial: PartialStage | None = None
     partial_stage_steps: int = 0  # how many steps it reached that stage
-
-
-@dataclass(frozen=True)
-class PartialStage:
-    """A request at the partial-taxi stage (no empty taxi within T_w): the partial taxis that
-    could take it, how many of them fail rider A's α check and how many B's, and the largest
-    slack A's check leaves over those taxis (m; negative: every one fails A)."""
-
-    taxis: int
-    failed_a: int
-    failed_b: int
-    best_a_slack_m: float
-
-
-class PoolingCheck(NamedTuple):
-    """Per partial taxi (rider A aboard) and a new request B: whether A is dropped first (the
-    shorter order), both predicted whole rides (m), A's bound under the detour rule and its
-    slack (m), and which checks hold."""
-
-    order_a: np.ndarray
-    ride_a: np.ndarray
-    ride_b: np.ndarray
-    bound_a: np.ndarray
-    slack_a: np.ndarray
-    ok_a: np.ndarray
-    ok_b: np.ndarray
-
-    @property
-    def ok(self) -> np.ndarray:
-        return self.ok_a & self.ok_b
 
 
 @dataclass
@@ -177,6 +160,14 @@ class _TimesTo:
                 raise ValueError(f"edge {route[-1]} cannot reach edge {self.target}")
             route.append(nxt)
         return route
+
+
+class _Routes:
+    """:class:`cosim.matching.Routes` on the controller's road graph and current T̂."""
+
+    def __init__(self, controller: Controller):
+        self.etas = controller.pickup_etas
+        self.ride_lengths = controller.graph.ride_lengths
 
 
 @dataclass
@@ -402,35 +393,65 @@ class Controller:
         return self._where_now
 
     def _match(self, now: float, snap: TaxiSnapshot) -> None:
+        """Decide on the pool (:func:`cosim.matching.match`, on plain data), then apply the
+        decisions in their order."""
+        self._apply_matching(self._decide(now, snap), now, snap)
+
+    def _decide(self, now: float, snap: TaxiSnapshot) -> list[Decision]:
         if self._rev_version != self.tt.version:
             self._rev_time = self.graph.reverse_time_graph(self.tt.edge_time_s)
             self._rev_version = self.tt.version
             self._times_to_cache.clear()
-        still_waiting: deque[int] = deque()
-        empty = [k for k, tx in enumerate(self.taxis) if tx.is_empty and snap.in_network[k]]
-        while self.pool:
-            t = self.pool.popleft()
-            trip = self.trips[t]
-            if now - trip.request.time_s >= self.s.matching.max_pool_s:
+        if not self.pool:
+            return []
+        m = self.s.matching
+        params = MatchParams(now, m.max_wait_s, m.max_pool_s, m.alpha, m.detour_rule,
+                             self.s.policy is not Policy.NOSHARE and self.s.fleet.capacity >= 2,
+                             self.eta_factor)
+        pool = [self._waiting(t) for t in self.pool]
+        return match(pool, self._fleet_view(snap), _Routes(self), params)
+
+    def _waiting(self, t: int) -> Waiting:
+        trip = self.trips[t]
+        r = trip.request
+        return Waiting(t, r.time_s, bool(trip.reservation), r.shares, r.origin_edge,
+                       trip.depart_pos_m, r.destination_edge, trip.arrival_pos_m, trip.direct_m)
+
+    def _fleet_view(self, snap: TaxiSnapshot) -> Fleet:
+        """Where every taxi is (:meth:`_where`), the empty ones in the network and the partial
+        ones whose rider shares, with that rider."""
+        edges, pos, _ = self._where(snap)
+        empty = tuple(k for k, tx in enumerate(self.taxis) if tx.is_empty and snap.in_network[k])
+        partial = {}
+        for k, tx in enumerate(self.taxis):
+            if tx.is_partial and (a := self.trips[tx.aboard[0]]).request.shares:
+                partial[k] = Rider(a.request.destination_edge, a.arrival_pos_m,
+                                   snap.odometer_m[k] - a.odometer_pickup_m, a.direct_m)
+        return Fleet(edges, pos, snap.brake_gap_m, empty, partial)
+
+    def _apply_matching(self, decisions: list[Decision], now: float, snap: TaxiSnapshot) -> None:
+        """Book and dispatch what matching decided, in its order; the rest stays in the pool."""
+        gone = set()
+        for d in decisions:
+            trip = self.trips[d.trip]
+            if isinstance(d, Cancel):
+                gone.add(d.trip)
                 self._cancel(trip)
-                continue
-            if not trip.reservation:
-                still_waiting.append(t)
-                continue
-            k, eta = self._nearest_taxi(trip, snap, empty)
-            if k is not None:
-                empty.remove(k)
-                trip.predicted_pickup_s = now + eta * self.eta_factor
-                trip.eta_unscaled_s = eta
-                self._assign_empty(k, t, now, snap)
-                continue
-            if trip.request.shares and self.s.policy is not Policy.NOSHARE \
-                    and self.s.fleet.capacity >= 2:
-                pooled = self._pool_with_partial(t, now, snap)
-                if pooled:
-                    continue
-            still_waiting.append(t)
-        self.pool = still_waiting
+            elif isinstance(d, AssignEmpty):
+                gone.add(d.trip)
+                trip.predicted_pickup_s = now + d.eta_s * self.eta_factor
+                trip.eta_unscaled_s = d.eta_s
+                self._assign_empty(d.taxi, d.trip, now, snap)
+            elif isinstance(d, PartialChecked):
+                trip.partial_stage_steps += 1
+                if d.stage is not None:
+                    trip.partial = d.stage
+                elif trip.partial is None:
+                    trip.partial = PartialStage(0, 0, 0, float("nan"))
+            elif isinstance(d, Pool):
+                gone.add(d.trip)
+                self._pool_with_partial(d, now, snap)
+        self.pool = deque(t for t in self.pool if t not in gone)
 
     def _times_to(self, edge: int) -> _TimesTo:
         """Fastest way from every edge to ``edge`` under the current T̂ (kept until T̂ changes,
@@ -440,20 +461,19 @@ class Controller:
             self._times_to_cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
         return self._times_to_cache[edge]
 
-    def _etas(self, trip: Trip, snap: TaxiSnapshot, candidates: list[int]) -> np.ndarray:
-        """Seconds for each candidate taxi to reach the trip's pickup position along the
-        fastest route (the route an empty taxi is then sent along)."""
-        o = trip.request.origin_edge
+    def pickup_etas(self, w: Waiting, e: np.ndarray, pos: np.ndarray,
+                    brake_gap_m: np.ndarray) -> np.ndarray:
+        """Seconds for taxis at (e, pos) to reach w's pickup position along the fastest route
+        (the route an empty taxi is then sent along)."""
+        o = w.origin_edge
         tt = self._times_to(o)
         v = self.tt.edge_speed_mps
-        edges, positions, _ = self._where(snap)
-        e, pos = edges[candidates], positions[candidates]
         # a taxi past the pickup point on its edge, or too close to stop there, goes round the
         # block: cycle time, not 0
-        ahead = (e == o) & (trip.depart_pos_m - pos >= snap.brake_gap_m[candidates])
+        ahead = (e == o) & (w.pickup_pos_m - pos >= brake_gap_m)
         to_end = np.where(e == o, tt.cycle_s, tt.seconds[e])
-        back = (self.net.edge_length_m[o] - trip.depart_pos_m) / v[o]
-        return np.where(ahead, (trip.depart_pos_m - pos) / v[o],
+        back = (self.net.edge_length_m[o] - w.pickup_pos_m) / v[o]
+        return np.where(ahead, (w.pickup_pos_m - pos) / v[o],
                         (self.net.edge_length_m[e] - pos) / v[e] + to_end - back)
 
     def _learn_eta(self, actual_s: float, predicted_s: float) -> None:
@@ -466,17 +486,6 @@ class Controller:
         if self.s.matching.eta_learning_pickups and len(self._pickup_times) >= 10:
             actual, predicted = np.sum(self._pickup_times, axis=0)
             self.eta_factor = float(actual / predicted) if predicted > 0 else 1.0
-
-    def _nearest_taxi(self, trip: Trip, snap: TaxiSnapshot,
-                      empty: list[int]) -> tuple[int | None, float]:
-        """The empty taxi with the shortest ETA if its scaled ETA is within T_w, and its ETA on
-        T̂ (s)."""
-        if not empty:
-            return None, float("nan")
-        etas = self._etas(trip, snap, empty)
-        i = int(np.argmin(etas))
-        within = etas[i] * self.eta_factor <= self.s.matching.max_wait_s
-        return (empty[i] if within else None), float(etas[i])
 
     def _assign_empty(self, k: int, t: int, now: float, snap: TaxiSnapshot) -> None:
         taxi, trip = self.taxis[k], self.trips[t]
@@ -493,78 +502,24 @@ class Controller:
         self._apply_route(k, snap, to_pickup + ride[1:],
                           fallback=[(e, pos), self._pickup(trip), self._dropoff(trip)])
 
-    def _pool_with_partial(self, t: int, now: float, snap: TaxiSnapshot) -> bool:
-        """Nearest partial taxi for which both riders stay within α; dispatch it. True if found."""
-        trip = self.trips[t]
-        partial = [k for k, tx in enumerate(self.taxis) if tx.is_partial
-                   and self.trips[tx.aboard[0]].request.shares]
-        trip.partial_stage_steps += 1
-        if not partial:
-            if trip.partial is None:
-                trip.partial = PartialStage(0, 0, 0, float("nan"))
-            return False
-        etas = self._etas(trip, snap, partial)
-        check = self._pooling_orders(partial, trip, snap)
-        trip.partial = PartialStage(len(partial), int((~check.ok_a).sum()),
-                                    int((~check.ok_b).sum()), float(check.slack_a.max()))
-        ok = check.ok
-        feasible = [i for i in np.argsort(etas) if ok[i]]
-        if not feasible:
-            return False
-        i = feasible[0]
-        k = partial[i]
+    def _pool_with_partial(self, d: Pool, now: float, snap: TaxiSnapshot) -> None:
+        """Book request B on the partial taxi and dispatch it: B's pickup, then the drop-offs
+        in the order matching chose."""
+        trip, k = self.trips[d.trip], d.taxi
         taxi = self.taxis[k]
         a = self.trips[taxi.aboard[0]]
-        a.predicted_ride_m, trip.predicted_ride_m = float(check.ride_a[i]), float(check.ride_b[i])
-        a.ride_bound_m = float(check.bound_a[i])
-        order_a = check.order_a
-        trip.predicted_pickup_s = now + float(etas[i]) * self.eta_factor
+        a.predicted_ride_m, trip.predicted_ride_m = d.ride_a_m, d.ride_b_m
+        a.ride_bound_m = d.bound_a_m
+        trip.predicted_pickup_s = now + d.eta_s * self.eta_factor
         trip.status, trip.taxi, trip.match_time_s = TripStatus.ASSIGNED, k, now
-        taxi.to_pick.append(t)
+        taxi.to_pick.append(d.trip)
         taxi.pooled = True
-        first, second = (a, trip) if order_a[i] else (trip, a)
+        first, second = (a, trip) if d.a_first else (trip, a)
         taxi.dispatch_order = [trip.reservation, first.reservation, second.reservation]
         self.world.dispatch(taxi.id, taxi.dispatch_order)
         self._apply_route(k, snap, self.graph.path_through(
             [self._position(k, snap), self._pickup(trip), self._dropoff(first),
              self._dropoff(second)], stop_gap_m=snap.brake_gap_m[k]))
-        return True
-
-    def _pooling_orders(self, partial: list[int], b: Trip, snap: TaxiSnapshot) -> PoolingCheck:
-        """For each partial taxi (rider A aboard) and the new request B: the shorter drop-off
-        order, both predicted rides and the α checks under ``matching.detour_rule``."""
-        alpha = self.s.matching.alpha
-        da, pa, done_a, direct_a = self._riders_aboard(partial, snap)
-        edges, positions, _ = self._where(snap)
-        e, pos = edges[partial], positions[partial]
-        gap = snap.brake_gap_m[partial]
-        ob, pb = b.request.origin_edge, b.depart_pos_m
-        db, pdb = b.request.destination_edge, b.arrival_pos_m
-        ride = self.graph.ride_lengths
-        to_b = ride(e, pos, ob, pb, gap)
-        b_to_da, b_to_db = ride(ob, pb, da, pa), ride(ob, pb, db, pdb)
-        da_to_db, db_to_da = ride(da, pa, db, pdb), ride(db, pdb, da, pa)
-        order_a = b_to_da + da_to_db <= b_to_db + db_to_da
-        rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
-        ride_a = done_a + rest_a
-        ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
-        if self.s.matching.detour_rule is DetourRule.REMAINING:
-            bound_a = done_a + alpha * ride(e, pos, da, pa, gap)
-        else:
-            bound_a = alpha * direct_a
-        slack_a = bound_a - ride_a
-        return PoolingCheck(order_a, ride_a, ride_b, bound_a, slack_a, slack_a >= 0,
-                            ride_b <= alpha * b.direct_m)
-
-    def _riders_aboard(self, partial: list[int], snap: TaxiSnapshot):
-        """Rider A of each partial taxi: drop-off edge and position, metres ridden so far,
-        direct metres."""
-        riders = [self.trips[self.taxis[k].aboard[0]] for k in partial]
-        da = np.array([r.request.destination_edge for r in riders], dtype=int)
-        pa = np.array([r.arrival_pos_m for r in riders])
-        done = snap.odometer_m[partial] - np.array([r.odometer_pickup_m for r in riders])
-        direct = np.array([r.direct_m for r in riders])
-        return da, pa, done, direct
 
     @staticmethod
     def _pickup(trip: Trip) -> tuple[int, float]:

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import subprocess
+from collections import deque
 
 import numpy as np
 import pytest
 
-from cosim.controller import TripStatus
+from cosim.controller import TripStatus, _Routes
 from cosim.demand.source import DemandInputs, Request
+from cosim.matching import AssignEmpty, pooling_check
 from cosim.run import RunInputError, close_run, open_run, run, run_checks
 from cosim.scenario import DetourRule, ScenarioError, load_scenario
 from sumo_net.network import load_network
@@ -141,6 +143,20 @@ def _snapshot(road, pos, speed_mps=0.0, odometer_m=0.0, persons=0):
                         brake_gap_m=brake_gap_m(np.array([speed_mps]), 4.5, 1.0))
 
 
+def etas(ctl, t, snap, taxis):
+    """Seconds for the taxis to reach trip t's pickup, as matching is given them."""
+    edges, pos, _ = ctl._where(snap)
+    return ctl.pickup_etas(ctl._waiting(t), edges[taxis], pos[taxis], snap.brake_gap_m[taxis])
+
+
+def pooling(ctl, t, snap):
+    """matching's pooling check of trip t against the controller's partial taxis."""
+    fleet = ctl._fleet_view(snap)
+    m = ctl.s.matching
+    return pooling_check(ctl._waiting(t), list(fleet.partial), fleet, _Routes(ctl), m.alpha,
+                         m.detour_rule)
+
+
 def test_eta_on_the_pickup_edge_by_hand(grid, tmp_path):
     """Free flow everywhere (all limits 13.89 m/s), so ETA = metres / 13.89. A taxi ahead of the
     pickup point drives straight to it; one past it must go round the block (not ETA ≈ 0)."""
@@ -151,18 +167,18 @@ def test_eta_on_the_pickup_edge_by_hand(grid, tmp_path):
     trip.depart_pos_m = 100.0
     o, v = net.edge("A0B0"), 13.89
     ctl._where_now = None
-    assert ctl._etas(trip, _snapshot("A0B0", 40.0), [0])[0] == pytest.approx(60 / v)
+    assert etas(ctl, 0, _snapshot("A0B0", 40.0), [0])[0] == pytest.approx(60 / v)
     ctl._where_now = None
-    behind = ctl._etas(trip, _snapshot("A0B0", 150.0), [0])[0]
+    behind = etas(ctl, 0, _snapshot("A0B0", 150.0), [0])[0]
     block_m = ctl.graph.cycle_m[o]  # round the block from the end of A0B0 to its end
     assert block_m > 720  # four 200 m sides (edges end at the junction shapes)
     assert behind == pytest.approx((50 + block_m - 100) / v, rel=1e-3)
     # 5 m short of the pickup: reached straight when standing, round the block at 13 m/s (it
     # needs 12.5 m to stop: 13 + 8.5 + 4 m in three 1 s steps at 4.5 m/s²)
     ctl._where_now = None
-    assert ctl._etas(trip, _snapshot("A0B0", 95.0), [0])[0] == pytest.approx(5 / v)
+    assert etas(ctl, 0, _snapshot("A0B0", 95.0), [0])[0] == pytest.approx(5 / v)
     ctl._where_now = None
-    moving = ctl._etas(trip, _snapshot("A0B0", 95.0, speed_mps=13.0), [0])[0]
+    moving = etas(ctl, 0, _snapshot("A0B0", 95.0, speed_mps=13.0), [0])[0]
     assert moving == pytest.approx((5 + block_m) / v, rel=1e-3)
     loop = ctl._times_to(o).path_from(o, behind=True)
     assert loop[0] == loop[-1] == o and len(loop) == 5
@@ -379,11 +395,14 @@ def test_eta_factor_is_learnt_from_pickups_and_gates_t_w(grid, tmp_path):
     trip = ctl.trips[0]
     trip.depart_pos_m = 100.0
     ctl._where_now = None
+    trip.reservation = "booked"
+    ctl.pool = deque([0])
     snap = _snapshot("A0B0", 0.0)  # 100 m ahead: 7.2 s on T̂, 14.4 s scaled
-    assert ctl._nearest_taxi(trip, snap, [0])[0] == 0
+    assert ctl._decide(ctl.trips[0].request.time_s, snap) == [
+        AssignEmpty(0, 0, pytest.approx(100 / 13.89))]
     ctl.eta_factor = 5.0  # 36 s > T_w = 30 s
-    k, eta = ctl._nearest_taxi(trip, snap, [0])
-    assert k is None and eta == pytest.approx(100 / 13.89)
+    assert ctl._decide(ctl.trips[0].request.time_s, snap) == []
+    assert etas(ctl, 0, snap, [0])[0] == pytest.approx(100 / 13.89)
     ctl.world.close()
 
     off = start(grid, tmp_path / "off", scenario(matching__eta_learning_pickups=0), [], ["A1A0"])
@@ -460,7 +479,7 @@ def test_pooling_counts_the_loop_when_the_partial_taxi_cannot_stop(grid, tmp_pat
     for speed, extra in ((0.0, 0.0), (13.0, g.cycle_m[c0d0])):
         ctl._where_now = None
         snap = _snapshot("C0D0", pos, speed_mps=speed, odometer_m=done, persons=1)
-        check = ctl._pooling_orders([0], b, snap)
+        check = pooling(ctl, 1, snap)
         order_a, ride_a, ride_b, ok = check.order_a, check.ride_a, check.ride_b, check.ok
         assert not order_a[0]  # B's drop-off comes first on A's way
         assert ride_a[0] == pytest.approx(a.direct_m + extra, abs=0.01)
@@ -517,7 +536,7 @@ def test_detour_rules_on_hand_computed_grid_cases(grid, tmp_path, alpha, extra, 
     for rule, expected in (("cumulative", cumulative_ok), ("remaining", remaining_ok)):
         ctl.s = dataclasses.replace(sc, matching=dataclasses.replace(
             sc.matching, detour_rule=DetourRule(rule)))
-        check = ctl._pooling_orders([0], b, snap)
+        check = pooling(ctl, 1, snap)
         assert not check.order_a[0]  # B's drop-off first
         assert check.ride_a[0] == pytest.approx(done + rest_a, abs=0.01)
         bound = alpha * a.direct_m if rule == "cumulative" else done + alpha * shortest_rest_a

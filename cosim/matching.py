@@ -1,0 +1,223 @@
+"""Matching and pooling as a plain function: one snapshot in, a list of decisions out.
+
+:func:`match` goes through the pool first come, first served (oldest first): a request waiting
+T_m or longer is cancelled; one the world has not booked yet waits; otherwise the nearest empty
+taxi (by ETA on T̂, scaled by the learnt ETA factor) takes it if within T_w; else, when the
+request shares and the policy pools, the nearest partially occupied taxi for which both riders
+stay within α in the shorter drop-off order (``matching.detour_rule``: rider A's whole ride ≤ α ×
+A's direct distance, or A's ride from here ≤ α × A's shortest distance from here; B's ride ≤ α ×
+B's direct distance); else it waits. It reads no world: the controller builds the snapshot and
+applies the decisions (:meth:`cosim.controller.Controller.step`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+from cosim.scenario import DetourRule
+
+
+@dataclass(frozen=True)
+class Waiting:
+    """A request in the pool, as matching sees it (edges are indices, positions in m)."""
+
+    trip: int
+    request_time_s: float
+    booked: bool  #: the world has its reservation (SUMO books a person a step after it is added)
+    shares: bool
+    origin_edge: int
+    pickup_pos_m: float
+    destination_edge: int
+    dropoff_pos_m: float
+    direct_m: float
+
+
+@dataclass(frozen=True)
+class Rider:
+    """Rider A aboard a partially occupied taxi."""
+
+    destination_edge: int
+    dropoff_pos_m: float
+    ridden_m: float  #: metres since the pickup (odometer)
+    direct_m: float
+
+
+@dataclass(frozen=True)
+class Fleet:
+    """Every taxi's edge, position and braking gap, which are empty (free and in the network)
+    and which carry one sharing rider and can take a second (with that rider), in taxi order."""
+
+    edge: np.ndarray
+    pos_m: np.ndarray
+    brake_gap_m: np.ndarray
+    empty: tuple[int, ...]
+    partial: dict[int, Rider]
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    now_s: float
+    max_wait_s: float  #: T_w
+    max_pool_s: float  #: T_m
+    alpha: float
+    detour_rule: DetourRule
+    pooling: bool  #: the policy pools and taxis seat two
+    eta_factor: float = 1.0  #: scales the ETAs on T̂ (learnt from the fleet's pickups)
+
+
+class Routes(Protocol):
+    """What matching asks of the road network under the current T̂."""
+
+    def etas(self, w: Waiting, edge: np.ndarray, pos_m: np.ndarray,
+             brake_gap_m: np.ndarray) -> np.ndarray:
+        """Seconds (on T̂) for taxis at (edge, pos_m) to reach w's pickup."""
+        ...
+
+    def ride_lengths(self, from_edge, from_pos_m, to_edge, to_pos_m,
+                     stop_gap_m=None) -> np.ndarray:
+        """Metres of the shortest drivable rides between the points (element-wise)."""
+        ...
+
+
+@dataclass(frozen=True)
+class PartialStage:
+    """A request at the partial-taxi stage (no empty taxi within T_w): the partial taxis that
+    could take it, how many of them fail rider A's α check and how many B's, and the largest
+    slack A's check leaves over those taxis (m; negative: every one fails A)."""
+
+    taxis: int
+    failed_a: int
+    failed_b: int
+    best_a_slack_m: float
+
+
+@dataclass(frozen=True)
+class Cancel:
+    """The request waited T_m: it leaves the pool unserved."""
+
+    trip: int
+
+
+@dataclass(frozen=True)
+class AssignEmpty:
+    """An empty taxi fetches the request; ``eta_s`` on T̂ alone (unscaled)."""
+
+    trip: int
+    taxi: int
+    eta_s: float
+
+
+@dataclass(frozen=True)
+class PartialChecked:
+    """The request reached the partial-taxi stage this step; ``stage`` is None when no partial
+    taxi was there to check."""
+
+    trip: int
+    stage: PartialStage | None
+
+
+@dataclass(frozen=True)
+class Pool:
+    """A partial taxi takes the request as its second rider: ``a_first`` drops rider A first;
+    both predicted whole rides and A's bound under the detour rule (m)."""
+
+    trip: int
+    taxi: int
+    eta_s: float
+    a_first: bool
+    ride_a_m: float
+    ride_b_m: float
+    bound_a_m: float
+
+
+Decision = Cancel | AssignEmpty | PartialChecked | Pool
+
+
+class PoolingCheck(NamedTuple):
+    """Per partial taxi (rider A aboard) and a new request B: whether A is dropped first (the
+    shorter order), both predicted whole rides (m), A's bound under the detour rule and its
+    slack (m), and which checks hold."""
+
+    order_a: np.ndarray
+    ride_a: np.ndarray
+    ride_b: np.ndarray
+    bound_a: np.ndarray
+    slack_a: np.ndarray
+    ok_a: np.ndarray
+    ok_b: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.ok_a & self.ok_b
+
+
+def pooling_check(b: Waiting, taxis: list[int], fleet: Fleet, routes: Routes,
+                  alpha: float, rule: DetourRule) -> PoolingCheck:
+    """For each partial taxi (rider A aboard) and the new request B: the shorter drop-off order,
+    both predicted rides and the α checks under ``rule``."""
+    riders = [fleet.partial[k] for k in taxis]
+    da = np.array([r.destination_edge for r in riders], dtype=int)
+    pa = np.array([r.dropoff_pos_m for r in riders])
+    done_a = np.array([r.ridden_m for r in riders])
+    direct_a = np.array([r.direct_m for r in riders])
+    e, pos, gap = fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
+    ob, pb = b.origin_edge, b.pickup_pos_m
+    db, pdb = b.destination_edge, b.dropoff_pos_m
+    ride = routes.ride_lengths
+    to_b = ride(e, pos, ob, pb, gap)
+    b_to_da, b_to_db = ride(ob, pb, da, pa), ride(ob, pb, db, pdb)
+    da_to_db, db_to_da = ride(da, pa, db, pdb), ride(db, pdb, da, pa)
+    order_a = b_to_da + da_to_db <= b_to_db + db_to_da
+    rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
+    ride_a = done_a + rest_a
+    ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
+    if rule is DetourRule.REMAINING:
+        bound_a = done_a + alpha * ride(e, pos, da, pa, gap)
+    else:
+        bound_a = alpha * direct_a
+    slack_a = bound_a - ride_a
+    return PoolingCheck(order_a, ride_a, ride_b, bound_a, slack_a, slack_a >= 0,
+                        ride_b <= alpha * b.direct_m)
+
+
+def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
+          params: MatchParams) -> list[Decision]:
+    """The decisions of one matching pass over ``pool`` (oldest first); a request with no
+    decision but :class:`PartialChecked` stays in the pool."""
+    decisions: list[Decision] = []
+    empty = list(fleet.empty)
+    partial = list(fleet.partial)
+    for w in pool:
+        if params.now_s - w.request_time_s >= params.max_pool_s:
+            decisions.append(Cancel(w.trip))
+            continue
+        if not w.booked:
+            continue
+        if empty:
+            etas = routes.etas(w, fleet.edge[empty], fleet.pos_m[empty], fleet.brake_gap_m[empty])
+            i = int(np.argmin(etas))
+            if etas[i] * params.eta_factor <= params.max_wait_s:
+                decisions.append(AssignEmpty(w.trip, empty.pop(i), float(etas[i])))
+                continue
+        if not (w.shares and params.pooling):
+            continue
+        if not partial:
+            decisions.append(PartialChecked(w.trip, None))
+            continue
+        etas = routes.etas(w, fleet.edge[partial], fleet.pos_m[partial],
+                           fleet.brake_gap_m[partial])
+        check = pooling_check(w, partial, fleet, routes, params.alpha, params.detour_rule)
+        decisions.append(PartialChecked(w.trip, PartialStage(
+            len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
+            float(check.slack_a.max()))))
+        feasible = [i for i in np.argsort(etas) if check.ok[i]]
+        if feasible:
+            i = int(feasible[0])
+            decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
+                                  float(check.ride_a[i]), float(check.ride_b[i]),
+                                  float(check.bound_a[i])))
+    return decisions

@@ -1,0 +1,161 @@
+"""Matching and pooling (cosim.matching.match) on hand-made snapshots, no simulator.
+
+The road is one straight two-way street: edge e starts at x = 1000·e m, a point is (edge, pos),
+every ride is the straight distance and every taxi drives 10 m/s, so each figure below is
+computed by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cosim.matching import (
+    AssignEmpty,
+    Cancel,
+    Fleet,
+    MatchParams,
+    PartialChecked,
+    PartialStage,
+    Pool,
+    Rider,
+    Waiting,
+    match,
+)
+from cosim.scenario import DetourRule
+
+SPEED = 10.0
+
+
+class Street:
+    """matching.Routes on the straight street."""
+
+    @staticmethod
+    def x(edge, pos):
+        return 1000.0 * np.asarray(edge, float) + np.asarray(pos, float)
+
+    def ride_lengths(self, from_edge, from_pos_m, to_edge, to_pos_m, stop_gap_m=None):
+        return np.abs(self.x(to_edge, to_pos_m) - self.x(from_edge, from_pos_m))
+
+    def etas(self, w, edge, pos_m, brake_gap_m):
+        return self.ride_lengths(edge, pos_m, w.origin_edge, w.pickup_pos_m) / SPEED
+
+
+def at(x: float) -> tuple[int, float]:
+    return int(x // 1000), float(x % 1000)
+
+
+def request(trip: int, pickup_x: float, dropoff_x: float, time_s: float = 0.0,
+            shares: bool = True, booked: bool = True) -> Waiting:
+    (o, po), (d, pd) = at(pickup_x), at(dropoff_x)
+    return Waiting(trip, time_s, booked, shares, o, po, d, pd, abs(dropoff_x - pickup_x))
+
+
+def fleet(xs: list[float], empty: list[int], partial: dict[int, Rider] | None = None) -> Fleet:
+    places = [at(x) for x in xs]
+    return Fleet(np.array([e for e, _ in places]), np.array([p for _, p in places]),
+                 np.zeros(len(xs)), tuple(empty), partial or {})
+
+
+def rider(dropoff_x: float, direct_m: float, ridden_m: float = 0.0) -> Rider:
+    e, p = at(dropoff_x)
+    return Rider(e, p, ridden_m, direct_m)
+
+
+def params(**kw) -> MatchParams:
+    base = dict(now_s=100.0, max_wait_s=60.0, max_pool_s=300.0, alpha=1.2,
+                detour_rule=DetourRule.CUMULATIVE, pooling=True)
+    return MatchParams(**{**base, **kw})
+
+
+def test_the_nearest_empty_taxi_within_max_wait_takes_the_request():
+    # taxis 300 m and 100 m before the pickup at x = 5000: the second is 10 s away
+    f = fleet([4700.0, 4900.0], empty=[0, 1])
+    got = match([request(0, 5000.0, 7000.0)], f, Street(), params())
+    assert got == [AssignEmpty(0, 1, pytest.approx(10.0))]
+
+
+def test_no_empty_taxi_beyond_max_wait_and_the_eta_factor_scales():
+    f = fleet([4900.0], empty=[0])
+    # 10 s away: T_w 9 s refuses it; with nothing to pool the request waits at the partial stage
+    assert match([request(0, 5000.0, 7000.0)], f, Street(), params(max_wait_s=9.0)) == \
+        [PartialChecked(0, None)]
+    # the learnt factor 2 makes the 10 s ETA 20 s > T_w 15 s
+    assert match([request(0, 5000.0, 7000.0)], f, Street(),
+                 params(max_wait_s=15.0, eta_factor=2.0, pooling=False)) == []
+    assert match([request(0, 5000.0, 7000.0)], f, Street(),
+                 params(max_wait_s=20.0, eta_factor=2.0))[0].taxi == 0
+
+
+def test_first_come_first_served_and_one_taxi_per_request():
+    f = fleet([5000.0], empty=[0])
+    older, newer = request(7, 5100.0, 6000.0, time_s=10.0), request(8, 5050.0, 6000.0, time_s=20.0)
+    # the newer one is nearer, but the older one is served first; the newer one waits
+    got = match([older, newer], f, Street(), params(pooling=False))
+    assert got == [AssignEmpty(7, 0, pytest.approx(10.0))]
+
+
+def test_cancel_after_max_pool_time_and_unbooked_requests_wait():
+    f = fleet([5000.0], empty=[0])
+    late = request(0, 5000.0, 6000.0, time_s=0.0)
+    assert match([late], f, Street(), params(now_s=300.0)) == [Cancel(0)]
+    assert match([late], f, Street(), params(now_s=299.0))[0] == AssignEmpty(0, 0, 0.0)
+    assert match([request(1, 5000.0, 6000.0, booked=False)], f, Street(), params()) == []
+
+
+def test_pooling_takes_the_shorter_drop_off_order_within_alpha():
+    # taxi 0 at x = 0 with rider A bound for x = 1000 (direct 1000 m); no empty taxi
+    f = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0)})
+    # B from 100 to 500: B first (100 + 400 + 500 = 1000 m for A) beats A first (1400 m)
+    [checked, pooled] = match([request(1, 100.0, 500.0)], f, Street(), params())
+    assert checked == PartialChecked(1, PartialStage(1, 0, 0, pytest.approx(200.0)))
+    assert pooled == Pool(1, 0, pytest.approx(10.0), False, pytest.approx(1000.0),
+                          pytest.approx(400.0), pytest.approx(1200.0))
+    # B from 100 to 1500: A first (A rides 1000 m, B 1400 m ≤ 1.2 · 1400)
+    [_, pooled] = match([request(1, 100.0, 1500.0)], f, Street(), params())
+    assert (pooled.a_first, pooled.ride_a_m, pooled.ride_b_m) == (True, 1000.0, 1400.0)
+
+
+def test_pooling_refused_when_a_rider_would_exceed_alpha():
+    f = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0)})
+    # B from 100 back to -400: the shorter order (B first) makes A ride 100 + 500 + 1400 = 2000 m
+    got = match([request(1, 100.0, -400.0)], f, Street(), params())
+    assert got == [PartialChecked(1, PartialStage(1, 1, 0, pytest.approx(-800.0)))]
+    # A bound for x = 50: dropping A first is shorter (50 + 950 m after B's pickup vs 900 + 950),
+    # and B from 100 to 1000 then rides 1000 m > 1.1 · 900 m
+    f = fleet([0.0], empty=[], partial={0: rider(50.0, 1000.0)})
+    got = match([request(1, 100.0, 1000.0)], f, Street(), params(alpha=1.1))
+    assert got == [PartialChecked(1, PartialStage(1, 0, 1, pytest.approx(1100.0 - 150.0)))]
+    assert isinstance(match([request(1, 100.0, 1000.0)], f, Street(), params(alpha=1.12))[-1],
+                      Pool)
+
+
+def test_the_remaining_rule_bounds_a_from_where_the_taxi_is():
+    # A has ridden 500 m of a 1000 m direct trip and is 1000 m from its drop-off: the cumulative
+    # bound 1200 m is already out of reach, the remaining one is 500 + 1.2 · 1000 = 1700 m
+    f = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0, ridden_m=500.0)})
+    b = request(1, 100.0, 500.0)
+    assert not any(isinstance(d, Pool) for d in match([b], f, Street(), params()))
+    pooled = match([b], f, Street(), params(detour_rule=DetourRule.REMAINING))[-1]
+    assert pooled == Pool(1, 0, pytest.approx(10.0), False, pytest.approx(1500.0),
+                          pytest.approx(400.0), pytest.approx(1700.0))
+
+
+def test_the_nearest_feasible_partial_taxi_and_each_taxi_once():
+    # taxi 0 is nearer B but its rider A (bound for -2000) fails; taxi 1 fits
+    f = fleet([150.0, -100.0], empty=[],
+              partial={0: rider(-2000.0, 2200.0), 1: rider(1000.0, 1100.0)})
+    first, second = request(1, 100.0, 500.0, time_s=1.0), request(2, 100.0, 600.0, time_s=2.0)
+    got = match([first, second], f, Street(), params())
+    pools = [d for d in got if isinstance(d, Pool)]
+    assert [(d.trip, d.taxi) for d in pools] == [(1, 1)]
+    # the second request (100 -> 600) sees taxi 0 alone (taxi 1 is taken): B first is shorter and
+    # A rides 50 + 500 + 2600 = 3150 m, 510 m over 1.2 · 2200
+    assert got[-1] == PartialChecked(2, PartialStage(1, 1, 0, pytest.approx(-510.0)))
+
+
+def test_noshare_and_non_sharing_requests_never_pool():
+    f = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0)})
+    b = request(1, 100.0, 500.0)  # feasible, as above
+    assert match([b], f, Street(), params(pooling=False)) == []
+    assert match([request(1, 100.0, 500.0, shares=False)], f, Street(), params()) == []
+    assert any(isinstance(d, Pool) for d in match([b], f, Street(), params()))
