@@ -45,7 +45,7 @@ from cosim.matching import (
     Waiting,
     match,
 )
-from cosim.records import CsvLog, PositionLog
+from cosim.records import CsvLog, EdgeSpeedRow, NetworkRow, PlanRow, PositionLog, RequestRow
 from cosim.routing import RoadGraph
 from cosim.scenario import PLANNING_POLICIES, DetourRule, Policy, Scenario
 from cosim.traveltime import TravelTimes
@@ -603,8 +603,8 @@ class Controller:
             length = self.graph.route_ride_length(edges, 0.0,
                                                   float(self.net.edge_length_m[edges[-1]]))
             status = "shortest" if self.s.policy not in PLANNING_POLICIES else "planner_error"
-            row = {"backend": "shortest", "status": status, "J": "", "J_shortest": "",
-                   "objective": "",
+            row = {"backend": "shortest", "status": status, "J": None, "J_shortest": None,
+                   "objective": None,
                    "length_m": length, "shortest_length_m": length,
                    "probabilities_ms": 0.0, "solve_ms": 0.0}
         plan_ms = (time.perf_counter() - t0) * 1000.0
@@ -625,11 +625,10 @@ class Controller:
             trip.predicted_ride_m = (snap.odometer_m[k] - trip.odometer_pickup_m
                                      + self.graph.route_ride_length(
                                          route[route.index(e):], pos, trip.arrival_pos_m))
-        self.logs["plans"].write({
-            "time_s": now, "taxi": taxi.id, "request_id": trip.request.id,
-            "policy": self.s.policy.value, "plan_time_ms": plan_ms, **row,
-            "edges": " ".join(self.net.edge_ids[edges]),
-            "applied": refusal is None, "refusal": refusal or "", "kind": kind})
+        self.logs["plans"].write(PlanRow(
+            time_s=now, taxi=taxi.id, request_id=trip.request.id, policy=self.s.policy.value,
+            plan_time_ms=plan_ms, **row, edges=" ".join(self.net.edge_ids[edges]),
+            applied=refusal is None, refusal=refusal or "", kind=kind))
 
     def _pool_slack(self, trip: Trip, ridden_m: float, edge: int, pos_m: float) -> dict:
         """``proposed-aware`` with budget-aware attraction: the planner's ``pool_slack_m``,
@@ -736,24 +735,23 @@ class Controller:
         n, nv, m = self._interval_n, self._interval_nv, max(self._interval_samples, 1)
         seen = np.flatnonzero(n > 0)
         self.logs["edge_speeds"].write_many([
-            {"time_s": now, "edge": self.net.edge_ids[e], "vehicles_mean": n[e] / m,
-             "speed_mps": nv[e] / n[e]} for e in seen])
+            EdgeSpeedRow(now, self.net.edge_ids[e], n[e] / m, nv[e] / n[e]) for e in seen])
         total_n = n.sum()
         km = np.sum([tx.km_by_occupancy for tx in self.taxis], axis=0)
         occ = [sum(1 for tx in self.taxis if len(tx.aboard) == i) for i in (0, 1, 2)]
         done = sum(1 for tr in self.trips if tr.status is TripStatus.COMPLETED)
         cancelled = sum(1 for tr in self.trips if tr.status is TripStatus.CANCELLED)
-        self.logs["network"].write({
-            "time_s": now, "accumulation_veh": self._last_sample[0],
-            "space_mean_speed_mps": float(nv.sum() / total_n) if total_n else float("nan"),
-            "planner_speed_mps": self.tt.network_speed_mps,
-            "mfd_speed_mps": self.tt.mfd_speed(self._last_sample[0]),
-            "teleports_total": self.world.teleports,
-            "taxis_empty": occ[0], "taxis_one_aboard": occ[1], "taxis_two_aboard": occ[2],
-            "requests_waiting": len(self.pool), "requests_total": self._next_trip,
-            "completed_total": done, "cancelled_total": cancelled,
-            "taxi_km_empty": km[0], "taxi_km_one": km[1], "taxi_km_two": km[2],
-            "eta_factor": self.eta_factor})
+        self.logs["network"].write(NetworkRow(
+            time_s=now, accumulation_veh=self._last_sample[0],
+            space_mean_speed_mps=float(nv.sum() / total_n) if total_n else float("nan"),
+            planner_speed_mps=self.tt.network_speed_mps,
+            mfd_speed_mps=self.tt.mfd_speed(self._last_sample[0]),
+            teleports_total=self.world.teleports,
+            taxis_empty=occ[0], taxis_one_aboard=occ[1], taxis_two_aboard=occ[2],
+            requests_waiting=len(self.pool), requests_total=self._next_trip,
+            completed_total=done, cancelled_total=cancelled,
+            taxi_km_empty=km[0], taxi_km_one=km[1], taxi_km_two=km[2],
+            eta_factor=self.eta_factor))
         self._interval_n = np.zeros(self.net.n_edges)
         self._interval_nv = np.zeros(self.net.n_edges)
         self._interval_samples = 0
@@ -761,25 +759,26 @@ class Controller:
     def _write_request(self, trip: Trip) -> None:
         r = trip.request
         ride = trip.odometer_dropoff_m - trip.odometer_pickup_m
-        self.logs["requests"].write({
-            "request_id": r.id, "request_time_s": r.time_s,
-            "origin_junction": self.net.junction_ids[r.origin],
-            "destination_junction": self.net.junction_ids[r.destination],
-            "origin_edge": self.net.edge_ids[r.origin_edge],
-            "destination_edge": self.net.edge_ids[r.destination_edge],
-            "shares": r.shares, "status": trip.status.value,
-            "taxi": self.taxis[trip.taxi].id if trip.taxi >= 0 else "",
-            "match_time_s": trip.match_time_s, "predicted_pickup_s": trip.predicted_pickup_s,
-            "pickup_time_s": trip.pickup_time_s,
-            "dropoff_time_s": trip.dropoff_time_s,
-            "wait_s": trip.pickup_time_s - r.time_s, "shared": trip.shared,
-            "ride_distance_m": ride, "predicted_ride_m": trip.predicted_ride_m,
-            "direct_distance_m": trip.direct_m, "ride_bound_m": trip.ride_bound_m,
-            "detour_ratio": ride / trip.direct_m if trip.direct_m > 0 else float("nan"),
-            "partial_stage_steps": trip.partial_stage_steps,
-            **({"partial_taxis": p.taxis, "partial_failed_a_alpha": p.failed_a,
-                "partial_failed_b_alpha": p.failed_b, "partial_best_a_slack_m": p.best_a_slack_m}
-               if (p := trip.partial) is not None else {})})
+        p = trip.partial
+        self.logs["requests"].write(RequestRow(
+            request_id=r.id, request_time_s=r.time_s,
+            origin_junction=self.net.junction_ids[r.origin],
+            destination_junction=self.net.junction_ids[r.destination],
+            origin_edge=self.net.edge_ids[r.origin_edge],
+            destination_edge=self.net.edge_ids[r.destination_edge],
+            shares=r.shares, status=trip.status.value,
+            taxi=self.taxis[trip.taxi].id if trip.taxi >= 0 else "",
+            match_time_s=trip.match_time_s, predicted_pickup_s=trip.predicted_pickup_s,
+            pickup_time_s=trip.pickup_time_s, dropoff_time_s=trip.dropoff_time_s,
+            wait_s=trip.pickup_time_s - r.time_s, shared=trip.shared,
+            ride_distance_m=ride, predicted_ride_m=trip.predicted_ride_m,
+            direct_distance_m=trip.direct_m, ride_bound_m=trip.ride_bound_m,
+            detour_ratio=ride / trip.direct_m if trip.direct_m > 0 else float("nan"),
+            partial_stage_steps=trip.partial_stage_steps,
+            partial_taxis=p.taxis if p else None,
+            partial_failed_a_alpha=p.failed_a if p else None,
+            partial_failed_b_alpha=p.failed_b if p else None,
+            partial_best_a_slack_m=p.best_a_slack_m if p else None))
 
     def finish(self) -> None:
         """Book the last step's distance; write the requests still open with their end state."""

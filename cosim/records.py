@@ -6,29 +6,111 @@ Each writer flushes after every row so an interrupted run leaves complete rows o
 from __future__ import annotations
 
 import csv
+from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 
-REQUEST_COLUMNS = [
-    "request_id", "request_time_s", "origin_junction", "destination_junction", "origin_edge",
-    "destination_edge", "shares", "status", "taxi", "match_time_s", "predicted_pickup_s",
-    "pickup_time_s",
-    "dropoff_time_s", "wait_s", "shared", "ride_distance_m", "predicted_ride_m", "direct_distance_m",
-    "detour_ratio", "ride_bound_m", "partial_stage_steps", "partial_taxis",
-    "partial_failed_a_alpha", "partial_failed_b_alpha", "partial_best_a_slack_m",
-]
-PLAN_COLUMNS = [
-    "time_s", "taxi", "request_id", "policy", "backend", "status", "plan_time_ms",
-    "probabilities_ms", "solve_ms", "J", "J_shortest", "objective", "length_m", "shortest_length_m",
-    "edges", "applied", "refusal", "direct_distance_m", "ride_budget_m", "planned_ride_m",
-    "ride_slack_m", "kind",
-]
-NETWORK_COLUMNS = [
-    "time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps", "mfd_speed_mps",
-    "teleports_total", "taxis_empty", "taxis_one_aboard", "taxis_two_aboard",
-    "requests_waiting", "requests_total", "completed_total", "cancelled_total",
-    "taxi_km_empty", "taxi_km_one", "taxi_km_two", "eta_factor",
-]
-EDGE_SPEED_COLUMNS = ["time_s", "edge", "vehicles_mean", "speed_mps"]
+
+@dataclass(frozen=True)
+class RequestRow:
+    """One row of requests.csv: a request at its end (served, cancelled or open at the end)."""
+
+    request_id: str
+    request_time_s: float
+    origin_junction: str
+    destination_junction: str
+    origin_edge: str
+    destination_edge: str
+    shares: bool
+    status: str
+    taxi: str  #: "" if never matched
+    match_time_s: float
+    predicted_pickup_s: float
+    pickup_time_s: float
+    dropoff_time_s: float
+    wait_s: float
+    shared: bool
+    ride_distance_m: float
+    predicted_ride_m: float
+    direct_distance_m: float
+    detour_ratio: float
+    ride_bound_m: float
+    partial_stage_steps: int
+    # the partial-taxi stage at the last step it had one (None: never reached it)
+    partial_taxis: int | None = None
+    partial_failed_a_alpha: int | None = None
+    partial_failed_b_alpha: int | None = None
+    partial_best_a_slack_m: float | None = None
+
+
+@dataclass(frozen=True)
+class PlanRow:
+    """One row of plans.csv: a route decision for a taxi with one rider (None: not applicable)."""
+
+    time_s: float
+    taxi: str
+    request_id: str
+    policy: str
+    backend: str
+    status: str
+    plan_time_ms: float
+    probabilities_ms: float
+    solve_ms: float
+    J: float | None
+    J_shortest: float | None
+    objective: float | None
+    length_m: float
+    shortest_length_m: float
+    edges: str  #: SUMO edge ids, space-separated
+    applied: bool
+    refusal: str
+    direct_distance_m: float
+    ride_budget_m: float
+    planned_ride_m: float
+    ride_slack_m: float
+    kind: str  #: pickup, replan or replan_kept
+
+
+@dataclass(frozen=True)
+class NetworkRow:
+    """One row of network.csv: the network and the fleet every ``record_interval_s``."""
+
+    time_s: float
+    accumulation_veh: float
+    space_mean_speed_mps: float
+    planner_speed_mps: float
+    mfd_speed_mps: float
+    teleports_total: int
+    taxis_empty: int
+    taxis_one_aboard: int
+    taxis_two_aboard: int
+    requests_waiting: int
+    requests_total: int
+    completed_total: int
+    cancelled_total: int
+    taxi_km_empty: float
+    taxi_km_one: float
+    taxi_km_two: float
+    eta_factor: float
+
+
+@dataclass(frozen=True)
+class EdgeSpeedRow:
+    """One row of edge_speeds.csv: an edge's mean vehicles and speed over an interval."""
+
+    time_s: float
+    edge: str
+    vehicles_mean: float
+    speed_mps: float
+
+
+def columns(row_type) -> list[str]:
+    return [f.name for f in fields(row_type)]
+
+
+REQUEST_COLUMNS = columns(RequestRow)
+PLAN_COLUMNS = columns(PlanRow)
+NETWORK_COLUMNS = columns(NetworkRow)
+EDGE_SPEED_COLUMNS = columns(EdgeSpeedRow)
 TAXI_DISTANCE_COLUMNS = ["taxi", "km_empty", "km_one_aboard", "km_two_aboard", "km_total",
                          "odometer_km"]
 POSITION_COLUMNS = ["time_s", "taxi", "x_m", "y_m", "edge", "aboard", "state"]
@@ -47,12 +129,13 @@ class CsvLog:
         self._writer.writeheader()
         self._file.flush()
 
-    def write(self, row: dict) -> None:
-        self._writer.writerow({k: _fmt(v) for k, v in row.items()})
+    def write(self, row) -> None:
+        """One row: a dict by column, or a row dataclass (its fields are the columns)."""
+        self._writer.writerow(_cells(row))
         self._file.flush()
 
-    def write_many(self, rows: list[dict]) -> None:
-        self._writer.writerows({k: _fmt(v) for k, v in r.items()} for r in rows)
+    def write_many(self, rows) -> None:
+        self._writer.writerows(_cells(r) for r in rows)
         self._file.flush()
 
     def close(self) -> None:
@@ -82,6 +165,12 @@ class PositionLog(CsvLog):
              "edge": road, "aboard": len(tx.aboard),
              "state": TAXI_STATES[bool(tx.to_pick) + 2 * bool(tx.aboard)]}
             for tx, (x, y), road in zip(taxis, snap.xy, snap.road, strict=True)])
+
+
+def _cells(row) -> dict:
+    if is_dataclass(row):
+        return {f.name: _fmt(getattr(row, f.name)) for f in fields(row)}
+    return {k: _fmt(v) for k, v in row.items()}
 
 
 def _fmt(v):

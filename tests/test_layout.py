@@ -127,3 +127,15 @@ def test_the_schema_module_is_plain():
     graph = import_graph()
     assert graph["cosim.schema"] == set()
     assert graph["cosim"] == set()
+
+
+def test_the_schema_names_columns_the_records_write():
+    from cosim import records, schema
+
+    written = {"requests.csv": records.REQUEST_COLUMNS, "plans.csv": records.PLAN_COLUMNS,
+               "network.csv": records.NETWORK_COLUMNS,
+               "edge_speeds.csv": records.EDGE_SPEED_COLUMNS,
+               "taxi_distance.csv": records.TAXI_DISTANCE_COLUMNS}
+    for table in (schema.COLUMNS, schema.NUMERIC_COLUMNS):
+        assert {f: sorted(set(c) - set(written[f])) for f, c in table.items()} == \
+            {f: [] for f in table}
