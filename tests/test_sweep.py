@@ -9,12 +9,19 @@ import time
 import psutil
 import pytest
 
+from analysis.sweep_report import report
 from analysis.table import crossing
 from cosim import MODEL_VERSION
 from cosim.__main__ import main as cli
-from cosim.sweep import StudyError, StudyRun, check_tunable, field_value, load_study, run_study
-from cosim.sweep_child import FAULT_ENV
-from cosim.sweep_report import mean_ci, report
+from cosim.experiments.sweep import (
+    StudyError,
+    StudyRun,
+    check_tunable,
+    field_value,
+    load_study,
+    run_study,
+)
+from cosim.experiments.sweep_child import FAULT_ENV
 
 
 @pytest.fixture(autouse=True)
@@ -231,7 +238,7 @@ def test_tune_writes_the_grid_the_best_values_and_a_heat_map(grid_net, tmp_path)
 
 
 def test_tune_screen_plans_every_grid_point_without_simulating(grid_net, tmp_path, capsys):
-    from cosim.tune_screen import screen
+    from cosim.experiments.tune_screen import screen
 
     grid = TUNE_GRID.replace("seed = [1, 2]", "seed = [1]")
     path = write_study(tmp_path, grid_net, grid)
@@ -354,10 +361,7 @@ seed = [1, 2, 3]
     assert "already at its smallest fleet, 100 taxis" in text
 
 
-def test_mean_ci_and_crossing():
-    m, h, n, s = mean_ci([1.0, 2.0, 3.0, None, float("nan")])
-    assert (m, n) == (2.0, 3) and h == pytest.approx(4.303 * 1.0 / 3 ** 0.5, rel=1e-3)
-    assert mean_ci([5.0])[:3][2] == 1
+def test_crossing():
     assert crossing([100, 110], [70.0, 80.0], 75.0) == pytest.approx(105.0)
     assert crossing([100, 110], [70.0, 80.0], 90.0) is None
     assert crossing([100, 110], [70.0, 80.0], 60.0) == 100.0

@@ -13,11 +13,26 @@ import csv
 import json
 import math
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
-from analysis.table import crossing
-from cosim.sweep import METRICS, StudyRun, jsonable
+from analysis.table import crossing, mean_ci
+from cosim.schema import METRICS, RunStatus, jsonable
+
+
+class StudyResult(Protocol):
+    """What a sweep did (:class:`cosim.experiments.sweep.StudyRun`): the study (its ``name``,
+    ``tune`` and ``varied()`` keys), one record per grid point (as in study.csv), the folder."""
+
+    study: Any
+    out: Path
+    records: dict[str, dict]
+    wall_s: float
+    executed: int
+
+    def counts(self) -> dict[str, int]: ...
+
 
 PAPER_FLEET_INCREASE_PCT = 20.0  #: the paper: noshare matches proposed with 20 % more taxis
 
@@ -25,33 +40,20 @@ PAPER_FLEET_INCREASE_PCT = 20.0  #: the paper: noshare matches proposed with 20 
 def _state(rec: dict) -> str:
     """A record's status, or what is on disk for a point a report-only call found pending."""
     on_disk = rec.get("on_disk") or ""
-    return on_disk if rec["status"] == "pending" and on_disk not in ("", "missing") else \
+    pending = rec["status"] == RunStatus.PENDING
+    return on_disk if pending and on_disk not in ("", RunStatus.MISSING) else \
         rec["status"]
 
 
-def mean_ci(values) -> tuple[float, float, int, float]:
-    """(mean, 95 % CI half-width, n, sample std) of the finite values; NaN where undefined."""
-    a = np.array([float(v) for v in values if v is not None and math.isfinite(float(v))])
-    n = len(a)
-    if n == 0:
-        return math.nan, math.nan, 0, math.nan
-    if n == 1:
-        return float(a[0]), math.nan, 1, math.nan
-    from scipy import stats
-
-    s = float(a.std(ddof=1))
-    return float(a.mean()), float(stats.t.ppf(0.975, n - 1) * s / math.sqrt(n)), n, s
+def _complete(result: StudyResult) -> list[dict]:
+    return [r for r in result.records.values() if r["status"] == RunStatus.COMPLETE]
 
 
-def _complete(result: StudyRun) -> list[dict]:
-    return [r for r in result.records.values() if r["status"] == "complete"]
-
-
-def group_keys(result: StudyRun) -> list[str]:
+def group_keys(result: StudyResult) -> list[str]:
     return [k for k in result.study.varied() if k != "seed"]
 
 
-def groups(result: StudyRun, metrics=METRICS) -> list[dict]:
+def groups(result: StudyResult, metrics=METRICS) -> list[dict]:
     """One row per combination of the varied keys (seed excepted): counts, means, CIs."""
     keys = group_keys(result)
     by: dict[str, list[dict]] = {}
@@ -59,12 +61,12 @@ def groups(result: StudyRun, metrics=METRICS) -> list[dict]:
         by.setdefault(json.dumps([r["values"][k] for k in keys]), []).append(r)
     rows = []
     for ident, recs in by.items():
-        done = [r for r in recs if r["status"] == "complete"]
+        done = [r for r in recs if r["status"] == RunStatus.COMPLETE]
         row = {**dict(zip(keys, json.loads(ident), strict=True)), "runs": len(recs),
                "complete": len(done)}
         for m in metrics:
-            mean, half, _, _ = mean_ci(r.get(m) for r in done)
-            row[m], row[f"{m}_ci95"] = mean, half
+            ci = mean_ci([r.get(m) for r in done])
+            row[m], row[f"{m}_ci95"] = ci.mean, ci.half_width
         rows.append(row)
     return rows
 
@@ -97,7 +99,7 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
                         for k, v in r.items()})
 
 
-def fleet_report(result: StudyRun) -> tuple[list[dict], str] | None:
+def fleet_report(result: StudyResult) -> tuple[list[dict], str] | None:
     """Answer rate vs fleet (fleet.png) and where each swept policy meets each fixed-fleet one."""
     recs = _complete(result)
     if "fleet.size" not in result.study.varied() or not recs:
@@ -108,10 +110,10 @@ def fleet_report(result: StudyRun) -> tuple[list[dict], str] | None:
                          if r["values"].get("policy", "") == pol})
         curves[pol] = []
         for f in fleets:
-            m, h, n, _ = mean_ci(r["answer_rate_pct"] for r in recs
-                                 if r["values"].get("policy", "") == pol
-                                 and r["values"]["fleet.size"] == f)
-            curves[pol].append((f, m, h, n))
+            ci = mean_ci([r["answer_rate_pct"] for r in recs
+                          if r["values"].get("policy", "") == pol
+                          and r["values"]["fleet.size"] == f])
+            curves[pol].append((f, ci.mean, ci.half_width, ci.n))
     swept = {p: c for p, c in curves.items() if len(c) > 1}
     fixed = {p: c[0] for p, c in curves.items() if len(c) == 1}
     matches, lines = [], []
@@ -176,7 +178,7 @@ def _fleet_figure(path: Path, swept: dict, fixed: dict, title: str) -> None:
     plt.close(fig)
 
 
-def tune_report(result: StudyRun, metric: str = "answer_rate_pct") -> str:
+def tune_report(result: StudyResult, metric: str = "answer_rate_pct") -> str:
     """The ζ × η grid: tune.csv, tune_best.json, tune_heatmap.png; returns the printed lines."""
     zetas = sorted({r["values"]["planner.zeta"] for r in result.records.values()})
     etas = sorted({r["values"]["planner.eta"] for r in result.records.values()})
@@ -184,7 +186,7 @@ def tune_report(result: StudyRun, metric: str = "answer_rate_pct") -> str:
     values: dict[str, float | None] = {}
     for rid, r in summaries.items():  # any numeric summary.json field, not only the five metrics
         v = r.get(metric)
-        if v is None and r["status"] == "complete":
+        if v is None and r["status"] == RunStatus.COMPLETE:
             v = _summary_field(Path(r["run_dir"]), metric)
         values[rid] = v
     rows = []
@@ -192,11 +194,12 @@ def tune_report(result: StudyRun, metric: str = "answer_rate_pct") -> str:
         for e in etas:
             recs = [r for r in summaries.values() if r["values"]["planner.zeta"] == z
                     and r["values"]["planner.eta"] == e]
-            done = [r for r in recs if r["status"] == "complete"]
-            m, h, n, s = mean_ci(values[r["run_id"]] for r in done)
+            done = [r for r in recs if r["status"] == RunStatus.COMPLETE]
+            ci = mean_ci([values[r["run_id"]] for r in done])
             vals = [values[r["run_id"]] for r in done if values[r["run_id"]] is not None]
-            rows.append({"zeta": z, "eta": e, "runs": len(recs), "complete": n, metric: m,
-                         "ci95": h, "std": s, "min": min(vals) if vals else math.nan,
+            rows.append({"zeta": z, "eta": e, "runs": len(recs), "complete": ci.n,
+                         metric: ci.mean, "ci95": ci.half_width, "std": ci.sd,
+                         "min": min(vals) if vals else math.nan,
                          "max": max(vals) if vals else math.nan})
     _paired_with_default(rows, summaries, values, metric)
     _write_csv(result.out / "tune.csv", rows)
@@ -237,14 +240,14 @@ def _paired_with_default(rows: list[dict], summaries: dict, values: dict, metric
     (a seed fixes the requests, so the pairing removes the demand's variation)."""
     def by_seed(z, e) -> dict:
         return {r["values"].get("seed", 0): values[r["run_id"]] for r in summaries.values()
-                if r["status"] == "complete" and r["values"]["planner.zeta"] == z
+                if r["status"] == RunStatus.COMPLETE and r["values"]["planner.zeta"] == z
                 and r["values"]["planner.eta"] == e and values[r["run_id"]] is not None}
 
     ref = by_seed(1.0, 0.001)
     for row in rows:
         mine = by_seed(row["zeta"], row["eta"])
-        m, h, _, _ = mean_ci(mine[k] - ref[k] for k in mine.keys() & ref.keys())
-        row["minus_paper_default"], row["minus_paper_default_ci95"] = m, h
+        ci = mean_ci([mine[k] - ref[k] for k in mine.keys() & ref.keys()])
+        row["minus_paper_default"], row["minus_paper_default_ci95"] = ci.mean, ci.half_width
 
 
 def _summary_field(run_dir: Path, name: str):
@@ -290,24 +293,24 @@ def _heatmap(path: Path, rows: list[dict], zetas, etas, metric: str, best) -> No
     plt.close(fig)
 
 
-def report(result: StudyRun, tune: bool = False) -> str:
+def report(result: StudyResult, tune: bool = False) -> str:
     """Write groups.csv (and the fleet / tuning outputs); return the text to print."""
     c = result.counts()
     n = len(result.records)
     head = (f"study {result.study.name}: {c.get('complete', 0)}/{n} runs complete"
-            + "".join(f", {k} {v}" for k, v in sorted(c.items()) if k != "complete")
+            + "".join(f", {k} {v}" for k, v in sorted(c.items()) if k != RunStatus.COMPLETE)
             + f"; {result.executed} executed in {result.wall_s:.0f} s; outputs in {result.out}")
     keys = group_keys(result)
     rows = groups(result)
     _write_csv(result.out / "groups.csv", rows)
     parts = [head, "", format_groups(rows, keys), "",
              "mean ± 95 % CI half-width over seeds (Student's t); groups.csv, study.csv"]
-    bad = [r for r in result.records.values() if r["status"] != "complete"]
+    bad = [r for r in result.records.values() if r["status"] != RunStatus.COMPLETE]
     for r in bad[:10]:
         parts.append(f"  {_state(r):<12} {r['run_id']}  {r['overrides']}  {r['error']}")
     if len(bad) > 10:
         parts.append(f"  … and {len(bad) - 10} more not complete (study.csv)")
-    if any(_state(r) == "outdated" for r in bad):
+    if any(_state(r) == RunStatus.OUTDATED for r in bad):
         parts.append("  outdated: complete, but simulated by an older model version "
                      "(cosim.MODEL_VERSION); running the study redoes them")
     fleet = fleet_report(result)
