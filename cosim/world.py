@@ -427,34 +427,130 @@ class SumoWorld:
         return len(self._ts.simulation.getPendingVehicles())
 
 
-MESO_OPTIONS = ["--mesosim", "true", "--meso-junction-control", "true"]
+MESO_EDGE_LENGTH_M = 98.0  #: meso's segment length (SUMO's default, set explicitly: positions use it)
+MESO_OPTIONS = ["--mesosim", "true", "--meso-junction-control", "true",
+                "--meso-edgelength", str(MESO_EDGE_LENGTH_M)]
+#: a stop this far past the end of the taxi's segment is on the next one (meso puts a stop at a
+#: segment boundary on the segment before it)
+MESO_BOUNDARY_M = 0.01
+
+
+def meso_segments(length_m: float, segment_m: float = MESO_EDGE_LENGTH_M) -> int:
+    """How many queues meso cuts an edge of ``length_m`` into (SUMO's ``MELoop::numSegmentsFor``:
+    the nearest whole number of ``segment_m``, at least one); they are of equal length."""
+    return max(1, int(np.floor(length_m / segment_m + 0.5)))
+
+
+@dataclass
+class _MesoSegment:
+    """The segment a meso taxi was last seen on and when it entered it."""
+
+    segment_id: str
+    entered_s: float
+    pos_m: float = 0.0  #: the last position reported on it (positions never go back)
 
 
 class SumoMesoWorld(SumoWorld):
     """SUMO's mesoscopic model (start it with :data:`MESO_OPTIONS` on the command line): the
-    same taxis, persons and dispatch; no brake gap (meso models no braking).
+    same taxis, persons and dispatch, with what meso lacks made up here.
 
-    Meso's ``setRoute`` (SUMO 1.28) drops every stop ahead when the new route differs from
-    the old one, even when it passes them all. The stops are then inserted again as they were
-    (edge, position, flags, duration and the taxi device's ``actType``, which ties a stop to
-    its reservation): the riders board and alight there as under a dispatch."""
+    - **Positions.** Meso reports a vehicle at the start of its segment until it jumps to the
+      next, and at position 0 of the edge it leaves while it crosses a junction. Here a taxi on
+      a junction is on that junction (road ``:<junction edge>``, as in micro) and a taxi on a
+      segment is ``speed × time since it entered`` into it, short of its end (meso's speed is
+      the segment's length over the taxi's computed time to leave it).
+    - **Stops.** Meso serves a stop only when the taxi enters the stop's segment: a stop on
+      the taxi's own segment (or behind it) is passed. The brake gap is therefore the rest of
+      the taxi's segment: a stop less than that ahead is behind the taxi, as for micro's
+      braking distance.
+    - **Routes.** Meso's ``setRoute`` (SUMO 1.28) drops every stop ahead when the new route
+      differs from the old one, even when it passes them all. The stops are then inserted
+      again as they were (edge, position, flags, duration and the taxi device's ``actType``,
+      which ties a stop to its reservation): the riders board and alight there as under a
+      dispatch. SUMO binds a stop on the taxi's own edge to this pass of the edge whenever
+      it lies past the segment's start, so a stop that is behind the taxi (the route goes
+      round the block to it) is held here and inserted once the taxi has left the edge;
+      ``stop_count`` counts the held stops.
+    - **Odometer.** Meso's own (``getDistance``) counts every edge left behind twice; it is
+      counted here from the positions along the route."""
 
     def __init__(self, command: list[str], edge_ids: list[str]):
         super().__init__(command, edge_ids)
         self._length = {e: float(self._ts.lane.getLength(f"{e}_0")) for e in edge_ids}
         self._odometer: dict[str, float] = {}
         self._last_seen: dict[str, tuple[str, float]] = {}  # taxi -> (edge, position)
+        self._segment: dict[str, _MesoSegment] = {}
+        #: taxi -> (edge the taxi must leave first, stops to insert then)
+        self._held: dict[str, tuple[str, list]] = {}
+
+    def step(self) -> None:
+        super().step()
+        now = self.time_s
+        veh = self._ts.vehicle
+        for taxi in self._taxis:
+            try:
+                segment = veh.getSegmentID(taxi)
+            except self._ts.TraCIException:  # not inserted yet
+                continue
+            seen = self._segment.get(taxi)
+            if seen is None or seen.segment_id != segment:
+                self._segment[taxi] = _MesoSegment(segment, now)
+        for taxi in list(self._held):
+            if veh.getRoadID(taxi) != self._held[taxi][0]:  # SUMO's edge: none on a junction
+                self._insert_held(taxi)
+
+    def dispatch(self, taxi_id: str, reservation_ids: list[str]) -> None:
+        self._held.pop(taxi_id, None)
+        super().dispatch(taxi_id, reservation_ids)
+
+    def stop_count(self, taxi_id: str) -> int:
+        held = self._held.get(taxi_id)
+        return super().stop_count(taxi_id) + (len(held[1]) if held else 0)
 
     def set_route(self, taxi_id: str, edges: list[str]) -> str | None:
         veh = self._ts.vehicle
-        before = veh.getStops(taxi_id)
+        held = self._held.pop(taxi_id, None)
+        before = list(veh.getStops(taxi_id)) + (held[1] if held else [])
         refusal = super().set_route(taxi_id, edges)
-        if refusal is not None or len(veh.getStops(taxi_id)) >= len(before):
+        if refusal is not None:
+            if held:
+                self._held[taxi_id] = held
             return refusal
+        if len(veh.getStops(taxi_id)) >= len(before):
+            return None
         try:
             for i, _stop in enumerate(veh.getStops(taxi_id)):
                 veh.removeStop(taxi_id, i)  # none expected: a partial loss is put back whole
-            for i, stop in enumerate(before):
+        except self._ts.TraCIException as exc:
+            return f"meso lost the stops of {taxi_id} and could not put them back: {exc}"
+        edge = veh.getRoadID(taxi_id)
+        if before[0].lane.rsplit("_", 1)[0] == edge and self._behind(taxi_id, before[0].endPos):
+            if edges.count(edge) < 2:
+                self._insert(taxi_id, before)  # as they were, though this pass misses the first
+                return f"the route misses the stop behind {taxi_id} on {edge}"
+            self._held[taxi_id] = (edge, before)
+            return None
+        return self._insert(taxi_id, before)
+
+    def _behind(self, taxi_id: str, pos_m: float) -> bool:
+        """Whether a stop at ``pos_m`` on the edge SUMO has the taxi on lies on the taxi's
+        segment or behind it (always, while it crosses the junction at the edge's end)."""
+        edge, index = self._segment[taxi_id].segment_id.rsplit(":", 1)
+        if edge not in self._length:
+            return True
+        length = self._length[edge]
+        return pos_m <= (int(index) + 1) * length / meso_segments(length) + MESO_BOUNDARY_M
+
+    def _insert_held(self, taxi_id: str) -> None:
+        _edge, stops = self._held.pop(taxi_id)
+        refusal = self._insert(taxi_id, stops)
+        if refusal is not None:
+            log.warning(refusal)
+
+    def _insert(self, taxi_id: str, stops: list) -> str | None:
+        veh = self._ts.vehicle
+        try:
+            for i, stop in enumerate(stops):
                 veh.insertStop(taxi_id, i, stop.lane.rsplit("_", 1)[0], stop.endPos, 0,
                                stop.duration, stop.stopFlags, stop.startPos)
                 veh.setStopParameter(taxi_id, i, "actType", stop.actType)
@@ -463,13 +559,31 @@ class SumoMesoWorld(SumoWorld):
         return None
 
     def taxis(self) -> TaxiSnapshot:
-        """As micro, but no brake gap, and the odometer counted here: meso's own
-        (``getDistance``, SUMO 1.28) counts every edge left behind twice."""
+        """As micro, with the positions, brake gaps and odometer above."""
         snap = super().taxis()
+        now = self.time_s
+        road = list(snap.road)
+        pos = snap.lane_pos_m.copy()
+        gap = np.zeros(len(snap.ids))
+        for k, taxi in enumerate(snap.ids):
+            seen = self._segment.get(taxi)
+            if seen is None or not snap.in_network[k]:
+                continue
+            edge, index = seen.segment_id.rsplit(":", 1)
+            road[k] = edge
+            if edge not in self._length:  # a junction
+                pos[k] = 0.0
+                continue
+            length = self._length[edge] / meso_segments(self._length[edge])
+            start = int(index) * length
+            driven = float(self._ts.vehicle.getSpeed(taxi)) * (now - seen.entered_s)
+            seen.pos_m = max(seen.pos_m, start + min(driven, 0.99 * length))
+            pos[k] = seen.pos_m
+            gap[k] = start + length - seen.pos_m + MESO_BOUNDARY_M
         odometer = np.array([self._drive(t, e, float(p)) for t, e, p in
-                             zip(snap.ids, snap.road, snap.lane_pos_m, strict=True)])
-        return dataclasses.replace(snap, odometer_m=odometer,
-                                   brake_gap_m=np.zeros(len(snap.ids)))
+                             zip(snap.ids, road, pos, strict=True)])
+        return dataclasses.replace(snap, road=tuple(road), lane_pos_m=pos, odometer_m=odometer,
+                                   brake_gap_m=gap)
 
     def _drive(self, taxi_id: str, edge: str, pos: float) -> float:
         """Metres from where the taxi was last seen to ``pos`` on ``edge``, along its route

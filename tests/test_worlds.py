@@ -181,17 +181,15 @@ def test_paper_speed_from_the_mfd():
     assert 10.2 < paper_speed_mps(sc) < 10.4  # the observed 05-08 h mean
 
 
-@pytest.mark.parametrize("world", ["sumo", pytest.param("sumo-meso", marks=pytest.mark.xfail(
-    reason="meso reports positions a segment at a time (and not monotonically after a stop), so "
-           "its taxi seems to stand at A0 when C asks and C is pooled instead of B; open",
-    strict=True)), "paper"])
+@pytest.mark.parametrize("world", ["sumo", "sumo-meso", "paper"])
 def test_contract_same_requests_same_decisions(grid_net, tmp_path, world):
     """One taxi at A1A0. A rides A0B0 → E0E1 (t = 1). C (A2A3 → A3A4, t = 28) lies behind:
-    pooling breaks α, it cancels. B (C0D0 → D0E0, t = 30) lies on A's way: pooled into the same
-    taxi and dropped first. The same in every world, whatever its timing."""
+    pooling breaks α, it cancels after T_m = 30 s (before the taxi is free in any world: meso,
+    the fastest, drops A at t ≈ 75 s). B (C0D0 → D0E0, t = 30) lies on A's way: pooled into the
+    same taxi and dropped first. The same in every world, whatever its timing."""
     sc = load_scenario(None, [f"world={world}", "demand.synthetic_uniform=true", "fleet.size=1",
                               "background.vehicles_per_hour=0", "record_interval_s=30",
-                              "policy=shortest"])
+                              "policy=shortest", "matching.max_pool_s=30"])
     net = load_network(grid_net)
     if world == "paper":
         net = as_paper_network(net, paper_speed_mps(sc))
