@@ -15,6 +15,7 @@ from cosim.paper_world import PaperWorld, as_paper_network, junction_stop_edges,
 from cosim.routing import RoadGraph
 from cosim.run import close_run, open_run, run, run_checks
 from cosim.scenario import ScenarioError, load_scenario
+from cosim.world import MESO_OPTIONS, SumoMesoWorld, sumo_command, taxi_additional_xml
 from sumo_net.network import Network, load_network
 
 V = 10.0  # m/s, the paper world's fixed speed in the hand-computed cases
@@ -247,3 +248,61 @@ def test_sumo_run_ids_unchanged_by_the_world_fields():
     assert load_scenario(None, ["duration_s=1800"]).run_id() == "shenzhen-proposed-s1-d9f137b213"
     assert load_scenario(None, ["duration_s=1800", "world=paper"]).run_id() != \
         "shenzhen-proposed-s1-d9f137b213"
+
+
+def meso_world(grid_net, tmp_path):
+    add = tmp_path / "taxi.add.xml"
+    add.write_text(taxi_additional_xml(2, 0.0, 0.0))
+    cmd = sumo_command(grid_net, [add], [], 1, 1.0, "randomCircling") + MESO_OPTIONS
+    return SumoMesoWorld(cmd, list(load_network(grid_net).edge_ids))
+
+
+def test_meso_positions_move_with_the_taxi_and_a_stop_on_its_segment_is_behind(grid_net,
+                                                                                 tmp_path):
+    """Meso reports a taxi at its segment's start; the world moves it along the segment at its
+    speed (about one step's drive at a time, never back). B0C0 (185.6 m) is two segments of 92.8 m:
+    on the second, a pick-up at 150 m is behind the taxi (meso would pass it). Round the
+    block, the stops SUMO would bind to this pass are held and the rider is fetched next time
+    by: she rides to D0E0 and the taxi stays in the simulation."""
+    world = meso_world(grid_net, tmp_path)
+    try:
+        world.add_taxi("t", "A1A0", depart_pos="50")
+        world.add_passenger("p", "B0C0", 150.0, "D0E0", 100.0)
+        last, reservations = ("", 0.0, 0.0), {}
+        while world.time_s < 1000:  # it cruises at random until it is there
+            world.step()
+            reservations.update(world.new_reservations())
+            snap = world.taxis()
+            road, pos, odo = snap.road[0], float(snap.lane_pos_m[0]), float(snap.odometer_m[0])
+            assert odo - last[2] <= 30.0  # ~14 m a step; two at a junction (no position there)
+            if road == last[0]:
+                assert pos >= last[1]
+            last = (road, pos, odo)
+            if road == "B0C0" and pos > 92.8:
+                break
+        res = reservations["p"]
+        segment_end = 185.6
+        assert road == "B0C0" and pos > 92.8
+        assert snap.brake_gap_m[0] == pytest.approx(segment_end - pos + 0.01)
+        assert 150.0 - pos < snap.brake_gap_m[0]
+        world.dispatch("t", [res, res])
+        assert world.set_route("t", ["B0C0", "C0D0", "D0E0"]) == \
+            "the route misses the stop behind t on B0C0"
+        world.dispatch("t", [res, res])
+        assert world.set_route("t", ["B0C0", "C0C1", "C1B1", "B1B0", "B0C0", "C0D0",
+                                     "D0E0"]) is None
+        assert world.stop_count("t") == 2
+        aboard_on = arrived = None
+        dispatched_s = world.time_s
+        while world.time_s < dispatched_s + 300 and arrived is None:
+            world.step()
+            snap = world.taxis()
+            if aboard_on is None and world.riders("t") == ("p",):
+                aboard_on = (snap.road[0], snap.odometer_m[0])
+            if "p" in world.arrived_passengers():
+                arrived = snap.road[0]
+        assert aboard_on is not None and aboard_on[0] == "B0C0"
+        assert aboard_on[1] - odo > 3 * 185.6  # round the block first
+        assert arrived == "D0E0" and world.stop_count("t") == 0
+    finally:
+        world.close()
