@@ -8,26 +8,30 @@ model, ``"sumo-meso"``) and :class:`cosim.paper_world.PaperWorld` (the paper's m
 world, ``"paper"``). SUMO's own errors come back as :class:`SumoError` with SUMO's message.
 
 SUMO's mesoscopic model (``--mesosim``; sumo.dlr.de/docs/Simulation/Meso.html) moves vehicles
-through queues: each edge is cut into segments of about ``--meso-edgelength`` (100 m) and a
+through queues: each edge is cut into segments of about ``--meso-edgelength`` (98 m) and a
 vehicle leaves a segment at a time computed from the speed limit, the state of the next
 segment (free/jammed headways tauff/taufj/taujf/taujj) and, at the last segment of an edge,
 the junction. What it lacks against the microscopic model, and what that means here:
 
 - no lanes and no lane changing (a queue stands for all lanes of an edge; turning lanes get
   separate queues), no sublane model, no opposite-direction driving;
-- no internal (junction) edges: a vehicle is always on a normal edge, so a taxi is never "on
-  a junction" and no route prefix is needed; the controller's routing still counts the
-  connections' lengths, which meso's odometer does not drive exactly;
-- no speed dynamics: no acceleration or braking, so no brake gap (0 here); a stop is reached
-  when the vehicle's segment is reached; the reported position is where the vehicle is
-  estimated to be on its segment (it jumps a segment at a time) and its speed an average;
+- no positions within a segment: SUMO reports a vehicle at its segment's start, and at
+  position 0 of the edge it is leaving while it crosses a junction (SUMO 1.28 gives junctions
+  their own segment, ``:<junction edge>:0``); :class:`SumoMesoWorld` interpolates (below);
+- no speed dynamics: no acceleration or braking (the speed is the segment's length over the
+  computed time to leave it), so taxis drive at their speed limit and stop without slowing;
+- stops are served when a vehicle enters the stop's segment: a stop on the vehicle's own
+  segment is passed, which :class:`SumoMesoWorld` turns into the brake gap;
+- ``setRoute`` drops the stops ahead and ``getDistance`` counts each edge twice (SUMO 1.28):
+  made up in :class:`SumoMesoWorld`;
 - junctions: with ``--meso-junction-control`` (set here) right of way and traffic lights work
   as in the microscopic model without internal links; actuated traffic lights are not
   supported (ours are static);
 - boarding durations of passengers are not supported (our pick-up/drop-off durations are 0
   by default);
 - no lane-level outputs (edge-level ones only), no E2/E3 detectors.
-Taxis (the taxi device, ``dispatchTaxi``), persons with a taxi ride stage and stops work.
+Taxis (the taxi device, ``dispatchTaxi`` and its reservations), persons with a taxi ride
+stage, stops and teleports work.
 """
 
 from __future__ import annotations
