@@ -523,8 +523,8 @@ class SumoMesoWorld(SumoWorld):
         if len(veh.getStops(taxi_id)) >= len(before):
             return None
         try:
-            for i, _stop in enumerate(veh.getStops(taxi_id)):
-                veh.removeStop(taxi_id, i)  # none expected: a partial loss is put back whole
+            for _stop in veh.getStops(taxi_id):
+                veh.removeStop(taxi_id, 0)  # none expected: a partial loss is put back whole
         except self._ts.TraCIException as exc:
             return f"meso lost the stops of {taxi_id} and could not put them back: {exc}"
         edge = veh.getRoadID(taxi_id)
@@ -539,7 +539,10 @@ class SumoMesoWorld(SumoWorld):
     def _behind(self, taxi_id: str, pos_m: float) -> bool:
         """Whether a stop at ``pos_m`` on the edge SUMO has the taxi on lies on the taxi's
         segment or behind it (always, while it crosses the junction at the edge's end)."""
-        edge, index = self._segment[taxi_id].segment_id.rsplit(":", 1)
+        seen = self._segment.get(taxi_id)
+        if seen is None:  # not inserted yet: at the start of its edge
+            return False
+        edge, index = seen.segment_id.rsplit(":", 1)
         if edge not in self._length:
             return True
         length = self._length[edge]
