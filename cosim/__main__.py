@@ -93,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.add_argument("--controlled-only", action="store_true",
                    help="only the controlled run: wall times, peak memory, planner p50/p95")
+    b.add_argument("--scale", action="store_true",
+                   help="controlled runs of fleets 100/300/1,000 with 800/2,400/8,000 "
+                        "requests per hour (30 simulated minutes unless --duration): a table")
     f = sub.add_parser("fit-mfd", help="fit v = v_free (1 - n / n_jam) to runs' network.csv")
     f.add_argument("run_dirs", type=Path, nargs="+", help="run or calibration folders")
     from cosim import sweep
@@ -148,10 +151,16 @@ def _command(args) -> int:
     out = args.out or DEFAULT_RUNS
     check_out_dir(Path(out))
     if args.command == "bench":
-        from cosim.bench import bench, bench_controlled
+        from cosim.bench import bench, bench_controlled, bench_scale, scale_table
 
         if args.repeat < 1:
             raise ScenarioError(f"--repeat {args.repeat}: expected at least 1")
+        if args.scale:
+            if args.duration is None:
+                scenario = load_scenario(args.config, [*_overrides(args), "duration_s=1800"])
+            rows = bench_scale(scenario, repeat=args.repeat)
+            print(json.dumps(rows) if args.json else scale_table(rows))
+            return 0
         res = (bench_controlled if args.controlled_only else bench)(scenario, args.repeat)
         if args.json:
             print(json.dumps(res))

@@ -41,6 +41,9 @@ from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
 
+#: targets whose fastest routes are kept (64 kB each on Shenzhen), the oldest dropped first
+TIMES_TO_CACHE_SIZE = 512
+
 
 @dataclass(frozen=True)
 class Request:
@@ -448,9 +451,12 @@ class Controller:
         """Fastest way from every edge to ``edge`` under the current T̂ (kept until T̂ changes,
         so a request waiting in the pool costs one Dijkstra per travel-time update, not per
         step)."""
-        if edge not in self._times_to_cache:
-            self._times_to_cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
-        return self._times_to_cache[edge]
+        cache = self._times_to_cache
+        if edge not in cache:
+            if len(cache) >= TIMES_TO_CACHE_SIZE:  # T̂ may hold for a whole run (paper world)
+                del cache[next(iter(cache))]
+            cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
+        return cache[edge]
 
     def _etas(self, trip: Trip, snap: TaxiSnapshot, candidates: list[int]) -> np.ndarray:
         """Seconds for each candidate taxi to reach the trip's pickup position along the
@@ -793,8 +799,9 @@ class Controller:
         n, nv, m = self._interval_n, self._interval_nv, max(self._interval_samples, 1)
         seen = np.flatnonzero(n > 0)
         self.logs["edge_speeds"].write_many([
-            {"time_s": now, "edge": self.net.edge_ids[e], "vehicles_mean": n[e] / m,
-             "speed_mps": nv[e] / n[e]} for e in seen])
+            {"time_s": now, "edge": e, "vehicles_mean": vm, "speed_mps": v}
+            for e, vm, v in zip(self.net.edge_ids[seen].tolist(), (n[seen] / m).tolist(),
+                                (nv[seen] / n[seen]).tolist(), strict=True)])
         total_n = n.sum()
         km = np.sum([tx.km_by_occupancy for tx in self.taxis], axis=0)
         occ = [sum(1 for tx in self.taxis if len(tx.aboard) == i) for i in (0, 1, 2)]

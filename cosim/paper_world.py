@@ -217,6 +217,13 @@ class PaperWorld:
         self._limit = np.zeros(0)  # position of the next event on the taxi's edge
         self._busy_until = np.zeros(0)  # dwelling at a stop until then
         self._moving = np.zeros(0, dtype=bool)
+        self._aboard = np.zeros(0, dtype=int)  # riders aboard
+        self._ids: tuple[str, ...] = ()
+        # per edge, for the snapshot: its id, and its link's start, direction and length (x/y)
+        self._edge_names = np.asarray(net.edge_ids, dtype=object)
+        self._xy_from = net.junction_xy[net.edge_from]
+        self._xy_along = net.junction_xy[net.edge_to] - self._xy_from
+        self._xy_length = np.maximum(net.edge_length_m, 1e-9)
         self._persons: dict[str, _Person] = {}
         self._by_reservation: dict[str, str] = {}
         self._requested: list[str] = []  # added since the last step
@@ -256,6 +263,8 @@ class PaperWorld:
                else float(depart_pos))
         self._index[taxi_id] = len(self._taxis)
         self._taxis.append(_Taxi(taxi_id, [e], standing=not self._idle_walk))
+        self._ids = (*self._ids, taxi_id)
+        self._aboard = np.append(self._aboard, 0)
         self._edge = np.append(self._edge, e)
         self._pos = np.append(self._pos, pos)
         self._odo = np.append(self._odo, 0.0)
@@ -265,22 +274,17 @@ class PaperWorld:
         self._moving = np.append(self._moving, self._idle_walk)
 
     def taxis(self) -> TaxiSnapshot:
-        n = len(self._taxis)
         return TaxiSnapshot(
-            ids=tuple(t.id for t in self._taxis),
-            road=tuple(self.net.edge_ids[self._edge].tolist()),
+            ids=self._ids, road=tuple(self._edge_names[self._edge].tolist()),
             lane_pos_m=self._pos.copy(), odometer_m=self._odo.copy(),
-            persons=np.array([len(t.riders) for t in self._taxis], dtype=int),
-            route_index=self._ri.copy(), brake_gap_m=np.zeros(n), xy=self._xy())
+            persons=self._aboard.copy(), route_index=self._ri.copy(),
+            brake_gap_m=np.zeros(len(self._ids)), xy=self._xy())
 
     def _xy(self) -> np.ndarray:
         """(n, 2) network x/y of each taxi: its position along its link, junction to junction."""
-        net = self.net
-        a = net.junction_xy[net.edge_from[self._edge]]
-        b = net.junction_xy[net.edge_to[self._edge]]
-        length = np.maximum(net.edge_length_m[self._edge], 1e-9)
-        f = np.clip(self._pos / length, 0.0, 1.0)[:, None]
-        return a + f * (b - a)
+        e = self._edge
+        f = np.clip(self._pos / self._xy_length[e], 0.0, 1.0)[:, None]
+        return self._xy_from[e] + f * self._xy_along[e]
 
     def route(self, taxi_id: str) -> tuple[str, ...]:
         return tuple(self.net.edge_ids[self._taxi(taxi_id).route].tolist())
@@ -427,6 +431,7 @@ class PaperWorld:
             taxi.riders.remove(stop.person)
             del self._by_reservation[self._persons.pop(stop.person).reservation]
             self._arrived.append(stop.person)
+        self._aboard[k] = len(taxi.riders)
 
     def _taxi(self, taxi_id: str) -> _Taxi:
         return self._taxis[self._index[taxi_id]]

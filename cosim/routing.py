@@ -19,6 +19,10 @@ from scipy.sparse.csgraph import dijkstra
 
 from sumo_net.network import Network
 
+#: shortest-path trees (by length) kept for reuse, the oldest dropped first (16 kB each on
+#: Shenzhen); pickups, drop-offs and taxi positions repeat, and the lengths never change
+PATH_TREES_KEPT = 1024
+
 
 class RoadGraph:
     """Edge-graph distances and paths of one network."""
@@ -38,6 +42,7 @@ class RoadGraph:
         np.minimum.at(cyc, net.conn_from, self.arc_length_m + self.dist_m[net.conn_to,
                                                                           net.conn_from])
         self.cycle_m = cyc
+        self._predecessors: dict[int, np.ndarray] = {}  # shortest-path trees by source edge
 
     def _graph(self, weights: np.ndarray) -> sp.csr_matrix:
         # an explicit zero would mean "no arc" to csgraph; keep arcs strictly positive
@@ -84,7 +89,7 @@ class RoadGraph:
 
     def ride_lengths(self, a, pos_a, b, pos_b, stop_gap_m=0.0) -> np.ndarray:
         """:meth:`ride_length` element-wise over arrays (scalars broadcast)."""
-        a, b = np.broadcast_arrays(np.asarray(a), np.asarray(b))
+        a, b = np.asarray(a), np.asarray(b)  # np.where broadcasts them
         pos_a, pos_b = np.asarray(pos_a, float), np.asarray(pos_b, float)
         length = self.net.edge_length_m
         ahead = pos_b - pos_a
@@ -96,8 +101,13 @@ class RoadGraph:
         """Edges of the shortest path by length from edge ``a`` to edge ``b`` (both included)."""
         if a == b:
             return [a]
-        _, pred = dijkstra(self._length_graph, directed=True, indices=a,
-                           return_predecessors=True)
+        pred = self._predecessors.get(a)
+        if pred is None:
+            if len(self._predecessors) >= PATH_TREES_KEPT:
+                del self._predecessors[next(iter(self._predecessors))]
+            _, pred = dijkstra(self._length_graph, directed=True, indices=a,
+                               return_predecessors=True)
+            self._predecessors[a] = pred
         if pred[b] < 0:
             raise ValueError(f"edge {self.net.edge_ids[b]} is unreachable from "
                              f"{self.net.edge_ids[a]}")

@@ -512,7 +512,9 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
     finally:
         if bar is not None:
             bar.close()
-    timing = {"wall_time_s": time.perf_counter() - t0, "setup_time_s": setup_s}
+    timing = {"wall_time_s": time.perf_counter() - t0, "setup_time_s": setup_s,
+              # the part of the loop spent inside the world's steps (SUMO or the paper world)
+              "world_step_time_s": getattr(controller.world, "step_wall_s", None)}
     extra = {"failed_checks": failed, "error": error,
              "network": component.to_dict() if component is not None else None}
     if demand.replay is not None:

@@ -88,11 +88,14 @@ class TravelTimes:
         if self.settings.mode is TravelTimeMode.MFD:
             v = self.mfd_speed(accumulation)
             self.network_speed_mps = v
-            self.edge_speed_mps = np.full(len(self.length_m), v)
+            speed = np.full(len(self.length_m), v)
         else:
             self.network_speed_mps = space_mean
-            self.edge_speed_mps = np.maximum(np.where(seen, measured, self.limit * ratio), 0.5)
-        self.version += 1
+            speed = np.maximum(np.where(seen, measured, self.limit * ratio), 0.5)
+        # T̂ the same to the bit (the paper world's one speed): what was computed from it holds
+        if not np.array_equal(speed, self.edge_speed_mps):
+            self.edge_speed_mps = speed
+            self.version += 1
 
     @property
     def edge_time_s(self) -> np.ndarray:

@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import operator
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -258,6 +260,15 @@ class SumoWorld:
                            c.VAR_POSITION]
         self._taxi_decel = float(ts.vehicletype.getDecel(TAXI_TYPE))
         self._step_s = float(ts.simulation.getDeltaT())
+        self._taxi_row = operator.itemgetter(*self._taxi_vars)
+        # libsumo's module functions wrap the compiled ones; calling those directly saves a
+        # Python frame per edge per sample (traci, for the gui, has no compiled module)
+        native = getattr(ts, "_libsumo", None)
+        self._edge_count = getattr(native, "edge_getLastStepVehicleNumber",
+                                   ts.edge.getLastStepVehicleNumber)
+        self._edge_speed = getattr(native, "edge_getLastStepMeanSpeed",
+                                   ts.edge.getLastStepMeanSpeed)
+        self.step_wall_s = 0.0  #: wall time spent inside SUMO's steps
 
     # -- time ------------------------------------------------------------------------------
     @property
@@ -266,10 +277,13 @@ class SumoWorld:
 
     def step(self) -> None:
         """Advance SUMO by one step."""
+        t0 = time.perf_counter()
         try:
             self._ts.simulationStep()
         except self._ts.TraCIException as exc:
             raise SumoError(f"SUMO failed at t={self.time_s:.0f} s: {exc}") from exc
+        finally:
+            self.step_wall_s += time.perf_counter() - t0
         self.teleports += self._ts.simulation.getStartingTeleportNumber()
 
     def close(self) -> None:
@@ -292,13 +306,16 @@ class SumoWorld:
         """Positions, odometers and occupancy of every taxi after the last step."""
         c = self._ts.constants
         res = self._ts.vehicle.getAllSubscriptionResults()
-        missing = [t for t in self._taxis if t not in res]
-        if missing:
-            raise SumoError(f"taxi {missing[0]} vanished from the simulation at "
-                            f"t={self.time_s:.0f} s")
-        rows = [res[t] for t in self._taxis]
-        road = tuple(r[c.VAR_ROAD_ID] for r in rows)
-        route_index = np.array([r[c.VAR_ROUTE_INDEX] for r in rows], dtype=int)
+        try:
+            rows = [self._taxi_row(res[t]) for t in self._taxis]
+        except KeyError:
+            missing = next(t for t in self._taxis if t not in res)
+            raise SumoError(f"taxi {missing} vanished from the simulation at "
+                            f"t={self.time_s:.0f} s") from None
+        # one tuple per variable, in the order of self._taxi_vars
+        road, lane_pos, distance, persons, ri, speed, xy = (
+            zip(*rows, strict=True) if rows else ((),) * len(self._taxi_vars))
+        route_index = np.array(ri, dtype=int)
         # before insertion SUMO answers INVALID_INT/INVALID_DOUBLE (about -1.07e9); a teleporting
         # taxi has departed (valid route index and odometer) but no road
         inserted = route_index != c.INVALID_INT_VALUE
@@ -308,18 +325,17 @@ class SumoWorld:
 
         return TaxiSnapshot(
             ids=tuple(self._taxis),
-            road=road,
-            lane_pos_m=valid(np.array([r[c.VAR_LANEPOSITION] for r in rows], dtype=float)),
-            odometer_m=valid(np.array([r[c.VAR_DISTANCE] for r in rows], dtype=float)),
-            persons=valid(np.array([r[c.VAR_PERSON_NUMBER] for r in rows], dtype=int)),
+            road=tuple(road),
+            lane_pos_m=valid(np.array(lane_pos, dtype=float)),
+            odometer_m=valid(np.array(distance, dtype=float)),
+            persons=valid(np.array(persons, dtype=int)),
             route_index=valid(route_index),
             # SUMO checks the gap only against stops on the vehicle's current (normal) edge; on a
             # junction a stop anywhere on the next edge is accepted (and braked for hard)
             brake_gap_m=np.where([r.startswith(":") for r in road], 0.0,
-                                 brake_gap_m(valid(np.array([r[c.VAR_SPEED] for r in rows],
-                                                            dtype=float)),
+                                 brake_gap_m(valid(np.array(speed, dtype=float)),
                                              self._taxi_decel, self._step_s)),
-            xy=np.array([r[c.VAR_POSITION] for r in rows], dtype=float).reshape(-1, 2),
+            xy=np.array(xy, dtype=float).reshape(-1, 2),
             in_network=inserted,
         )
 
@@ -407,13 +423,12 @@ class SumoWorld:
     # -- traffic ---------------------------------------------------------------------------
     def sample_edges(self) -> EdgeSample:
         """Vehicle count and mean speed on every edge in the last step."""
-        e = self._ts.edge
-        n = np.fromiter((e.getLastStepVehicleNumber(i) for i in self._edge_ids), dtype=float,
-                        count=len(self._edge_ids))
-        v = np.zeros(len(self._edge_ids))
+        ids = self._edge_ids
+        n = np.fromiter(map(self._edge_count, ids), dtype=float, count=len(ids))
+        v = np.zeros(len(ids))
         busy = np.flatnonzero(n > 0)
-        for k in busy:
-            v[k] = e.getLastStepMeanSpeed(self._edge_ids[k])
+        v[busy] = np.fromiter(map(self._edge_speed, (ids[k] for k in busy)), dtype=float,
+                              count=len(busy))
         return EdgeSample(self.time_s, n, v)
 
     def departed(self) -> int:

@@ -29,6 +29,7 @@ path of whole segments; a solver branches only where a driver has a choice.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -78,12 +79,17 @@ class EdgeGraph:
         """Arc indices of the connections ``tails[i] → heads[i]`` (they must exist)."""
         n = self.net.n_edges
         tails, heads = np.asarray(tails, dtype=np.int64), np.asarray(heads, dtype=np.int64)
-        k = np.searchsorted(self.arc_tail * n + self.arc_head, tails * n + heads)
+        k = np.searchsorted(self._arc_key, tails * n + heads)
         if len(k) and ((k >= len(self.arc_tail)).any()
                        or (self.arc_tail[np.minimum(k, len(self.arc_tail) - 1)] != tails).any()
                        or (self.arc_head[np.minimum(k, len(self.arc_head) - 1)] != heads).any()):
             raise ValueError("not a connection of the network")
         return k
+
+    @cached_property
+    def _arc_key(self) -> np.ndarray:
+        """tail · n + head of every arc, ascending (arcs are sorted by tail, then head)."""
+        return self.arc_tail * self.net.n_edges + self.arc_head
 
     def route_length_m(self, route) -> float:
         """Metres from the start of the route's first edge to the end of its last: its edges
