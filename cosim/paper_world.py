@@ -38,6 +38,7 @@ the step are advanced event by event.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -206,6 +207,7 @@ class PaperWorld:
         self._succ = [s.indices[s.indptr[e]:s.indptr[e + 1]] for e in range(net.n_edges)]
         self._arcs = {(int(a), int(b)) for a, b in zip(net.conn_from, net.conn_to, strict=True)}
         self._time = 0.0
+        self.step_wall_s = 0.0  #: wall time spent inside the steps
         self.teleports = 0
         self._taxis: list[_Taxi] = []
         self._index: dict[str, int] = {}
@@ -238,6 +240,7 @@ class PaperWorld:
 
     def step(self) -> None:
         """Advance one step: reservations of the persons added before it appear; taxis move."""
+        t_start = time.perf_counter()
         for p in self._requested:
             if p in self._persons:
                 self._new[p] = self._persons[p].reservation
@@ -252,6 +255,7 @@ class PaperWorld:
         for k in np.flatnonzero(self._moving & ~fast):
             self._advance(int(k), t0, t1)
         self._time = t1
+        self.step_wall_s += time.perf_counter() - t_start
 
     def close(self) -> None:
         pass
