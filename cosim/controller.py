@@ -55,6 +55,9 @@ from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
 
+#: targets whose fastest routes are kept (64 kB each on Shenzhen), the oldest dropped first
+TIMES_TO_CACHE_SIZE = 512
+
 
 class TripStatus(StrEnum):
     """Where a request is in its life; the last four are final states."""
@@ -457,9 +460,12 @@ class Controller:
         """Fastest way from every edge to ``edge`` under the current T̂ (kept until T̂ changes,
         so a request waiting in the pool costs one Dijkstra per travel-time update, not per
         step)."""
-        if edge not in self._times_to_cache:
-            self._times_to_cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
-        return self._times_to_cache[edge]
+        cache = self._times_to_cache
+        if edge not in cache:
+            if len(cache) >= TIMES_TO_CACHE_SIZE:  # T̂ may hold for a whole run (paper world)
+                del cache[next(iter(cache))]
+            cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
+        return cache[edge]
 
     def pickup_etas(self, w: Waiting, e: np.ndarray, pos: np.ndarray,
                     brake_gap_m: np.ndarray) -> np.ndarray:
@@ -735,7 +741,9 @@ class Controller:
         n, nv, m = self._interval_n, self._interval_nv, max(self._interval_samples, 1)
         seen = np.flatnonzero(n > 0)
         self.logs["edge_speeds"].write_many([
-            EdgeSpeedRow(now, self.net.edge_ids[e], n[e] / m, nv[e] / n[e]) for e in seen])
+            EdgeSpeedRow(now, e, vm, v)
+            for e, vm, v in zip(self.net.edge_ids[seen].tolist(), (n[seen] / m).tolist(),
+                                (nv[seen] / n[seen]).tolist(), strict=True)])
         total_n = n.sum()
         km = np.sum([tx.km_by_occupancy for tx in self.taxis], axis=0)
         occ = [sum(1 for tx in self.taxis if len(tx.aboard) == i) for i in (0, 1, 2)]

@@ -38,6 +38,7 @@ the step are advanced event by event.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -206,6 +207,7 @@ class PaperWorld:
         self._succ = [s.indices[s.indptr[e]:s.indptr[e + 1]] for e in range(net.n_edges)]
         self._arcs = {(int(a), int(b)) for a, b in zip(net.conn_from, net.conn_to, strict=True)}
         self._time = 0.0
+        self.step_wall_s = 0.0  #: wall time spent inside the steps
         self.teleports = 0
         self._taxis: list[_Taxi] = []
         self._index: dict[str, int] = {}
@@ -217,6 +219,13 @@ class PaperWorld:
         self._limit = np.zeros(0)  # position of the next event on the taxi's edge
         self._busy_until = np.zeros(0)  # dwelling at a stop until then
         self._moving = np.zeros(0, dtype=bool)
+        self._aboard = np.zeros(0, dtype=int)  # riders aboard
+        self._ids: tuple[str, ...] = ()
+        # per edge, for the snapshot: its id, and its link's start, direction and length (x/y)
+        self._edge_names = np.asarray(net.edge_ids, dtype=object)
+        self._xy_from = net.junction_xy[net.edge_from]
+        self._xy_along = net.junction_xy[net.edge_to] - self._xy_from
+        self._xy_length = np.maximum(net.edge_length_m, 1e-9)
         self._persons: dict[str, _Person] = {}
         self._by_reservation: dict[str, str] = {}
         self._requested: list[str] = []  # added since the last step
@@ -231,6 +240,7 @@ class PaperWorld:
 
     def step(self) -> None:
         """Advance one step: reservations of the persons added before it appear; taxis move."""
+        t_start = time.perf_counter()
         for p in self._requested:
             if p in self._persons:
                 self._new[p] = self._persons[p].reservation
@@ -245,6 +255,7 @@ class PaperWorld:
         for k in np.flatnonzero(self._moving & ~fast):
             self._advance(int(k), t0, t1)
         self._time = t1
+        self.step_wall_s += time.perf_counter() - t_start
 
     def close(self) -> None:
         pass
@@ -256,6 +267,8 @@ class PaperWorld:
                else float(depart_pos))
         self._index[taxi_id] = len(self._taxis)
         self._taxis.append(_Taxi(taxi_id, [e], standing=not self._idle_walk))
+        self._ids = (*self._ids, taxi_id)
+        self._aboard = np.append(self._aboard, 0)
         self._edge = np.append(self._edge, e)
         self._pos = np.append(self._pos, pos)
         self._odo = np.append(self._odo, 0.0)
@@ -265,22 +278,17 @@ class PaperWorld:
         self._moving = np.append(self._moving, self._idle_walk)
 
     def taxis(self) -> TaxiSnapshot:
-        n = len(self._taxis)
         return TaxiSnapshot(
-            ids=tuple(t.id for t in self._taxis),
-            road=tuple(self.net.edge_ids[self._edge].tolist()),
+            ids=self._ids, road=tuple(self._edge_names[self._edge].tolist()),
             lane_pos_m=self._pos.copy(), odometer_m=self._odo.copy(),
-            persons=np.array([len(t.riders) for t in self._taxis], dtype=int),
-            route_index=self._ri.copy(), brake_gap_m=np.zeros(n), xy=self._xy())
+            persons=self._aboard.copy(), route_index=self._ri.copy(),
+            brake_gap_m=np.zeros(len(self._ids)), xy=self._xy())
 
     def _xy(self) -> np.ndarray:
         """(n, 2) network x/y of each taxi: its position along its link, junction to junction."""
-        net = self.net
-        a = net.junction_xy[net.edge_from[self._edge]]
-        b = net.junction_xy[net.edge_to[self._edge]]
-        length = np.maximum(net.edge_length_m[self._edge], 1e-9)
-        f = np.clip(self._pos / length, 0.0, 1.0)[:, None]
-        return a + f * (b - a)
+        e = self._edge
+        f = np.clip(self._pos / self._xy_length[e], 0.0, 1.0)[:, None]
+        return self._xy_from[e] + f * self._xy_along[e]
 
     def route(self, taxi_id: str) -> tuple[str, ...]:
         return tuple(self.net.edge_ids[self._taxi(taxi_id).route].tolist())
@@ -427,6 +435,7 @@ class PaperWorld:
             taxi.riders.remove(stop.person)
             del self._by_reservation[self._persons.pop(stop.person).reservation]
             self._arrived.append(stop.person)
+        self._aboard[k] = len(taxi.riders)
 
     def _taxi(self, taxi_id: str) -> _Taxi:
         return self._taxis[self._index[taxi_id]]
