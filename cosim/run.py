@@ -301,7 +301,9 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
             objective=Objective(p.objective), backend=Backend(p.backend),
             time_limit_s=p.time_limit_s,
             detour_price_per_m=p.detour_price_per_km / 1000.0 if aware else 0.0,
-            budget_aware=aware and p.aware_attraction))
+            budget_aware=aware and p.aware_attraction, competition=p.competition,
+            competition_spread_s=p.competition_spread_s, hazard_scale=p.hazard_scale,
+            base_hazard=p.base_hazard))
     logs = {
         "requests": CsvLog(run_dir / "requests.csv", records.REQUEST_COLUMNS),
         "plans": CsvLog(run_dir / "plans.csv", records.PLAN_COLUMNS),

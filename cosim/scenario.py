@@ -63,6 +63,9 @@ class Policy(StrEnum):
 PLANNING_POLICIES = frozenset({Policy.PROPOSED, Policy.PROPOSED_AWARE})
 #: ``[planner]`` fields only ``proposed-aware`` reads (left out of other policies' run ids)
 AWARE_FIELDS = ("detour_price_per_km", "aware_attraction", "replan_interval_s")
+#: ``[planner]`` match-model fields and their defaults, left out of run ids at the default
+MATCH_MODEL_DEFAULTS = {"competition": "paper", "competition_spread_s": 60.0,
+                        "hazard_scale": 1.0, "base_hazard": 0.0}
 
 
 class DetourRule(StrEnum):
@@ -203,6 +206,15 @@ class PlannerSettings:
     aware_attraction: bool = True
     #: proposed-aware: re-plan a partially occupied taxi every so often (s); 0 = never
     replan_interval_s: float = 60.0
+    #: how p_node discounts demand for other taxis: "paper" (λ_Att / n(i)) or "fcfs" (weighted
+    #: by the probability that no empty taxi reaches the junction within T_w; planner.params)
+    competition: str = "paper"
+    #: fcfs: scale (s) of the logistic error of an empty taxi's ETA; 0 = the matcher's hard test
+    competition_spread_s: float = 60.0
+    #: the fitted match model (`python -m analysis calibration --fit`): log(1 − P) × scale,
+    #: and J = 1 − exp(−base_hazard)·Π(1 − P)^scale; 1 and 0 are the paper's model
+    hazard_scale: float = 1.0
+    base_hazard: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -302,6 +314,12 @@ class Scenario:
             del d["planner"]["budget_factor"]
         if "planner" in d and self.planner.competition_radius_factor == 1.0:
             del d["planner"]["competition_radius_factor"]
+        if "planner" in d:  # the match-model fields at their defaults keep the ids as they were
+            for key, default in MATCH_MODEL_DEFAULTS.items():
+                if getattr(self.planner, key) == default:
+                    del d["planner"][key]
+                elif key == "competition_spread_s" and self.planner.competition == "paper":
+                    del d["planner"][key]  # read by fcfs only
         if self.world is not WorldKind.PAPER:
             del d["paper_world"]
         if self.world is WorldKind.SUMO:
@@ -454,6 +472,14 @@ def validate(s: Scenario) -> Scenario:
            "a finite factor >= 1 (default: matching.alpha)")
     _check(0 <= p.detour_price_per_km <= 1000, "planner.detour_price_per_km",
            p.detour_price_per_km, "a price in [0, 1000] per km of route (0: no price)")
+    _check(p.competition in ("paper", "fcfs"), "planner.competition", p.competition,
+           "paper or fcfs")
+    _check(0 <= p.competition_spread_s <= 3600, "planner.competition_spread_s",
+           p.competition_spread_s, "a time in [0, 3600] s (0: the matcher's hard test)")
+    _check(0 < p.hazard_scale <= 1000, "planner.hazard_scale", p.hazard_scale,
+           "a positive factor (at most 1000; 1: the paper's model)")
+    _check(0 <= p.base_hazard <= 100, "planner.base_hazard", p.base_hazard,
+           "a hazard in [0, 100] (0: the paper's model)")
     _check(p.replan_interval_s == 0 or s.step_length_s <= p.replan_interval_s <= 86400,
            "planner.replan_interval_s", p.replan_interval_s,
            "0 (never) or a time of at least one step and at most 86400 s")

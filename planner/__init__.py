@@ -11,12 +11,13 @@ Plain data in, plain data out; no SUMO import anywhere in this package.
 """
 
 from planner.errors import InvalidInputError, InvalidParameterError, NoRouteError, PlannerError
-from planner.params import Backend, Formulation, Objective, PlannerParams
+from planner.params import Backend, Competition, Formulation, Objective, PlannerParams
 from planner.planner import ModelSize, Plan, PlanStatus, PlanTimings, RoutePlanner
 from planner.probability import FleetSnapshot
 
 __all__ = [
     "Backend",
+    "Competition",
     "FleetSnapshot",
     "Formulation",
     "InvalidInputError",

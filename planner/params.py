@@ -21,6 +21,18 @@ class Objective(StrEnum):
     """w = P_ij, the paper's small-probability approximation of the same objective."""
 
 
+class Competition(StrEnum):
+    """How p_node discounts a junction's demand λ_Att for the other taxis near it."""
+
+    PAPER = "paper"
+    """The paper's smooth share: λ_Att / n(i), n(i) every taxi within d_m."""
+    FCFS = "fcfs"
+    """First come, first served: a request goes to a partially occupied taxi only when no
+    empty taxi reaches it within T_w, so λ_Att is weighted by the probability of that
+    (:meth:`planner.probability.MatchProbabilityModel.free_probability`) and shared among
+    the partially occupied taxis near it only."""
+
+
 class Formulation(StrEnum):
     """Which set of routes the optimum is taken over."""
 
@@ -87,6 +99,14 @@ class PlannerParams:
     budget_aware         λ_Att(i) counts only second riders i → j whom the pooling check would
                          accept at i (:meth:`MatchProbabilityModel.attraction_aware`); needs the
                          rider's pooling slack in :meth:`RoutePlanner.plan`. ``proposed-aware``.
+    competition          :class:`Competition` (default paper).
+    competition_spread_s fcfs only: s ≥ 0 of the probability that an empty taxi with ETA t
+                         reaches a junction within T_w, 1 / (1 + exp((t − T_w) / s)) (the
+                         ETA's error taken as logistic of scale s; 0: the matcher's hard test).
+    hazard_scale         c > 0: the fitted match model (``python -m analysis calibration
+                         --fit``) scales every edge's log(1 − P) by c (paper: 1).
+    base_hazard          a ≥ 0: a route-independent hazard of the fitted model:
+                         J = 1 − exp(−a)·Π(1 − P_ij)^c (paper: 0). Changes J, not the route.
     """
 
     zeta: float = 1.0
@@ -106,8 +126,14 @@ class PlannerParams:
     threads: int = 1
     detour_price_per_m: float = 0.0
     budget_aware: bool = False
+    competition: Competition = Competition.PAPER
+    competition_spread_s: float = 60.0
+    hazard_scale: float = 1.0
+    base_hazard: float = 0.0
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "competition",
+                           _enum(Competition, self.competition, "competition"))
         object.__setattr__(self, "objective", _enum(Objective, self.objective, "objective"))
         object.__setattr__(self, "formulation",
                            _enum(Formulation, self.formulation, "formulation"))
@@ -130,6 +156,10 @@ class PlannerParams:
             ("detour_price_per_m", 0.0 <= self.detour_price_per_m < float("inf"),
              "must be finite and ≥ 0"),
             ("budget_aware", isinstance(self.budget_aware, bool), "must be true or false"),
+            ("competition_spread_s", 0.0 <= self.competition_spread_s < float("inf"),
+             "must be finite and ≥ 0"),
+            ("hazard_scale", 0.0 < self.hazard_scale < float("inf"), "must be finite and > 0"),
+            ("base_hazard", 0.0 <= self.base_hazard < float("inf"), "must be finite and ≥ 0"),
         ]
         for name, ok, why in checks:
             if not ok:  # (NaN fails every comparison, so it lands here too)

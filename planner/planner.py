@@ -21,6 +21,9 @@ Conventions (see also :mod:`planner.graph` and :mod:`planner.probability`):
 - In the probability model O^A = ``edge_to[origin_edge]`` and D^A = ``edge_from[dest_edge]``.
 - The objective and J are taken over all edges of the route, origin and destination included
   (both are on every route, so they do not change which route is best).
+- ``hazard_scale`` c and ``base_hazard`` a (the fitted match model): log(1 − P_ij) is c × the
+  paper's on every edge, so the weights are c × theirs, and J = 1 − exp(−a)·Π(1 − P_ij)^c.
+  Without a detour price the route is the same as for c = 1 (the objective is only scaled).
 - With ``detour_price_per_m`` = μ > 0 the route maximises Σ w − μ × length instead
   (``proposed-aware``); ``Plan.objective`` stays Σ w and ``Plan.priced_objective`` is the
   maximised value. Exactness: the search's bound stays valid (proof in :mod:`planner.search`,
@@ -267,8 +270,8 @@ class RoutePlanner:
             drivable_length_m=self._length(trip.drivable), budget_m=trip.budget_m,
             objective=objective,
             priced_objective=objective - self.params.detour_price_per_m * self._length(route),
-            J=float(-np.expm1(log_q[list(route)].sum())),
-            J_shortest=float(-np.expm1(log_q[list(shortest)].sum())),
+            J=self._match_probability(log_q[list(route)].sum()),
+            J_shortest=self._match_probability(log_q[list(shortest)].sum()),
             status=solved.status, backend=solved.backend,
             timings=PlanTimings(
                 probabilities_ms=(t_prob - t_graph) * 1e3,
@@ -349,13 +352,20 @@ class RoutePlanner:
         junctions = np.unique(np.concatenate([net.edge_from[edges], net.edge_to[edges]]))
         nodes = self.model.node_probabilities(int(net.edge_to[trip.origin]),
                                               int(net.edge_from[trip.dest]),
-                                              rates, fleet, junctions, speed, pool_slack_m)
+                                              rates, fleet, junctions, speed, pool_slack_m,
+                                              edge_time_s=edge_time)
         p_node = np.zeros(net.n_junctions)
         p_node[junctions] = nodes.probability
         log_q = edge_log_no_match(p_node[net.edge_from[edges]], p_node[net.edge_to[edges]],
                                   edge_time[edges])
+        if self.params.hazard_scale != 1.0:  # the fitted match model
+            log_q = self.params.hazard_scale * log_q
         weight = -log_q if self.params.objective is Objective.EXACT else -np.expm1(log_q)
         return TripProbabilities(nodes, edges, log_q, weight)
+
+    def _match_probability(self, log_no_match: float) -> float:
+        """J = 1 − exp(−base_hazard + Σ log(1 − P_ij)) (base_hazard 0: the paper's J)."""
+        return float(-np.expm1(log_no_match - self.params.base_hazard))
 
     def _edge_index(self, edge, what: str) -> int:
         n = self.net.n_edges

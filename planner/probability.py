@@ -20,19 +20,30 @@ Decisions (documented for the project's docs):
 - A taxi with a planned route counts once at i when the route's polyline (straight edges between
   junctions, its current edge included whole) passes within d_m of i.
 - Units: λ in requests per second, T̂ in seconds, lengths and d_m in metres.
+
+``competition = "fcfs"`` (beyond the paper) replaces λ_Att / n(i) by
+λ_Att(i)·F(i) / (n_min + w_partial·n_partial(i)): the matcher serves a request first from
+the nearest empty taxi if its ETA is within T_w, and only otherwise from a partially occupied
+taxi, so the demand a partial taxi can win at i is the part no empty taxi reaches in time,
+F(i) = P(no empty taxi reaches i within T_w) (:meth:`MatchProbabilityModel.free_probability`),
+shared with the other partially occupied taxis near i (the planning taxi is the n_min = 0.5,
+each other one w_partial = 0.5, as the paper counts them). Taxis dropping off their last
+rider are not counted (the matcher takes nobody into them; they become empty only later).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
+from scipy.special import expit
 
 from planner.errors import InvalidInputError
-from planner.params import PlannerParams
+from planner.params import Competition, PlannerParams
 from sumo_net.network import Network
 
 
@@ -43,11 +54,19 @@ class FleetSnapshot:
     empty_xy        (k, 2) positions of empty taxis.
     drop_xy         (m, 2) destinations of taxis dropping off their last passenger.
     partial_routes  remaining planned routes (edge-index arrays) of partially occupied taxis.
+    empty_edges     (k,) the edge each empty taxi is on and ``empty_pos_m`` its position on
+                    it (m from the edge's start), aligned with ``empty_xy``; needed by the
+                    ``fcfs`` competition (None: not given).
+    eta_factor      the matcher's ETA factor: it serves from an empty taxi when
+                    eta_factor × ETA on T̂ ≤ T_w (``fcfs`` only).
     """
 
     empty_xy: np.ndarray
     drop_xy: np.ndarray
     partial_routes: tuple[np.ndarray, ...] = ()
+    empty_edges: np.ndarray | None = None
+    empty_pos_m: np.ndarray | None = None
+    eta_factor: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("empty_xy", "drop_xy"):
@@ -62,6 +81,21 @@ class FleetSnapshot:
             object.__setattr__(self, name, arr)
         routes = tuple(np.asarray(r, dtype=np.int64).ravel() for r in self.partial_routes)
         object.__setattr__(self, "partial_routes", routes)
+        if (self.empty_edges is None) != (self.empty_pos_m is None):
+            raise InvalidInputError("FleetSnapshot.empty_edges and empty_pos_m go together")
+        if self.empty_edges is not None:
+            edges = np.asarray(self.empty_edges, dtype=np.int64).ravel()
+            pos = np.asarray(self.empty_pos_m, dtype=float).ravel()
+            if len(edges) != len(self.empty_xy) or len(pos) != len(edges):
+                raise InvalidInputError("FleetSnapshot.empty_edges and empty_pos_m must hold one "
+                                        f"entry per empty taxi ({len(self.empty_xy)})")
+            if not np.isfinite(pos).all() or (pos < 0).any():
+                raise InvalidInputError("FleetSnapshot.empty_pos_m must be finite and ≥ 0")
+            object.__setattr__(self, "empty_edges", edges)
+            object.__setattr__(self, "empty_pos_m", pos)
+        if not (math.isfinite(self.eta_factor) and self.eta_factor >= 0):
+            raise InvalidInputError(f"FleetSnapshot.eta_factor must be a number ≥ 0, "
+                                    f"got {self.eta_factor!r}")
 
     @classmethod
     def empty(cls) -> FleetSnapshot:
@@ -75,8 +109,9 @@ class NodeProbabilities:
 
     junctions: np.ndarray
     attraction: np.ndarray  # λ_Att, requests per second
-    taxis: np.ndarray       # n(i) before the floor
+    taxis: np.ndarray       # n(i) before the floor (fcfs: n_min + w_partial·n_partial(i))
     probability: np.ndarray  # p_node
+    free: np.ndarray | None = None  # fcfs: F(i), P(no empty taxi reaches i within T_w)
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,6 +142,14 @@ class MatchProbabilityModel:
         self._dist_finite: np.ndarray | None = None
         self._dense: np.ndarray | None = None
         self._dense_rates_of = None  # the matrix _dense was made from (kept: compared by id)
+        # fcfs: fastest times from the end of an edge to the end of every edge, per source
+        # edge, for one T̂ (its bytes' hash) and up to a limit (s)
+        self._eta_rows: dict[int, np.ndarray] = {}
+        self._eta_key: tuple[int, float] = (0, -1.0)
+        self._edges_by_to = np.argsort(net.edge_to, kind="stable")
+        counts = np.bincount(net.edge_to, minlength=net.n_junctions)
+        self._group_starts = (np.cumsum(counts) - counts)[counts > 0]
+        self._into_group = np.where(counts > 0, np.cumsum(counts > 0) - 1, -1)
 
     # -- inputs -----------------------------------------------------------------------------
     def check_rates(self, rates) -> sp.csr_matrix:
@@ -297,19 +340,109 @@ class MatchProbabilityModel:
             inside[pt[hit], rt[hit]] = True
         return inside.sum(axis=1).astype(float)
 
+    # -- fcfs competition ------------------------------------------------------------------------
+    def empty_taxi_etas(self, fleet: FleetSnapshot, junctions: np.ndarray,
+                        edge_time_s: np.ndarray, limit_s: float = math.inf) -> np.ndarray:
+        """(k, len(junctions)) seconds for each empty taxi to reach each junction on T̂, as the
+        matcher reckons (``cosim.controller``: the rest of its own edge, then the fastest
+        route through the connections, an arc e → f costing T̂(f) + f's internal lane at the
+        limit speed, here to the end of the quickest edge into the junction; a taxi on an
+        edge into i is there once it reaches the edge's end). ∞ beyond ``limit_s``."""
+        net = self.net
+        junctions = np.asarray(junctions, dtype=np.intp)
+        edges, pos = fleet.empty_edges, fleet.empty_pos_m
+        if edges is None or pos is None:
+            if len(fleet.empty_xy):
+                raise InvalidInputError("competition 'fcfs' needs FleetSnapshot.empty_edges and "
+                                        "empty_pos_m (where each empty taxi is)")
+            return np.zeros((0, len(junctions)))
+        if len(edges) and (edges.min() < 0 or edges.max() >= net.n_edges):
+            raise InvalidInputError("FleetSnapshot.empty_edges refer to an edge index outside "
+                                    f"0..{net.n_edges - 1}")
+        time_s = np.asarray(edge_time_s, dtype=float)
+        lead = time_s[edges] * np.clip(1.0 - pos / np.maximum(net.edge_length_m[edges], 1e-9),
+                                       0.0, 1.0)
+        rows = self._eta_rows_for(np.unique(edges), time_s, limit_s)
+        to_edge = np.stack([rows[int(e)] for e in edges]) if len(edges) else \
+            np.zeros((0, net.n_edges))
+        # to junction i: the quickest edge into i (edges sorted by their end junction, so
+        # reduceat over the groups' starts takes each group's minimum exactly)
+        out = np.full((len(edges), len(junctions)), np.inf)
+        group = self._into_group[junctions]
+        has_in = group >= 0
+        if has_in.any() and len(edges):
+            per_junction = np.minimum.reduceat(to_edge[:, self._edges_by_to],
+                                               self._group_starts, axis=1)
+            out[:, has_in] = per_junction[:, group[has_in]]
+        return lead[:, None] + out
+
+    def _eta_rows_for(self, sources: np.ndarray, time_s: np.ndarray,
+                      limit_s: float) -> dict[int, np.ndarray]:
+        """Times from the end of each source edge to the end of every edge (∞ beyond
+        ``limit_s``), kept while T̂ and a limit at least as large last."""
+        key = hash(time_s.tobytes())
+        if key != self._eta_key[0] or limit_s > self._eta_key[1]:
+            self._eta_rows = {}
+            self._eta_key = (key, limit_s * 1.5)
+        todo = [int(e) for e in sources if int(e) not in self._eta_rows]
+        if todo:
+            net = self.net
+            arc_s = time_s[net.conn_to] + net.conn_length_m / np.maximum(
+                net.edge_speed_mps[net.conn_to], 1.0)
+            # ≥ 1 ms, as the matcher's graph: an explicit 0 would be no arc to csgraph
+            graph = sp.csr_matrix((np.maximum(arc_s, 1e-3), (net.conn_from, net.conn_to)),
+                                  shape=(net.n_edges, net.n_edges))
+            found = dijkstra(graph, directed=True, indices=todo, limit=self._eta_key[1])
+            for e, row in zip(todo, np.atleast_2d(found), strict=True):
+                self._eta_rows[e] = row
+        return self._eta_rows
+
+    def free_probability(self, fleet: FleetSnapshot, junctions: np.ndarray,
+                         edge_time_s: np.ndarray) -> np.ndarray:
+        """F(i) = Π_k (1 − q_k(i)): the probability that no empty taxi reaches junction i
+        within T_w, each taxi k independently with q_k(i) = 1 / (1 + exp((c·t_k(i) − T_w)
+        / s)), t_k(i) its ETA (:meth:`empty_taxi_etas`), c the matcher's ETA factor and s
+        ``competition_spread_s`` (s = 0: q_k = 1 when c·t_k(i) ≤ T_w, the matcher's own
+        test). Taxis with q below 1e-12 are left out (their ETA is not even computed)."""
+        p = self.params
+        spread, factor = p.competition_spread_s, fleet.eta_factor
+        limit = ((p.wait_s + 28.0 * spread) / factor * (1 + 1e-12)  # expit(−28) < 1e-12
+                 if factor > 0 else math.inf)
+        eta = self.empty_taxi_etas(fleet, junctions, edge_time_s, limit)
+        late = factor * eta - p.wait_s
+        if spread > 0:
+            with np.errstate(over="ignore"):
+                reach = expit(-late / spread)
+        else:
+            reach = (late <= 0).astype(float)
+        return np.prod(1.0 - reach, axis=0)
+
     # -- p_node and the edge weights ---------------------------------------------------------------
     def node_probabilities(self, origin: int, dest: int, rates: sp.csr_matrix,
                            fleet: FleetSnapshot, junctions: np.ndarray,
-                           speed_mps: float, pool_slack_m: float | None = None
-                           ) -> NodeProbabilities:
+                           speed_mps: float, pool_slack_m: float | None = None,
+                           edge_time_s: np.ndarray | None = None) -> NodeProbabilities:
         """λ_Att, n(i) and p_node at ``junctions`` for the trip O → D (``budget_aware``:
-        λ_Att of :meth:`attraction_aware` with ``pool_slack_m``)."""
+        λ_Att of :meth:`attraction_aware` with ``pool_slack_m``; ``fcfs`` competition: needs
+        ``edge_time_s``, T̂ per edge, module docstring)."""
         p = self.params
         if p.budget_aware:
             att = self.attraction_aware(origin, dest, rates, junctions, pool_slack_m)
         else:
             att = self.attraction(origin, dest, rates, junctions)
-        taxis = self.taxis_near(fleet, junctions, p.radius_factor * p.wait_s * speed_mps)
+        radius = p.radius_factor * p.wait_s * speed_mps
+        if p.competition is Competition.FCFS:
+            if edge_time_s is None:
+                raise InvalidInputError("competition 'fcfs' needs edge_time_s")
+            free = self.free_probability(fleet, junctions, edge_time_s)
+            partial = np.zeros(len(junctions))
+            if fleet.partial_routes and p.partial_taxi_weight > 0:
+                partial = p.partial_taxi_weight * self._routes_near(
+                    fleet.partial_routes, self.net.junction_xy[junctions], radius)
+            taxis = p.min_taxis + partial
+            prob = node_probability(att * free, taxis, p)
+            return NodeProbabilities(junctions, att, taxis, prob, free)
+        taxis = self.taxis_near(fleet, junctions, radius)
         prob = node_probability(att, taxis, p)
         return NodeProbabilities(junctions, att, taxis, prob)
 
