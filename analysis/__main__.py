@@ -5,6 +5,8 @@
   python -m analysis mfd-compare RUN_DIR...  measured vs mfd travel times
   python -m analysis detours RUN_DIR...      riders' detours; simple vs drivable shortest routes
   python -m analysis calibration RUN_DIR...  the plans' predicted J against pooled or not, binned
+  python -m analysis calibration RUN_DIR... --fit --save FIT.json   fit the match model's correction
+  python -m analysis calibration RUN_DIR... --model FIT.json        the paper's and the fitted J
   python -m analysis report                  HTML report of the latest comparison in runs/
   python -m analysis ablation STUDY_DIR      the ablation ladder: proposed vs shortest rung by rung
   python -m analysis publish STUDY_DIR --name NAME   a study's tables into docs/studies/NAME/
@@ -81,6 +83,17 @@ def main(argv: list[str] | None = None) -> int:
     cb = sub.add_parser("calibration", help="predicted J of every plan against whether its taxi "
                                             "was pooled before the drop-off, binned")
     _runs_arg(cb)
+    cb.add_argument("--fit", action="store_true",
+                    help="fit P(pooled) = 1 − exp(−a)·(1 − J)^c to the runs' plans (maximum "
+                         "likelihood; runs planned with the paper's model) and print c, a and "
+                         "the --set overrides that plan with them")
+    cb.add_argument("--kind", choices=["all", "pickup", "replan"], default="all",
+                    help="with --fit: which plans to fit on (default all)")
+    cb.add_argument("--save", type=Path, metavar="FILE",
+                    help="with --fit: write the fit to FILE (JSON)")
+    cb.add_argument("--model", type=Path, metavar="FILE",
+                    help="a fit written by --fit --save: show each group's fitted J beside "
+                         "the paper's (for held-out runs)")
     r = sub.add_parser("report", help="HTML report of the latest comparison")
     r.add_argument("--runs", type=Path, default=DEFAULT_RUNS, help="runs folder (default runs/)")
     r.add_argument("--out", type=Path, help="output folder (default <runs>/report)")
@@ -168,10 +181,7 @@ def _dispatch(args) -> int:
         print(format_detours(detour_table(runs, args.network_dir)), end="")
         return 0
     if args.command == "calibration":
-        from analysis.calibration import calibration_table, format_calibration
-
-        print(format_calibration(calibration_table(runs)), end="")
-        return 0
+        return _calibration(args, runs)
     if args.command == "mfd-compare":
         from analysis.mfdcompare import compare_modes, format_comparison
 
@@ -188,6 +198,29 @@ def _dispatch(args) -> int:
         else:
             print(f"{key}: {result[0]} {result[1]}")
     return 1 if bad else 0
+
+
+def _calibration(args, runs) -> int:
+    from analysis.calibration import (
+        MatchFit,
+        calibration_table,
+        fit_runs,
+        format_calibration,
+        format_fit,
+    )
+
+    if args.save is not None and not args.fit:
+        raise RunError("--save needs --fit")
+    if args.fit:
+        fit = fit_runs(runs, args.kind)
+        print(format_fit(fit), end="")
+        if args.save is not None:
+            fit.write(args.save)
+            print(f"wrote {args.save}")
+        return 0
+    model = MatchFit.read(args.model) if args.model is not None else None
+    print(format_calibration(calibration_table(runs, model)), end="")
+    return 0
 
 
 def _dispatch_study(args) -> int:

@@ -11,18 +11,32 @@ Per policy (and scenario variant), plans made at pick-up and re-plans (``kind``,
 ``proposed-aware``) apart, in bins of predicted J: the plans, their mean J, the share pooled
 with its 95 % Wilson interval; over all of them the mean J, the share pooled and the Brier
 score (mean of (J − pooled)²).
+
+The fitted match model (``--fit``): the logs hold one predicted J per plan and whether the
+taxi was pooled, not the model's inputs (λ_Att, n(i), T̂ per junction), so ζ and η cannot be
+told apart from them; what they identify is a correction of J on the hazard scale,
+P(pooled) = 1 − exp(−a)·(1 − J)^c, i.e. the cumulative hazard H = −log(1 − J) becomes
+a + c·H (c scales every edge's log(1 − P_ij), a is a hazard no route changes). Both keep
+the planner's objective a sum of fixed edge weights, so the planner stays exact with them
+(``planner.hazard_scale`` = c, ``planner.base_hazard`` = a). They are fitted by maximum
+likelihood (Bernoulli outcomes, scipy's L-BFGS-B) on calibration runs, stored as a small JSON
+file (``--save``) and applied to other runs' J with ``--model FILE``: the calibration table
+then shows the paper's J and the fitted J side by side (Brier scores of both).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.optimize import minimize
 
-from analysis.runs import Run, flatten, scenario_key, varying_fields
+from analysis.runs import Run, RunError, flatten, scenario_key, varying_fields
 from analysis.table import POLICY_ORDER
 
 PLANNING = ("proposed", "proposed-aware")
@@ -78,8 +92,11 @@ def plan_outcomes(run: Run) -> pd.DataFrame:
     return plans[["J", "pooled", "kind"]]
 
 
-def calibration_table(runs: Sequence[Run]) -> list[CalibrationRow]:
-    """One row per policy × scenario variant × plan kind, over all the group's runs."""
+def calibration_table(runs: Sequence[Run], model: MatchFit | None = None
+                      ) -> list[CalibrationRow]:
+    """One row per policy × scenario variant × plan kind, over all the group's runs; with a
+    fitted ``model`` each row is followed by the same plans' fitted J (:meth:`MatchFit.apply`)
+    for runs planned with the paper's model (their own J is already fitted otherwise)."""
     mine = [r for r in runs if r.policy in PLANNING]
 
     def ignored(r: Run) -> tuple[str, ...]:  # proposed does not read the aware settings
@@ -96,24 +113,148 @@ def calibration_table(runs: Sequence[Run]) -> list[CalibrationRow]:
         variant = ", ".join(f"{n}={flat.get(n)}" for n in names
                             if n not in ignored(members[0]))
         data = pd.concat([plan_outcomes(r) for r in members], ignore_index=True)
+        label = " ".join(x for x in (policy, f"[{variant}]" if variant else "") if x)
+        fitted = model is not None and not uses_fitted_model(members[0])
         for kind in ("pickup", "replan"):
             d = data[data.kind == kind]
             if not len(d):
                 continue
             j, pooled = d.J.to_numpy(float), d.pooled.to_numpy(bool)
-            bins = []
-            for lo, hi in zip(BIN_EDGES, BIN_EDGES[1:], strict=False):
-                inside = (j >= lo) & ((j < hi) if hi < 1.0 else (j <= hi))
-                n, k = int(inside.sum()), int(pooled[inside].sum())
-                if n:
-                    bins.append(CalibrationBin(lo, hi, n, float(j[inside].mean()), k / n,
-                                               *wilson(k, n)))
-            label = " ".join(x for x in (policy, f"[{variant}]" if variant else "",
-                                         f"({kind} plans)") if x)
-            rows.append(CalibrationRow(label, len(members), len(d), float(j.mean()),
-                                       float(pooled.mean()), float(np.mean((j - pooled) ** 2)),
-                                       tuple(bins)))
+            rows.append(calibration_row(f"{label} ({kind} plans)", len(members), j, pooled))
+            if fitted:
+                assert model is not None
+                rows.append(calibration_row(f"{label} ({kind} plans, fitted J: {model.label})",
+                                            len(members), model.apply(j), pooled))
     return rows
+
+
+def calibration_row(label: str, runs: int, j: np.ndarray, pooled: np.ndarray) -> CalibrationRow:
+    """Summary and bins of predicted J against the outcomes (module docstring)."""
+    bins = []
+    for lo, hi in zip(BIN_EDGES, BIN_EDGES[1:], strict=False):
+        inside = (j >= lo) & ((j < hi) if hi < 1.0 else (j <= hi))
+        n, k = int(inside.sum()), int(pooled[inside].sum())
+        if n:
+            bins.append(CalibrationBin(lo, hi, n, float(j[inside].mean()), k / n,
+                                       *wilson(k, n)))
+    return CalibrationRow(label, runs, len(j), float(j.mean()), float(pooled.mean()),
+                          brier(j, pooled), tuple(bins))
+
+
+def brier(j: np.ndarray, pooled: np.ndarray) -> float:
+    """Mean of (J − pooled)²."""
+    return float(np.mean((np.asarray(j, float) - np.asarray(pooled, float)) ** 2))
+
+
+# -- the fitted match model ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class MatchFit:
+    """P(pooled) = 1 − exp(−base_hazard)·(1 − J)^hazard_scale, fitted to ``plans`` plans of
+    ``runs`` runs (module docstring); ``log_likelihood`` at the optimum."""
+
+    hazard_scale: float
+    base_hazard: float
+    plans: int
+    runs: int
+    log_likelihood: float
+    brier_paper: float
+    brier_fitted: float
+    source: str = ""
+
+    @property
+    def label(self) -> str:
+        return f"c = {self.hazard_scale:.4g}, a = {self.base_hazard:.4g}"
+
+    def apply(self, j: np.ndarray) -> np.ndarray:
+        """The fitted J of the paper's J."""
+        return -np.expm1(self.log_no_match(j))
+
+    def log_no_match(self, j: np.ndarray) -> np.ndarray:
+        """log(1 − fitted J) = −a + c·log(1 − J)."""
+        return -self.base_hazard + self.hazard_scale * np.log1p(-np.minimum(j, _J_MAX))
+
+    def overrides(self) -> list[str]:
+        """The scenario overrides that plan with this model."""
+        return [f"planner.hazard_scale={self.hazard_scale:.6g}",
+                f"planner.base_hazard={self.base_hazard:.6g}"]
+
+    def write(self, path: Path) -> None:
+        path.write_text(json.dumps({**asdict(self), "overrides": self.overrides()}, indent=2)
+                        + "\n")
+
+    @classmethod
+    def read(cls, path: Path) -> MatchFit:
+        try:
+            data = json.loads(Path(path).read_text())
+            return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            raise RunError(f"match model file {path}: not a fit written by --fit ({exc})") \
+                from None
+
+
+_J_MAX = 1.0 - 1e-12  # J = 1 would be an infinite hazard
+
+
+def fit_match_model(j: np.ndarray, pooled: np.ndarray) -> tuple[float, float, float]:
+    """(c, a, log-likelihood) maximising Σ log P(outcome) with P(pooled) = 1 − e^(−a − c·H),
+    H = −log(1 − J); c in [1e-6, 1e3], a in [0, 100]."""
+    hazard = -np.log1p(-np.minimum(np.asarray(j, float), _J_MAX))
+    y = np.asarray(pooled, bool)
+    if len(y) < 2 or y.all() or not y.any():
+        raise RunError(f"--fit needs plans both pooled and not ({int(y.sum())} of {len(y)} "
+                       "pooled)")
+
+    def negative(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        c, a = math.exp(theta[0]), theta[1]
+        lam = a + c * hazard                         # −log P(not pooled)
+        log_p = np.log(-np.expm1(-np.maximum(lam, 1e-300)))  # log P(pooled)
+        ll = np.where(y, log_p, -lam).sum()
+        # d/dλ: pooled e^−λ / (1 − e^−λ), not pooled −1
+        with np.errstate(over="ignore"):  # e^λ − 1 = ∞ for a huge hazard: the term is 0
+            dl = np.where(y, 1.0 / np.expm1(np.maximum(lam, 1e-300)), -1.0)
+        return -float(ll), -np.array([float((dl * c * hazard).sum()), float(dl.sum())])
+
+    best = None
+    for c0, a0 in ((1.0, 0.0), (0.1, 0.1), (0.01, 0.5)):
+        res = minimize(negative, np.array([math.log(c0), a0]), jac=True, method="L-BFGS-B",
+                       bounds=[(math.log(1e-6), math.log(1e3)), (0.0, 100.0)])
+        if best is None or res.fun < best.fun:
+            best = res
+    assert best is not None
+    return math.exp(best.x[0]), float(best.x[1]), -float(best.fun)
+
+
+def uses_fitted_model(run: Run) -> bool:
+    """Was the run planned with a fitted match model (its J is already corrected)?"""
+    planner = run.scenario.get("planner", {})
+    return planner.get("hazard_scale", 1.0) != 1.0 or planner.get("base_hazard", 0.0) != 0.0
+
+
+def fit_runs(runs: Sequence[Run], kind: str = "all") -> MatchFit:
+    """The fit over every plan of the planning runs (``kind``: pickup, replan or all)."""
+    mine = [r for r in runs if r.policy in PLANNING]
+    if not mine:
+        raise RunError("--fit found no run of proposed or proposed-aware")
+    fitted = [r.path.name for r in mine if uses_fitted_model(r)]
+    if fitted:
+        raise RunError(f"--fit needs runs planned with the paper's match model "
+                       f"(planner.hazard_scale = 1, base_hazard = 0); {fitted[0]} is not")
+    data = pd.concat([plan_outcomes(r) for r in mine], ignore_index=True)
+    if kind != "all":
+        data = data[data.kind == kind]
+    j, pooled = data.J.to_numpy(float), data.pooled.to_numpy(bool)
+    c, a, ll = fit_match_model(j, pooled)
+    fit = MatchFit(c, a, len(j), len(mine), ll, brier(j, pooled), 0.0,
+                   ", ".join(sorted(r.path.name for r in mine)))
+    return MatchFit(**{**asdict(fit), "brier_fitted": brier(fit.apply(j), pooled)})
+
+
+def format_fit(fit: MatchFit) -> str:
+    return (f"fitted match model on {fit.plans} plans of {fit.runs} runs: P(pooled) = "
+            f"1 − exp(−{fit.base_hazard:.4g})·(1 − J)^{fit.hazard_scale:.4g}; log-likelihood "
+            f"{fit.log_likelihood:.1f}; Brier {fit.brier_paper:.4f} (paper's J) → "
+            f"{fit.brier_fitted:.4f} (fitted)\n"
+            f"plan with it: --set {' --set '.join(fit.overrides())}\n")
 
 
 def format_calibration(rows: Sequence[CalibrationRow]) -> str:

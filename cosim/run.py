@@ -291,7 +291,7 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
     planner = None
     if scenario.policy in PLANNING_POLICIES:
         from planner import PlannerParams, RoutePlanner
-        from planner.params import Backend, Objective
+        from planner.params import Backend, Competition, Objective
 
         p = scenario.planner
         aware = scenario.policy is Policy.PROPOSED_AWARE
@@ -301,7 +301,7 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
             objective=Objective(p.objective), backend=Backend(p.backend),
             time_limit_s=p.time_limit_s,
             detour_price_per_m=p.detour_price_per_km / 1000.0 if aware else 0.0,
-            budget_aware=aware and p.aware_attraction, competition=p.competition,
+            budget_aware=aware and p.aware_attraction, competition=Competition(p.competition),
             competition_spread_s=p.competition_spread_s, hazard_scale=p.hazard_scale,
             base_hazard=p.base_hazard))
     logs = {

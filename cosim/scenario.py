@@ -278,6 +278,14 @@ class Scenario:
             object.__setattr__(self, "planner", dataclasses.replace(
                 self.planner, budget_factor=self.matching.alpha))
 
+    def _drop_default_match_model(self, planner: dict) -> None:
+        """The match-model fields at their defaults keep the ids as they were; the spread
+        only counts under fcfs, the one competition that reads it."""
+        for key, default in MATCH_MODEL_DEFAULTS.items():
+            if getattr(self.planner, key) == default or (
+                    key == "competition_spread_s" and self.planner.competition == "paper"):
+                del planner[key]
+
     def run_id(self) -> str:
         """Short stable hash of the resolved scenario. The settings of a world the run does not
         use are left out of it, and so is ``world`` itself when it is ``sumo``: runs of the SUMO
@@ -314,12 +322,8 @@ class Scenario:
             del d["planner"]["budget_factor"]
         if "planner" in d and self.planner.competition_radius_factor == 1.0:
             del d["planner"]["competition_radius_factor"]
-        if "planner" in d:  # the match-model fields at their defaults keep the ids as they were
-            for key, default in MATCH_MODEL_DEFAULTS.items():
-                if getattr(self.planner, key) == default:
-                    del d["planner"][key]
-                elif key == "competition_spread_s" and self.planner.competition == "paper":
-                    del d["planner"][key]  # read by fcfs only
+        if "planner" in d:
+            self._drop_default_match_model(d["planner"])
         if self.world is not WorldKind.PAPER:
             del d["paper_world"]
         if self.world is WorldKind.SUMO:
