@@ -37,7 +37,7 @@ class Backend(StrEnum):
 
     AUTO = "auto"
     """The exact branch-and-bound search; if it has not proven optimality after
-    ``search_time_s``, the ILP (Gurobi when it can take the model, else HiGHS), warm-started
+    ``search_nodes`` nodes, the ILP (Gurobi when it can take the model, else HiGHS), warm-started
     with the search's best route. ``formulation='paper'`` goes to the ILP directly."""
     BNB = "bnb"
     """Exact depth-first branch-and-bound over simple routes (:mod:`planner.search`)."""
@@ -77,8 +77,11 @@ class PlannerParams:
     backend              :class:`Backend` (default auto).
     time_limit_s         wall-clock limit of one plan's solve; at the limit the best simple
                          route found is returned, else the shortest route (status says which).
-    search_time_s        how long the ``auto`` backend lets the exact search run before it
-                         hands over to the ILP (capped by time_limit_s).
+    search_nodes         how many branch-and-bound nodes the ``auto`` backend explores before
+                         it hands over to the ILP. A count, not a time, so that the same plan
+                         goes the same way on a loaded machine (a time limit made ``proposed``
+                         runs depend on the load); 100,000 nodes ≈ 0.3 s here, and a Shenzhen
+                         plan needs at most ~10,000 (``python -m planner.bench``).
     mip_rel_gap          relative optimality gap at which an ILP solve counts as optimal.
     threads              solver threads for the ILP backends.
     detour_price_per_m   μ ≥ 0: the route maximises Σ w − μ × its length (m), so it detours
@@ -101,7 +104,7 @@ class PlannerParams:
     formulation: Formulation = Formulation.SIMPLE_PATH
     backend: Backend = Backend.AUTO
     time_limit_s: float = 2.0
-    search_time_s: float = 0.25
+    search_nodes: int = 100_000
     mip_rel_gap: float = 1e-7
     threads: int = 1
     detour_price_per_m: float = 0.0
@@ -123,7 +126,7 @@ class PlannerParams:
             ("max_node_probability", 0.0 < self.max_node_probability < 1.0,
              "must be in (0, 1)"),
             ("time_limit_s", self.time_limit_s > 0.0, "must be > 0"),
-            ("search_time_s", self.search_time_s > 0.0, "must be > 0"),
+            ("search_nodes", self.search_nodes >= 1, "must be ≥ 1"),
             ("mip_rel_gap", 0.0 <= self.mip_rel_gap < 1.0, "must be in [0, 1)"),
             ("threads", isinstance(self.threads, int) and self.threads >= 1,
              "must be an integer ≥ 1"),

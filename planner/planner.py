@@ -460,11 +460,11 @@ class RoutePlanner:
         # the detour price: −μ per metre an arc adds (the source segment is on every route)
         arc_price = -p.detour_price_per_m * g.arc_length if p.detour_price_per_m > 0 else None
         if p.formulation is Formulation.SIMPLE_PATH and p.backend in (Backend.AUTO, Backend.BNB):
-            share = (time_limit_s if p.backend is Backend.BNB
-                     else min(p.search_time_s, time_limit_s))
-            found = bnb.search(g, seg_weight, share, arc_weight=arc_price)
-            attempts.append(f"bnb: {'optimal' if found.proven_optimal else 'time limit'} "
-                            f"after {found.nodes} nodes")
+            nodes = None if p.backend is Backend.BNB else p.search_nodes
+            found = bnb.search(g, seg_weight, time_limit_s, arc_weight=arc_price, node_limit=nodes)
+            stop = ("optimal" if found.proven_optimal else
+                    "node limit" if found.nodes == nodes else "time limit")
+            attempts.append(f"bnb: {stop} after {found.nodes} nodes")
             if found.proven_optimal or p.backend is Backend.BNB:
                 status = (PlanStatus.SHORTEST_DRIVABLE_NO_SIMPLE_FIT
                           if found.proven_optimal and found.segments is None else

@@ -128,9 +128,11 @@ def _envelopes(tables, r_lo: np.ndarray, r_hi: np.ndarray) -> list[tuple[tuple[f
 
 
 def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
-           arc_weight: np.ndarray | None = None) -> SearchOutcome:
+           arc_weight: np.ndarray | None = None, node_limit: int | None = None) -> SearchOutcome:
     """The maximum-weight simple route of ``g`` within its budget (segment weights given, and
-    optionally a weight per arc on top, e.g. −arc_length for the shortest route)."""
+    optionally a weight per arc on top, e.g. −arc_length for the shortest route). The search
+    stops unproven after ``node_limit`` nodes (deterministic) or ``time_limit_s`` (a safety
+    net, which makes the outcome depend on the machine's speed)."""
     deadline = time.perf_counter() + time_limit_s
     n = g.n_segments
     budget = g.budget_m * (1 + BUDGET_RTOL)
@@ -189,6 +191,9 @@ def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
         if new_value + bound <= threshold:
             continue
         nodes += 1
+        if nodes == node_limit:
+            finished = False
+            break
         if nodes % NODES_PER_CLOCK_CHECK == 0 and time.perf_counter() > deadline:
             finished = False
             break

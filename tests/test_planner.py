@@ -432,12 +432,13 @@ def test_auto_hands_a_slow_search_over_to_the_ilp_warm_started(monkeypatch):
     inputs = grid_inputs(net)
     full = RoutePlanner(net, PlannerParams(backend="bnb", alpha=1.6)).plan(0, net.n_edges - 1,
                                                                            *inputs)
-    monkeypatch.setattr(planner.search, "NODES_PER_CLOCK_CHECK", 50)
-    ticks = iter(range(10**9))
-    monkeypatch.setattr(planner.search, "time", SimpleNamespace(perf_counter=lambda: next(ticks)))
-    auto = RoutePlanner(net, PlannerParams(alpha=1.6, search_time_s=2.0, time_limit_s=60.0))
+    needed = int(full.attempts[0].split(" after ")[1].split()[0])
+    assert needed > 20
+    # the clock never moves: only the node count can hand over, whatever the machine's load
+    monkeypatch.setattr(planner.search, "time", SimpleNamespace(perf_counter=lambda: 0.0))
+    auto = RoutePlanner(net, PlannerParams(alpha=1.6, search_nodes=20, time_limit_s=60.0))
     plan = auto.plan(0, net.n_edges - 1, *inputs)
-    assert plan.attempts[0].startswith("bnb: time limit")
+    assert plan.attempts[0] == "bnb: node limit after 20 nodes"
     assert plan.backend in ("gurobi", "highs") and plan.status is PlanStatus.OPTIMAL
     assert plan.objective == pytest.approx(full.objective, rel=1e-6)
     assert plan.size.variables > 0 and plan.size.constraints > 0
