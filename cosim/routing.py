@@ -18,26 +18,31 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from sumo_net.network import Network
+from sumo_net.shortest import DistanceTable, PathSettings
 
 
 class RoadGraph:
-    """Edge-graph distances and paths of one network."""
+    """Edge-graph distances and paths of one network: an all-pairs matrix, or above
+    ``paths.on_demand_above_edges`` edges rows and columns computed on demand
+    (:mod:`sumo_net.shortest`; the same values)."""
 
-    def __init__(self, net: Network):
+    def __init__(self, net: Network, paths: PathSettings | None = None):
+        paths = paths or PathSettings()
         self.net = net
         self.n = net.n_edges
         self.arc_length_m = net.edge_length_m[net.conn_to] + net.conn_length_m
         self._arc_index = {(int(a), int(b)): k for k, (a, b) in
                            enumerate(zip(net.conn_from, net.conn_to, strict=True))}
         self._length_graph = self._graph(self.arc_length_m)
-        self._reverse_length = self._length_graph.T.tocsr()
         # all-pairs lengths once per run: 4k edges -> 65 MB as float32, ~2 s
-        self.dist_m = dijkstra(self._length_graph, directed=True).astype(np.float32)
+        self.table = DistanceTable(self._length_graph, paths.on_demand(self.n), paths.cache_mb,
+                                   np.float32)
+        self.dist_m = self.table if self.table.matrix is None else self.table.matrix
         # shortest way from the end of each edge round the block back to its end
-        cyc = np.full(self.n, np.inf)
-        np.minimum.at(cyc, net.conn_from, self.arc_length_m + self.dist_m[net.conn_to,
-                                                                          net.conn_from])
-        self.cycle_m = cyc
+        self.cycle_m = _Cycles(self)
+        if self.table.matrix is not None:
+            np.minimum.at(self.cycle_m.values, net.conn_from,
+                          self.arc_length_m + self.dist_m[net.conn_to, net.conn_from])
 
     def _graph(self, weights: np.ndarray) -> sp.csr_matrix:
         # an explicit zero would mean "no arc" to csgraph; keep arcs strictly positive
@@ -88,30 +93,28 @@ class RoadGraph:
         pos_a, pos_b = np.asarray(pos_a, float), np.asarray(pos_b, float)
         length = self.net.edge_length_m
         ahead = pos_b - pos_a
-        same = np.where(ahead >= stop_gap_m, ahead, ahead + self.cycle_m[a])
+        cycle = np.zeros(a.shape)
+        on_own_edge = a == b
+        cycle[on_own_edge] = self.cycle_m[a[on_own_edge]]
+        same = np.where(ahead >= stop_gap_m, ahead, ahead + cycle)
         other = (length[a] - pos_a) + self.dist_m[a, b] - (length[b] - pos_b)
         return np.where(a == b, same, other)
 
     def shortest_path(self, a: int, b: int) -> list[int]:
         """Edges of the shortest path by length from edge ``a`` to edge ``b`` (both included)."""
-        if a == b:
-            return [a]
-        _, pred = dijkstra(self._length_graph, directed=True, indices=a,
-                           return_predecessors=True)
-        if pred[b] < 0:
+        path = self.table.path(a, b)
+        if path is None:
             raise ValueError(f"edge {self.net.edge_ids[b]} is unreachable from "
                              f"{self.net.edge_ids[a]}")
-        path = [b]
-        while path[-1] != a:
-            path.append(int(pred[path[-1]]))
-        return path[::-1]
+        return path
 
     def loop(self, a: int) -> list[int]:
         """Shortest way from edge ``a`` back onto ``a`` (``a`` at both ends)."""
         succ = self.net.successors_of(a)
         if len(succ) == 0:
             raise ValueError(f"edge {self.net.edge_ids[a]} has no successor")
-        via = min(succ, key=lambda s: self.arc_length_m[self._arc(a, s)] + self.dist_m[s, a])
+        back = self.arc_length_m[[self._arc(a, int(s)) for s in succ]] + self.dist_m[succ, a]
+        via = succ[int(np.argmin(back))]  # the first of equals, as min() takes it
         return [a] + self.shortest_path(int(via), a)
 
     def _arc(self, a: int, b: int) -> int:
@@ -162,3 +165,22 @@ class RoadGraph:
         seconds, pred = dijkstra(reverse_time_graph, directed=True, indices=target,
                                  return_predecessors=True)
         return seconds, np.where(pred >= 0, pred, -1)
+
+
+class _Cycles:
+    """``cycle_m[e]``: metres from the end of edge e round the block back to its end (∞ when
+    there is no way back); all filled in matrix mode, else each edge on first use."""
+
+    def __init__(self, graph: RoadGraph):
+        self.graph = graph
+        self.values = np.full(graph.n, np.inf if graph.table.matrix is not None else np.nan)
+
+    def __getitem__(self, edges):
+        missing = np.unique(np.asarray(edges)[np.isnan(self.values[edges])])
+        g = self.graph
+        for e in missing.tolist():
+            succ = g.net.successors_of(e)
+            arcs = [g._arc(e, int(s)) for s in succ]
+            back = g.arc_length_m[arcs] + g.table.column(e, succ)
+            self.values[e] = back.min() if len(back) else np.inf
+        return self.values[edges]

@@ -287,7 +287,7 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
     (run_dir / "scenario.toml").write_text(scenario_to_toml(scenario))
     _write_json(run_dir / "summary.json", {"status": "running", "model_version": MODEL_VERSION,
                                            "scenario": scenario_to_dict(scenario)})
-    graph = RoadGraph(net)
+    graph = RoadGraph(net, scenario.routing)
     planner = None
     if scenario.policy in PLANNING_POLICIES:
         from planner import PlannerParams, RoutePlanner
@@ -301,7 +301,7 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
             objective=Objective(p.objective), backend=Backend(p.backend),
             time_limit_s=p.time_limit_s,
             detour_price_per_m=p.detour_price_per_km / 1000.0 if aware else 0.0,
-            budget_aware=aware and p.aware_attraction))
+            budget_aware=aware and p.aware_attraction, paths=scenario.routing))
     logs = {
         "requests": CsvLog(run_dir / "requests.csv", records.REQUEST_COLUMNS),
         "plans": CsvLog(run_dir / "plans.csv", records.PLAN_COLUMNS),

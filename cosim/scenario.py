@@ -26,6 +26,7 @@ from enum import Enum, StrEnum
 from pathlib import Path
 
 from cosim.demand.requests import LOCATIONS, TIME_UNITS
+from sumo_net.shortest import PathSettings
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_SCENARIO = PROJECT_ROOT / "scenarios" / "shenzhen.toml"
@@ -260,6 +261,9 @@ class Scenario:
     trips_columns: TripsColumns = field(default_factory=TripsColumns)
     outputs: OutputSettings = field(default_factory=OutputSettings)
     sumo_dispatch: SumoDispatchSettings = field(default_factory=SumoDispatchSettings)
+    #: distance tables: all-pairs matrices, or above ``on_demand_above_edges`` edges rows on
+    #: demand in an LRU cache of ``cache_mb`` per table (same results; sumo_net/shortest.py)
+    routing: PathSettings = field(default_factory=PathSettings)
 
     def __post_init__(self) -> None:
         if self.planner.budget_factor is None:  # the default follows matching.alpha
@@ -278,11 +282,13 @@ class Scenario:
         them are one run: ``planner.*`` for ``shortest`` and ``noshare``, the
         ``proposed-aware`` fields (:data:`AWARE_FIELDS`) for ``proposed``, and
         ``matching.detour_rule`` for ``noshare`` (which never pools). ``outputs`` (which SUMO
-        files are written) is left out; ``trips_columns`` unless a trip CSV is replayed,
+        files are written) and ``routing`` (how distances are stored, not what they are) are
+        left out; ``trips_columns`` unless a trip CSV is replayed,
         ``demand.persons_file`` when unset, and ``sumo_dispatch`` except for ``sumo-*``."""
         d = scenario_to_dict(self)
         del d["record_positions_s"]
         del d["outputs"]
+        del d["routing"]
         if not self.demand.trips_csv:
             del d["trips_columns"]
         if not self.demand.persons_file:
@@ -315,7 +321,7 @@ _SECTIONS = {"demand": DemandSettings, "fleet": FleetSettings, "matching": Match
              "planner": PlannerSettings, "travel_time": TravelTimeSettings,
              "background": BackgroundSettings, "paper_world": PaperWorldSettings,
              "trips_columns": TripsColumns, "outputs": OutputSettings,
-             "sumo_dispatch": SumoDispatchSettings}
+             "sumo_dispatch": SumoDispatchSettings, "routing": PathSettings}
 
 
 def _check(cond: bool, name: str, value, allowed: str) -> None:
@@ -494,6 +500,11 @@ def validate(s: Scenario) -> Scenario:
     o = s.outputs
     _check(s.step_length_s <= o.fcd_period_s <= 86400, "outputs.fcd_period_s", o.fcd_period_s,
            "at least one step and at most 86400 s")
+    r = s.routing
+    _check(r.on_demand_above_edges >= 0, "routing.on_demand_above_edges",
+           r.on_demand_above_edges, "a number of edges ≥ 0 (0: always on demand)")
+    _check(1 <= r.cache_mb <= 1e6, "routing.cache_mb", r.cache_mb,
+           "megabytes per distance table in [1, 1000000]")
     sd = s.sumo_dispatch
     _check(s.step_length_s <= sd.period_s <= 3600, "sumo_dispatch.period_s", sd.period_s,
            "at least one step and at most 3600 s")

@@ -45,6 +45,7 @@ from planner.probability import FleetSnapshot
 from sumo_net.cli import ArgumentParser
 from sumo_net.data import DataError
 from sumo_net.network import Network, NetworkError, load_network
+from sumo_net.shortest import DistanceTable
 
 DEFAULT_NET = Path(__file__).resolve().parent.parent / "build" / "shenzhen"
 BACKENDS = ("auto", "bnb", "gurobi", "highs")
@@ -62,7 +63,7 @@ class Scenario:
     speed_mps: float
 
 
-def gravity_rates(net: Network, distance: np.ndarray, rng: np.random.Generator,
+def gravity_rates(net: Network, distance: np.ndarray | DistanceTable, rng: np.random.Generator,
                   total_per_h: float = TOTAL_RATE_PER_H, cell_m: float = 500.0) -> sp.csr_matrix:
     """The module docstring's gravity demand, requests per second."""
     xy = net.junction_xy
@@ -84,7 +85,8 @@ def gravity_rates(net: Network, distance: np.ndarray, rng: np.random.Generator,
     return sp.csr_matrix((gravity.ravel(), (rows.ravel(), cols.ravel())), shape=(n, n))
 
 
-def make_scenario(net: Network, distance: np.ndarray, rng: np.random.Generator) -> Scenario:
+def make_scenario(net: Network, distance: np.ndarray | DistanceTable,
+                  rng: np.random.Generator) -> Scenario:
     eg = EdgeGraph.of(net)
     n_j = net.n_junctions
     empty = net.junction_xy[rng.integers(n_j, size=50)] + rng.normal(0.0, 20.0, (50, 2))

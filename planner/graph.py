@@ -56,6 +56,7 @@ class EdgeGraph:
     from_list: list[int]
     arc_conn_m: np.ndarray  # internal-lane length of each arc's connection
     arc_length_m: np.ndarray  # what taking the arc adds to a route: connection + head edge
+    arc_key: np.ndarray  # tail × n_edges + head, ascending: :meth:`arcs` looks arcs up in it
 
     @classmethod
     def of(cls, net: Network) -> EdgeGraph:
@@ -72,13 +73,13 @@ class EdgeGraph:
                    np.searchsorted(tail, np.arange(n + 1)),
                    np.searchsorted(head[reverse_order], np.arange(n + 1)),
                    net.edge_to.tolist(), net.edge_from.tolist(),
-                   conn_m, conn_m + net.edge_length_m[head])
+                   conn_m, conn_m + net.edge_length_m[head], tail * n + head)
 
     def arcs(self, tails, heads) -> np.ndarray:
         """Arc indices of the connections ``tails[i] → heads[i]`` (they must exist)."""
         n = self.net.n_edges
         tails, heads = np.asarray(tails, dtype=np.int64), np.asarray(heads, dtype=np.int64)
-        k = np.searchsorted(self.arc_tail * n + self.arc_head, tails * n + heads)
+        k = np.searchsorted(self.arc_key, tails * n + heads)
         if len(k) and ((k >= len(self.arc_tail)).any()
                        or (self.arc_tail[np.minimum(k, len(self.arc_tail) - 1)] != tails).any()
                        or (self.arc_head[np.minimum(k, len(self.arc_head) - 1)] != heads).any()):

@@ -5,10 +5,11 @@ Units are fixed here once: rates in requests per second, times in seconds, lengt
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 from planner.errors import InvalidParameterError
+from sumo_net.shortest import PathSettings
 
 
 class Objective(StrEnum):
@@ -87,6 +88,8 @@ class PlannerParams:
     budget_aware         λ_Att(i) counts only second riders i → j whom the pooling check would
                          accept at i (:meth:`MatchProbabilityModel.attraction_aware`); needs the
                          rider's pooling slack in :meth:`RoutePlanner.plan`. ``proposed-aware``.
+    paths                when the junction distances L_s are an all-pairs matrix and when rows
+                         computed on demand (:class:`sumo_net.shortest.PathSettings`).
     """
 
     zeta: float = 1.0
@@ -106,6 +109,7 @@ class PlannerParams:
     threads: int = 1
     detour_price_per_m: float = 0.0
     budget_aware: bool = False
+    paths: PathSettings = field(default_factory=PathSettings)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "objective", _enum(Objective, self.objective, "objective"))

@@ -28,12 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from planner.errors import InvalidInputError
 from planner.params import PlannerParams
 from sumo_net.network import Network
+from sumo_net.shortest import DistanceTable
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,8 +101,12 @@ class MatchProbabilityModel:
     def __init__(self, net: Network, params: PlannerParams):
         self.net = net
         self.params = params
-        #: L_s: shortest junction-to-junction distance (m), ∞ when unreachable.
-        self.distance = dijkstra(net.junction_graph, directed=True)
+        #: L_s: shortest junction-to-junction distance (m), ∞ when unreachable: the all-pairs
+        #: matrix, or above ``params.paths.on_demand_above_edges`` edges a table of rows
+        #: computed on demand (:mod:`sumo_net.shortest`; the same values)
+        table = DistanceTable(net.junction_graph, params.paths.on_demand(net.n_edges),
+                              params.paths.cache_mb)
+        self.distance = table if table.matrix is None else table.matrix
         self._last_rates_in = self._last_rates_out = None
         self._dist_finite: np.ndarray | None = None
         self._dense: np.ndarray | None = None
@@ -148,19 +152,18 @@ class MatchProbabilityModel:
         λ per matrix (kept while the same matrix comes back) and of L_s.
         """
         junctions = np.asarray(junctions, dtype=np.intp)
-        lam = self._dense_rates(rates)
-        dist = self.distance
+        t = self._terms(origin, dest, rates, junctions, rated_columns_only=True)
         out = np.zeros(len(junctions))
-        from_origin = dist[origin, junctions]
-        whole = dist[origin, dest]
+        if t.lam.shape[1] == 0:  # no rate in any row: every sum is 0
+            return out
+        from_origin, whole = t.from_origin, t.whole
         # L_p ≥ L_s(O, i) > 0 and a finite numerator let the fast kernel skip the formula's
         # guard; the rest (i = O, or D unreachable from O) take the guarded one
         fast = (from_origin > 0) & bool(np.isfinite(whole))
         for cols, kernel in ((fast, _attraction_rows), (~fast, _attraction_rows_guarded)):
             if cols.any():
-                rows = junctions[cols]
-                out[cols] = kernel(lam, self._finite_distance(), dist[:, dest], dist[dest],
-                                   from_origin[cols], dist[rows, dest], whole, rows)
+                out[cols] = kernel(t.lam, t.dist, t.to_dest, t.from_dest, from_origin[cols],
+                                   t.via_dest[cols], whole, t.rows[cols])
         return out
 
     def attraction_aware(self, origin: int, dest: int, rates: sp.csr_matrix,
@@ -184,21 +187,20 @@ class MatchProbabilityModel:
         :meth:`attraction` even when every request is accepted).
         """
         junctions = np.asarray(junctions, dtype=np.intp)
-        lam = self._dense_rates(rates)
-        dist = self._finite_distance()
-        reach = np.isfinite(self.distance)
+        t = self._terms(origin, dest, rates, junctions)
+        lam, dist, reach = t.lam, t.dist, np.isfinite(t.raw)
         alpha = self.params.alpha
-        whole = self.distance[origin, dest]
+        whole = t.whole
         out = np.zeros(len(junctions))
         if not np.isfinite(whole):
             return out
-        l_jd, l_dj = dist[:, dest], dist[dest]
-        ok_jd, ok_dj = reach[:, dest], reach[dest]
+        l_jd, l_dj = _finite(t.to_dest), _finite(t.from_dest)
+        ok_jd, ok_dj = np.isfinite(t.to_dest), np.isfinite(t.from_dest)
         step = max(1, _BLOCK_TERMS // lam.shape[1])
         for i0 in range(0, len(junctions), step):
-            rows = junctions[i0:i0 + step]
-            l_oi = self.distance[origin, rows][:, None]
-            l_id = self.distance[rows, dest][:, None]
+            rows = t.rows[i0:i0 + step]
+            l_oi = t.from_origin[i0:i0 + step][:, None]
+            l_id = t.via_dest[i0:i0 + step][:, None]
             l_ij = dist[rows]
             a_first = l_id + l_dj
             b_first = l_ij + l_jd
@@ -217,11 +219,44 @@ class MatchProbabilityModel:
             out[i0:i0 + step] = term.sum(axis=1)
         return out
 
+    def _terms(self, origin: int, dest: int, rates: sp.csr_matrix, junctions: np.ndarray,
+               rated_columns_only: bool = False) -> _Terms:
+        """What the λ_Att kernels read for the trip O → D at ``junctions``: the whole matrices
+        (rows = the junctions), or with on-demand distances only the junctions' rows of λ and
+        L_s (rows = their positions) and L_s(j, D) wherever such a row has a rate.
+
+        ``rated_columns_only`` (on demand): only the columns j where some row has a rate, in
+        order; the others' terms are +0.0, which a sequential sum skips bit for bit (the
+        ``budget_aware`` sum is numpy's pairwise one, which they would change)."""
+        dist = self.distance
+        if isinstance(dist, np.ndarray):
+            return _Terms(self._dense_rates(rates), self._finite_distance(), dist, junctions,
+                          dist[:, dest], dist[dest], dist[origin, junctions],
+                          dist[junctions, dest], dist[origin, dest])
+        rated = rates[junctions]
+        cols = np.unique(rated.indices) if rated_columns_only else np.arange(dist.n)
+        rows = [dist.row(i) for i in junctions.tolist()]
+        raw = np.array([r[cols] for r in rows]).reshape(len(rows), len(cols))
+        lam = rated[:, cols].toarray()
+        lam[junctions[:, None] == cols[None, :]] = 0.0
+        lam[~np.isfinite(raw)] = 0.0
+        has_rate = lam.any(axis=0)
+        if rated_columns_only:
+            lam, raw, cols = lam[:, has_rate], raw[:, has_rate], cols[has_rate]
+            has_rate = np.ones(len(cols), dtype=bool)
+        from_origin, from_dest = dist.row(origin), dist.row(dest)
+        to_dest = np.full(len(cols), np.inf)  # only read where a rate is > 0
+        to_dest[has_rate] = dist.column(dest, cols[has_rate])
+        via_dest = np.array([r[dest] for r in rows])
+        return _Terms(lam, _finite(raw), raw, np.arange(len(junctions)), to_dest,
+                      from_dest[cols], from_origin[junctions], via_dest, from_origin[dest])
+
     def _finite_distance(self) -> np.ndarray:
         """L_s with ∞ replaced by 0: an unreachable pair carries no rate (:meth:`_dense_rates`),
         and 0 keeps its term 0 instead of NaN."""
         if self._dist_finite is None:
-            self._dist_finite = np.where(np.isfinite(self.distance), self.distance, 0.0)
+            assert isinstance(self.distance, np.ndarray)  # matrix mode only (:meth:`_terms`)
+            self._dist_finite = _finite(self.distance)
         return self._dist_finite
 
     def _dense_rates(self, rates: sp.csr_matrix) -> np.ndarray:
@@ -312,6 +347,25 @@ class MatchProbabilityModel:
         taxis = self.taxis_near(fleet, junctions, p.radius_factor * p.wait_s * speed_mps)
         prob = node_probability(att, taxis, p)
         return NodeProbabilities(junctions, att, taxis, prob)
+
+
+@dataclass(frozen=True, eq=False)
+class _Terms:
+    """Inputs of the λ_Att kernels (:meth:`MatchProbabilityModel._terms`)."""
+
+    lam: np.ndarray        # λ rows, 0 on the diagonal and where j is unreachable from i
+    dist: np.ndarray       # L_s rows, ∞ → 0
+    raw: np.ndarray        # L_s rows
+    rows: np.ndarray       # each junction's row in lam, dist and raw
+    to_dest: np.ndarray    # L_s(j, D) over all j
+    from_dest: np.ndarray  # L_s(D, j) over all j
+    from_origin: np.ndarray  # L_s(O, i) per junction
+    via_dest: np.ndarray   # L_s(i, D) per junction
+    whole: float           # L_s(O, D)
+
+
+def _finite(a: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(a), a, 0.0)
 
 
 def node_probability(attraction: np.ndarray, taxis: np.ndarray,
