@@ -11,7 +11,7 @@ memory is its own:
   scenario (gravity λ over 500 m zones, 800 requests per hour; 100 taxis) and, per trip, the
   routing layer's direct distance and pickup-to-drop-off route;
 - peak memory (``ru_maxrss``) after loading and at the end, and planner and routing times
-  (p50, p95).
+  (p50, p95; wall clock, and the planner's CPU time, the steadier figure on a loaded machine).
 
 ``--shenzhen`` adds the Shenzhen network (``build/shenzhen``) in both modes, matrix and on
 demand. ``--json`` prints the figures as JSON.
@@ -74,22 +74,26 @@ def measure(net_dir: Path, on_demand: bool, n_trips: int, seed: int) -> dict:
     scen = bench.make_scenario(net, planner.model.distance, rng)
     trips = bench.sample_trips(planner, scen.rates, n_trips, rng)
     args = (scen.rates, scen.fleet, scen.edge_time_s, scen.speed_mps)
-    plan_ms, route_ms, optimal = [], [], 0
-    for o, d in trips:
-        t = time.perf_counter()
+    plan_ms, plan_cpu_ms, route_ms, optimal = [], [], [], 0
+    for k, (o, d) in enumerate(trips):
+        t, c = time.perf_counter(), time.process_time()
         plan = planner.plan(o, d, *args)
         plan_ms.append((time.perf_counter() - t) * 1e3)
+        plan_cpu_ms.append((time.process_time() - c) * 1e3)
         optimal += plan.status.value == "optimal"
         t = time.perf_counter()
         graph.direct_distance_m(o, 1.0, d, 1.0)
         graph.path_through([(o, 1.0), (d, 1.0)])
         route_ms.append((time.perf_counter() - t) * 1e3)
+        print(f"\r{net_dir.name}: {k + 1}/{len(trips)} trips", end="", file=sys.stderr)
     return {
         "network": str(net_dir), "edges": net.n_edges, "junctions": net.n_junctions,
         "mode": "on-demand" if on_demand else "matrix", "trips": len(trips),
         "optimal_fraction": optimal / max(len(trips), 1), "setup_s": setup_s,
         "plan_p50_ms": float(np.percentile(plan_ms, 50)),
         "plan_p95_ms": float(np.percentile(plan_ms, 95)),
+        "plan_cpu_p50_ms": float(np.percentile(plan_cpu_ms, 50)),
+        "plan_cpu_p95_ms": float(np.percentile(plan_cpu_ms, 95)),
         "routing_p50_ms": float(np.percentile(route_ms, 50)),
         "routing_p95_ms": float(np.percentile(route_ms, 95)),
         "peak_after_load_mb": loaded_mb, "peak_mb": peak_mb(),
@@ -100,12 +104,13 @@ def _child(net_dir: Path, on_demand: bool, n_trips: int, seed: int) -> dict:
     cmd = [sys.executable, "-m", "cosim.bignet_bench", "--one", str(net_dir),
            "--mode", "on-demand" if on_demand else "matrix", "--trips", str(n_trips),
            "--seed", str(seed)]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    out = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True).stdout
     return json.loads(out.splitlines()[-1])
 
 
 COLUMNS = [("edges", "{:d}"), ("mode", "{}"), ("trips", "{:d}"), ("setup_s", "{:.1f}"),
-           ("plan_p50_ms", "{:.0f}"), ("plan_p95_ms", "{:.0f}"), ("routing_p50_ms", "{:.1f}"),
+           ("plan_p50_ms", "{:.0f}"), ("plan_p95_ms", "{:.0f}"), ("plan_cpu_p50_ms", "{:.0f}"),
+           ("plan_cpu_p95_ms", "{:.0f}"), ("routing_p50_ms", "{:.1f}"),
            ("routing_p95_ms", "{:.1f}"), ("peak_after_load_mb", "{:.0f}"), ("peak_mb", "{:.0f}")]
 
 

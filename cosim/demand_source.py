@@ -81,6 +81,10 @@ def make_requests(net: Network, times_s: np.ndarray, origins: np.ndarray,
                                                  d_edges, shares, strict=True)]
 
 
+#: above this many junctions uniform demand's all-pairs λ (~12 bytes a pair) is refused
+MAX_UNIFORM_JUNCTIONS = 5000
+
+
 def uniform_demand(net: Network, scenario: Scenario, rng: np.random.Generator) -> DemandInputs:
     """Poisson requests with uniform OD over all pairs of junctions that have an edge in and an
     edge out (all of them on a strongly connected network), at the schedule's hourly totals."""
@@ -90,6 +94,11 @@ def uniform_demand(net: Network, scenario: Scenario, rng: np.random.Generator) -
     if n < 2:
         raise ValueError("uniform synthetic demand needs a network with at least 2 junctions "
                          "that have an edge in and an edge out")
+    if n > MAX_UNIFORM_JUNCTIONS:  # its λ has a rate for every pair: O(n²) memory
+        raise ValueError(f"demand.synthetic_uniform = true: uniform demand over {n} junctions "
+                         f"needs a rate for each of {n * (n - 1):,} pairs; allowed up to "
+                         f"{MAX_UNIFORM_JUNCTIONS} junctions (bring demand.trips_csv or "
+                         "demand.persons_file for a bigger network)")
     per_hour = scenario.demand.requests_per_hour
     times = []
     for h, rate in enumerate(per_hour):

@@ -200,3 +200,16 @@ def test_attraction_on_demand_is_the_matrix_attraction_bit_for_bit(rand_net):
                               lazy.attraction(o, d, rates, junctions))
     empty = sp.csr_matrix((n, n))
     assert not lazy.attraction(0, 1, empty, np.arange(5)).any()
+
+
+def test_uniform_demand_refuses_a_network_too_big_for_its_all_pairs_rates(grid_net, monkeypatch):
+    from cosim import demand_source
+    from cosim.scenario import load_scenario
+
+    net = load_network(grid_net)  # 25 junctions
+    monkeypatch.setattr(demand_source, "MAX_UNIFORM_JUNCTIONS", 24)
+    sc = load_scenario(None, ["demand.synthetic_uniform=true", "background.vehicles_per_hour=0"])
+    with pytest.raises(ValueError, match=r"over 25 junctions needs a rate for each of 600 pairs"):
+        demand_source.uniform_demand(net, sc, np.random.default_rng(0))
+    monkeypatch.setattr(demand_source, "MAX_UNIFORM_JUNCTIONS", 25)
+    assert demand_source.uniform_demand(net, sc, np.random.default_rng(0)).requests
