@@ -288,7 +288,7 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
     (run_dir / "scenario.toml").write_text(scenario_to_toml(scenario))
     _write_json(run_dir / "summary.json", {"status": RunStatus.RUNNING, "model_version": MODEL_VERSION,
                                            "scenario": scenario_to_dict(scenario)})
-    graph = RoadGraph(net)
+    graph = RoadGraph(net, scenario.routing)
     planner = None
     if scenario.policy in PLANNING_POLICIES:
         from planner import PlannerParams, RoutePlanner
@@ -304,7 +304,7 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
             detour_price_per_m=p.detour_price_per_km / 1000.0 if aware else 0.0,
             budget_aware=aware and p.aware_attraction, competition=Competition(p.competition),
             competition_spread_s=p.competition_spread_s, hazard_scale=p.hazard_scale,
-            base_hazard=p.base_hazard))
+            base_hazard=p.base_hazard, paths=scenario.routing))
     logs = {
         "requests": CsvLog(run_dir / "requests.csv", records.REQUEST_COLUMNS),
         "plans": CsvLog(run_dir / "plans.csv", records.PLAN_COLUMNS),

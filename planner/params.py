@@ -5,10 +5,11 @@ Units are fixed here once: rates in requests per second, times in seconds, lengt
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 from planner.errors import InvalidParameterError
+from sumo_net.shortest import PathSettings
 
 
 class Objective(StrEnum):
@@ -110,6 +111,8 @@ class PlannerParams:
                          --fit``) scales every edge's log(1 − P) by c (paper: 1).
     base_hazard          a ≥ 0: a route-independent hazard of the fitted model:
                          J = 1 − exp(−a)·Π(1 − P_ij)^c (paper: 0). Changes J, not the route.
+    paths                when the junction distances L_s are an all-pairs matrix and when rows
+                         computed on demand (:class:`sumo_net.shortest.PathSettings`).
     """
 
     zeta: float = 1.0
@@ -133,6 +136,7 @@ class PlannerParams:
     competition_spread_s: float = 60.0
     hazard_scale: float = 1.0
     base_hazard: float = 0.0
+    paths: PathSettings = field(default_factory=PathSettings)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "competition",

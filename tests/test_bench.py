@@ -38,26 +38,23 @@ def test_scale_table_has_a_row_per_point_and_the_growth_ratio():
 
 
 # -- the caches behind the speed-ups: same answers as computing afresh ------------------------
-def test_shortest_paths_from_kept_trees_match_fresh_dijkstra(monkeypatch):
+def test_shortest_paths_from_the_kept_tables_are_shortest():
     from scipy.sparse.csgraph import dijkstra
 
     from cosim import routing
     from tests.test_worlds import grid3
 
-    monkeypatch.setattr(routing, "PATH_TREES_KEPT", 3)  # evictions happen within the test
     net = grid3()
     graph = routing.RoadGraph(net)
-    fresh = routing.RoadGraph(net)
     for a in range(net.n_edges):
+        exact = dijkstra(graph._length_graph, indices=a)
         for b in range(net.n_edges):
             path = graph.shortest_path(a, b)
-            fresh._predecessors.clear()
-            assert path == fresh.shortest_path(a, b)
+            assert path[0] == a and path[-1] == b
             # a shortest path by length, edge to edge: its arcs sum to the all-pairs distance
             length = sum(graph.arc_length_m[graph._arc(x, y)]
                          for x, y in zip(path, path[1:], strict=False))
-            assert length == pytest.approx(dijkstra(graph._length_graph, indices=a)[b])
-    assert len(graph._predecessors) == 3
+            assert length == pytest.approx(exact[b])
 
 
 def test_travel_time_version_moves_only_when_the_speeds_change():
