@@ -203,7 +203,7 @@ def test_attraction_on_demand_is_the_matrix_attraction_bit_for_bit(rand_net):
 
 
 def test_uniform_demand_refuses_a_network_too_big_for_its_all_pairs_rates(grid_net, monkeypatch):
-    from cosim import demand_source
+    from cosim.demand import source as demand_source
     from cosim.scenario import load_scenario
 
     net = load_network(grid_net)  # 25 junctions
