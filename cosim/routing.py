@@ -89,11 +89,11 @@ class RoadGraph:
 
     def ride_lengths(self, a, pos_a, b, pos_b, stop_gap_m=0.0) -> np.ndarray:
         """:meth:`ride_length` element-wise over arrays (scalars broadcast)."""
-        a, b = np.asarray(a), np.asarray(b)  # np.where broadcasts them
+        a, b = np.broadcast_arrays(np.asarray(a), np.asarray(b))
         pos_a, pos_b = np.asarray(pos_a, float), np.asarray(pos_b, float)
         length = self.net.edge_length_m
         ahead = pos_b - pos_a
-        cycle = np.zeros(a.shape)
+        cycle = np.zeros(a.shape)  # cycle_m is computed lazily above the on-demand threshold
         on_own_edge = a == b
         cycle[on_own_edge] = self.cycle_m[a[on_own_edge]]
         same = np.where(ahead >= stop_gap_m, ahead, ahead + cycle)
