@@ -662,14 +662,14 @@ class Controller:
 
         xy = self.net.junction_xy
         empty, drop, routes = [], [], []
-        empty_at: list[tuple[int, float]] = []  # (edge, position): the fcfs competition's ETAs
+        empty_k: list[int] = []  # whose (edge, position) the fcfs competition's ETAs start from
         for k, taxi in enumerate(self.taxis):
             if k == k_self or not snap.in_network[k]:
                 continue
-            e, pos = self._position(k, snap)
+            e, _ = self._position(k, snap)
             if taxi.is_empty:
                 empty.append(xy[self.net.edge_to[e]])
-                empty_at.append((e, pos))
+                empty_k.append(k)
             elif taxi.is_dropping_last:
                 d = self.trips[taxi.aboard[0]].request.destination_edge
                 drop.append(xy[self.net.edge_from[d]])
@@ -677,10 +677,10 @@ class Controller:
                 idx = int(snap.route_index[k]) - taxi.planned_route_start
                 idx = min(max(idx, 0), len(taxi.planned_route) - 1)
                 routes.append(np.asarray(taxi.planned_route[idx:], dtype=int))
-        at = np.array(empty_at, dtype=float).reshape(-1, 2)
+        edges, pos, _ = self._where(snap)
         return FleetSnapshot(empty_xy=np.array(empty).reshape(-1, 2),
                              drop_xy=np.array(drop).reshape(-1, 2), partial_routes=tuple(routes),
-                             empty_edges=at[:, 0].astype(int), empty_pos_m=at[:, 1],
+                             empty_edges=edges[empty_k], empty_pos_m=pos[empty_k],
                              eta_factor=self.eta_factor)
 
     # 5. apply ------------------------------------------------------------------------------
