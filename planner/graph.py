@@ -105,13 +105,39 @@ class EdgeGraph:
     def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False,
                   predecessors: bool = False):
         """Dijkstra over the arcs (weight ∞ = closed), forwards from or backwards to ``source``."""
-        n = self.net.n_edges
-        if reverse:
-            m = sp.csr_matrix((arc_weight[self.reverse_order], self.arc_tail[self.reverse_order],
-                               self.reverse_indptr), shape=(n, n))
-        else:
-            m = sp.csr_matrix((arc_weight, self.arc_head, self.forward_indptr), shape=(n, n))
+        m = self._csr(reverse)
+        m.data[:] = arc_weight[self.reverse_order] if reverse else arc_weight
         return dijkstra(m, indices=source, return_predecessors=predecessors)
+
+    def _csr(self, reverse: bool) -> sp.csr_matrix:
+        """The forward or reversed arc matrix, built once; :meth:`distances` only overwrites
+        its weights (building a matrix per call cost more than many a Dijkstra)."""
+        key = "_reverse_csr" if reverse else "_forward_csr"
+        m = self.__dict__.get(key)
+        if m is None:
+            n = self.net.n_edges
+            if reverse:
+                m = sp.csr_matrix((np.zeros(len(self.arc_tail)), self.arc_tail[self.reverse_order],
+                                   self.reverse_indptr), shape=(n, n))
+            else:
+                m = sp.csr_matrix((np.zeros(len(self.arc_tail)), self.arc_head,
+                                   self.forward_indptr), shape=(n, n))
+            object.__setattr__(self, key, m)
+        return m
+
+    def segment_lengths_m(self, segments: list[list[int]]) -> np.ndarray:
+        """:meth:`route_length_m` of many routes at once (each sum in order, edge by edge)."""
+        first = np.array([s[0] for s in segments], dtype=np.int64)
+        n_arcs = np.array([len(s) - 1 for s in segments], dtype=np.int64)
+        out = self.net.edge_length_m[first].astype(float)
+        long = [s for s in segments if len(s) > 1]
+        if long:
+            tails = np.concatenate([s[:-1] for s in long])
+            heads = np.concatenate([s[1:] for s in long])
+            arc_m = self.arc_length_m[self.arcs(tails, heads)]
+            counts = n_arcs[n_arcs > 0]
+            out[n_arcs > 0] += np.add.reduceat(arc_m, np.cumsum(counts) - counts)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -255,9 +281,10 @@ class TripWalks:
 
 
 def walk_distances(eg: EdgeGraph, origin: int, dest: int, restricted: bool = True,
-                   avoid=()) -> TripWalks:
+                   avoid=(), to_dest: bool = True) -> TripWalks:
     """Dijkstra from the origin and back from the destination over the allowed arcs (all arcs
-    if not ``restricted``; see :func:`forbidden_edges` for ``avoid``)."""
+    if not ``restricted``; see :func:`forbidden_edges` for ``avoid``); without ``to_dest``
+    only the first (``TripWalks.to_dest`` is then NaN)."""
     net = eg.net
     bad = (forbidden_edges(net, origin, dest, avoid) if restricted
            else np.zeros(net.n_edges, bool))
@@ -265,7 +292,7 @@ def walk_distances(eg: EdgeGraph, origin: int, dest: int, restricted: bool = Tru
     keep = ~bad[t] & ~bad[h] & (t != dest) & (h != origin)
     w = np.where(keep, eg.arc_length_m, np.inf)
     a, pred = eg.distances(w, origin, predecessors=True)
-    b = eg.distances(w, dest, reverse=True)
+    b = eg.distances(w, dest, reverse=True) if to_dest else np.full(net.n_edges, np.nan)
     return TripWalks(origin, dest, keep, a, b, pred)
 
 
@@ -396,7 +423,7 @@ def _finish(eg, segs, jun, pairs, source, sink, budget_m, origin, dest) -> TripG
     """Re-prune by segment-graph distances, renumber (source first), build the arrays."""
     net = eg.net
     n = len(segs)
-    seg_len = np.array([eg.route_length_m(edges) for edges in segs])
+    seg_len = eg.segment_lengths_m(segs)
     tail = np.array([p[0] for p in pairs], dtype=np.int64)
     head = np.array([p[1] for p in pairs], dtype=np.int64)
     last = np.array([segs[s][-1] for s in tail.tolist()], dtype=np.int64)

@@ -404,7 +404,8 @@ class RoutePlanner:
     # -- the shortest route -----------------------------------------------------------------------
     def _drivable(self, origin: int, dest: int) -> tuple[int, ...] | None:
         """The shortest drivable route (junctions may repeat), None if there is none."""
-        anyhow = walk_distances(self.edge_graph, origin, dest, restricted=False)
+        anyhow = walk_distances(self.edge_graph, origin, dest, restricted=False,
+                                to_dest=False)
         return anyhow.shortest_walk() if anyhow.reachable else None
 
     def _shortest_route(self, origin: int, dest: int):
