@@ -10,13 +10,15 @@ One call of :meth:`Controller.step` does, in this order:
                    occupied taxi that keeps both riders within α (``matching.detour_rule``),
                    else it waits; after T_m it cancels. The decisions (values) are then
                    applied in their order: bookings, and dispatches and routes to the world;
-4. plan            every taxi that just picked up its first passenger gets its route to that
-                   passenger's destination (planner for ``proposed`` and ``proposed-aware``,
-                   within ``planner.budget_factor`` × the rider's direct distance; shortest
-                   path otherwise); ``proposed-aware`` also plans every partially occupied
-                   taxi again every ``planner.replan_interval_s`` (plans.csv ``kind``);
-5. apply           routes go to SUMO (a refused route falls back to the shortest path and
-                   the refusal is recorded);
+4. plan            :func:`cosim.planning.plan_route` decides on plain data: every taxi that
+                   just picked up its first passenger gets its route to that passenger's
+                   destination (planner for ``proposed`` and ``proposed-aware``, within
+                   ``planner.budget_factor`` × the rider's direct distance; shortest path
+                   otherwise); ``proposed-aware`` also plans every partially occupied taxi
+                   again every ``planner.replan_interval_s`` (plans.csv ``kind``);
+5. apply           each decision goes to SUMO as it is made (:meth:`_apply_route`: a refused
+                   route falls back to the shortest path and the refusal is recorded), so a
+                   taxi planned later in the step sees the routes planned before it;
 6. advance SUMO    one step;
 7. record          distances by occupancy every step, network and edge figures every interval.
 """
@@ -24,7 +26,6 @@ One call of :meth:`Controller.step` does, in this order:
 from __future__ import annotations
 
 import logging
-import time
 from collections import deque
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -45,12 +46,12 @@ from cosim.matching import (
     Waiting,
     match,
 )
+from cosim.planning import PlanAsk, PlanSettings, RoutePlan, plan_route
 from cosim.records import CsvLog, EdgeSpeedRow, NetworkRow, PlanRow, PositionLog, RequestRow
 from cosim.routing import RoadGraph
-from cosim.scenario import PLANNING_POLICIES, DetourRule, Policy, Scenario
+from cosim.scenario import Policy, Scenario
 from cosim.traveltime import TravelTimes
 from cosim.world import TaxiSnapshot, World
-from planner.errors import PlannerError
 from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
@@ -224,6 +225,11 @@ class Controller:
         self._pickup_times: deque[tuple[float, float]] = deque(
             maxlen=max(scenario.matching.eta_learning_pickups, 1))
         self.eta_factor = 1.0  # scales matching ETAs; see _learn_eta
+        factor = scenario.planner.budget_factor
+        assert factor is not None  # the scenario resolves it to matching.alpha
+        self._plan_settings = PlanSettings(
+            scenario.policy, factor, scenario.matching.alpha, scenario.matching.detour_rule,
+            planner is not None and planner.params.budget_aware)
 
     # -- set-up ----------------------------------------------------------------------------
     def add_fleet(self, edges: list[int] | None = None) -> None:
@@ -565,89 +571,43 @@ class Controller:
             self._plan_taxi(k, now, snap, replan=True)
 
     def _plan_taxi(self, k: int, now: float, snap: TaxiSnapshot, replan: bool = False) -> None:
-        """Plan taxi k's route to its one rider's drop-off, apply it and log it. A re-plan
-        applies only a route that differs from the one the taxi is on, and on a planner error
-        keeps that route."""
+        """Plan taxi k's route to its one rider's drop-off (:func:`cosim.planning.plan_route`,
+        on plain data), apply the decision and log it."""
         taxi = self.taxis[k]
         trip = self.trips[taxi.aboard[0]]
         e, pos = self._position(k, snap)
-        dest = trip.request.destination_edge
-        if e == dest and (replan or trip.arrival_pos_m - pos >= snap.brake_gap_m[k]):
-            return  # drop-off ahead on this very edge (a re-plan: or round the block)
-        t0 = time.perf_counter()
-        plan = None
-        factor = self.s.planner.budget_factor
-        assert factor is not None  # the scenario resolves it to matching.alpha
-        ridden = float(snap.odometer_m[k] - trip.odometer_pickup_m)
-        if self.s.policy in PLANNING_POLICIES:
-            budget = self.graph.route_budget_m(factor, trip.direct_m, ridden, e, pos, dest,
-                                               trip.arrival_pos_m)
-            trip.ride_bound_m = max(trip.ride_bound_m, factor * trip.direct_m)
-            try:
-                plan = self.planner.plan(e, dest, self.rates_at(now),
-                                         self._fleet_snapshot(k, snap),
-                                         self.tt.edge_time_s, self.tt.network_speed_mps,
-                                         budget_m=budget, **self._pool_slack(trip, ridden, e,
-                                                                             pos))
-            except PlannerError as exc:  # never leave a taxi without a route
-                log.warning("planner failed for %s (%s); %s", trip.request.id, exc,
-                            "route kept" if replan else "shortest path instead")
-                self.counters.planner_errors += 1
-                if replan:
-                    return
-        if plan is not None:
-            edges = list(plan.edges)
-            row = {"backend": plan.backend, "status": plan.status.value, "J": plan.J,
-                   "J_shortest": plan.J_shortest,
-                   "objective": plan.objective, "length_m": plan.length_m,
-                   "shortest_length_m": plan.shortest_length_m,
-                   "probabilities_ms": plan.timings.probabilities_ms,
-                   "solve_ms": plan.timings.solve_ms}
-        else:
-            edges = self.graph.path_through([self._position(k, snap), self._dropoff(trip)],
-                                            stop_gap_m=snap.brake_gap_m[k])
-            length = self.graph.route_ride_length(edges, 0.0,
-                                                  float(self.net.edge_length_m[edges[-1]]))
-            status = "shortest" if self.s.policy not in PLANNING_POLICIES else "planner_error"
-            row = {"backend": "shortest", "status": status, "J": None, "J_shortest": None,
-                   "objective": None,
-                   "length_m": length, "shortest_length_m": length,
-                   "probabilities_ms": 0.0, "solve_ms": 0.0}
-        plan_ms = (time.perf_counter() - t0) * 1000.0
-        self.counters.plan_times_ms.append(plan_ms)
-        planned_ride = ridden + self.graph.route_ride_length(edges, pos, trip.arrival_pos_m)
-        row.update(direct_distance_m=trip.direct_m, ride_budget_m=factor * trip.direct_m,
-                   planned_ride_m=planned_ride,
-                   ride_slack_m=factor * trip.direct_m - planned_ride)
-        kind, refusal = "pickup", None
-        if replan and edges == self._route_ahead(k, snap):
-            kind = "replan_kept"  # the taxi is on this route already: nothing to send
-        else:
-            kind = "replan" if replan else "pickup"
-            refusal = self._apply_route(k, snap, edges, planned=True,
-                                        fallback=[(e, pos), self._dropoff(trip)])
-        route = self.taxis[k].planned_route
-        if e in route:  # the part from the taxi's position on
-            trip.predicted_ride_m = (snap.odometer_m[k] - trip.odometer_pickup_m
-                                     + self.graph.route_ride_length(
-                                         route[route.index(e):], pos, trip.arrival_pos_m))
+        ask = PlanAsk(k, trip.request.id, e, pos, float(snap.brake_gap_m[k]),
+                      trip.request.destination_edge, trip.arrival_pos_m, trip.direct_m,
+                      float(snap.odometer_m[k] - trip.odometer_pickup_m), replan,
+                      tuple(self._route_ahead(k, snap)) if replan else None)
+        decision = plan_route(ask, self._plan_settings, self.graph, self.planner,
+                              lambda: (self.rates_at(now), self._fleet_snapshot(k, snap),
+                                       self.tt.edge_time_s, self.tt.network_speed_mps))
+        if decision is not None:
+            self._apply_plan(decision, ask, now, snap)
+
+    def _apply_plan(self, d: RoutePlan, ask: PlanAsk, now: float, snap: TaxiSnapshot) -> None:
+        """Send a planning decision to the world, book what it predicts and log its row."""
+        k, taxi = d.taxi, self.taxis[d.taxi]
+        trip = self.trips[taxi.aboard[0]]
+        if d.ride_bound_m is not None:
+            trip.ride_bound_m = max(trip.ride_bound_m, d.ride_bound_m)
+        if d.planner_error:
+            self.counters.planner_errors += 1
+        if d.edges is None:
+            return  # a re-plan whose planner failed: the route stands
+        self.counters.plan_times_ms.append(d.plan_ms)
+        refusal = None
+        if d.send:
+            refusal = self._apply_route(k, snap, d.edges, planned=True, fallback=d.fallback)
+        route = taxi.planned_route
+        if ask.edge in route:  # the part from the taxi's position on
+            trip.predicted_ride_m = (ask.ridden_m + self.graph.route_ride_length(
+                route[route.index(ask.edge):], ask.pos_m, trip.arrival_pos_m))
         self.logs["plans"].write(PlanRow(
             time_s=now, taxi=taxi.id, request_id=trip.request.id, policy=self.s.policy.value,
-            plan_time_ms=plan_ms, **row, edges=" ".join(self.net.edge_ids[edges]),
-            applied=refusal is None, refusal=refusal or "", kind=kind))
-
-    def _pool_slack(self, trip: Trip, ridden_m: float, edge: int, pos_m: float) -> dict:
-        """``proposed-aware`` with budget-aware attraction: the planner's ``pool_slack_m``,
-        the metres rider A may still ride between the junctions O^A (end of the taxi's edge)
-        and D^A (start of the drop-off edge) under the cumulative rule (None: the remaining
-        rule, which does not depend on what A has ridden)."""
-        if not self.planner.params.budget_aware:
-            return {}
-        if self.s.matching.detour_rule is DetourRule.REMAINING:
-            return {"pool_slack_m": None}
-        slack = (self.s.matching.alpha * trip.direct_m - ridden_m
-                 - (float(self.net.edge_length_m[edge]) - pos_m) - trip.arrival_pos_m)
-        return {"pool_slack_m": slack}
+            plan_time_ms=d.plan_ms, **d.row, edges=" ".join(self.net.edge_ids[d.edges]),
+            applied=refusal is None, refusal=refusal or "", kind=d.kind))
 
     def _route_ahead(self, k: int, snap: TaxiSnapshot) -> list[int]:
         """The route taxi k is driving, from the edge it is on (as :meth:`_position` names

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from enum import Enum, StrEnum
 from pathlib import Path
 
-from cosim.demand.requests import LOCATIONS, TIME_UNITS
+from cosim.demand.requests import LOCATIONS, TIME_UNITS, TripColumns
 from sumo_net.shortest import PathSettings
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -106,38 +106,6 @@ class DemandSettings:
     #: <personTrip modes="taxi"/>) is a request (see cosim.demand.source)
     persons_file: str = ""
     synthetic_uniform: bool = False  #: uniform OD over junctions (for user networks without data)
-
-
-@dataclass(frozen=True)
-class TripsColumns:
-    """Column names of ``demand.trips_csv`` (defaults: the Shenzhen ``taxi-price.csv``).
-
-    ``location`` says how the two ends are given: ``lonlat`` (snapped to the nearest junction
-    within ``demand.max_snap_m``), ``xy`` (network metres, snapped likewise) or ``edge`` (SUMO
-    edge ids, used as the pickup and drop-off edges). ``time_unit``: ``clock`` (a date-time or
-    clock time, counted from ``demand.start_hour``) or ``seconds`` (simulation seconds).
-    ``id`` and ``shares`` are optional ("" = none: ids r0, r1, ... in time order, and sharing
-    drawn with ``demand.share_probability``)."""
-
-    time: str = "Stime"
-    time_unit: str = "clock"
-    location: str = "lonlat"
-    origin_lon: str = "Lng"
-    origin_lat: str = "Lat"
-    destination_lon: str = "ELng"
-    destination_lat: str = "ELat"
-    origin_x: str = "origin_x"
-    origin_y: str = "origin_y"
-    destination_x: str = "destination_x"
-    destination_y: str = "destination_y"
-    origin_edge: str = "origin_edge"
-    destination_edge: str = "destination_edge"
-    id: str = ""
-    shares: str = ""
-
-    def location_columns(self) -> dict[str, str]:
-        """Our name → the CSV's column, for the ends as ``location`` gives them."""
-        return {n: getattr(self, n) for n in LOCATIONS[self.location]}
 
 
 @dataclass(frozen=True)
@@ -270,7 +238,7 @@ class Scenario:
     travel_time: TravelTimeSettings = field(default_factory=TravelTimeSettings)
     background: BackgroundSettings = field(default_factory=BackgroundSettings)
     paper_world: PaperWorldSettings = field(default_factory=PaperWorldSettings)
-    trips_columns: TripsColumns = field(default_factory=TripsColumns)
+    trips_columns: TripColumns = field(default_factory=TripColumns)
     outputs: OutputSettings = field(default_factory=OutputSettings)
     sumo_dispatch: SumoDispatchSettings = field(default_factory=SumoDispatchSettings)
     #: distance tables: all-pairs matrices, or above ``on_demand_above_edges`` edges rows on
@@ -342,7 +310,7 @@ class Scenario:
 _SECTIONS = {"demand": DemandSettings, "fleet": FleetSettings, "matching": MatchingSettings,
              "planner": PlannerSettings, "travel_time": TravelTimeSettings,
              "background": BackgroundSettings, "paper_world": PaperWorldSettings,
-             "trips_columns": TripsColumns, "outputs": OutputSettings,
+             "trips_columns": TripColumns, "outputs": OutputSettings,
              "sumo_dispatch": SumoDispatchSettings, "routing": PathSettings}
 
 

@@ -18,8 +18,8 @@ from cosim.demand import (
     DemandModel,
     GridSpec,
     RateTable,
-    ReplayColumns,
     Scenario,
+    TripColumns,
     TripFilters,
     background_trips,
     estimate_demand,
@@ -245,7 +245,8 @@ def test_replay_snaps_and_windows_a_user_csv(net, tmp_path):
             f"2021-03-01 10:00:00,{POINTS[0][0]},{POINTS[0][1]},{POINTS[2][0]},{POINTS[2][1]}",
             f"2021-03-01 08:20:00,{OFF[0]},{OFF[1]},{POINTS[2][0]},{POINTS[2][1]}"]
     path.write_text("\n".join(rows) + "\n")
-    columns = ReplayColumns("when", "plon", "plat", "dlon", "dlat")
+    columns = TripColumns(time="when", origin_lon="plon", origin_lat="plat",
+                          destination_lon="dlon", destination_lat="dlat")
     stream, report = replay_requests(path, net, np.random.default_rng(0), scenario=SCENARIO,
                                      columns=columns)
     assert list(stream.time_s) == [330.0, 600.0]

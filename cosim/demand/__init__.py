@@ -11,11 +11,11 @@ background traffic.
 from cosim.demand.background import BackgroundRoutes, background_trips, write_background_routes
 from cosim.demand.config import DemandConfig, DemandError, GridSpec, Scenario, TripFilters
 from cosim.demand.rates import DemandModel, RateTable, estimate_demand, load_rates
-from cosim.demand.requests import ReplayColumns, RequestStream, replay_requests, sample_requests
+from cosim.demand.requests import RequestStream, TripColumns, replay_requests, sample_requests
 
 __all__ = [
     "BackgroundRoutes", "DemandConfig", "DemandError", "DemandModel", "GridSpec", "RateTable",
-    "ReplayColumns", "RequestStream", "Scenario", "TripFilters", "background_trips",
+    "TripColumns", "RequestStream", "Scenario", "TripFilters", "background_trips",
     "estimate_demand", "load_rates", "replay_requests", "sample_requests",
     "write_background_routes",
 ]

@@ -29,9 +29,10 @@ from cosim.demand.config import (
 from cosim.demand.rates import PROVENANCE_JSON, SHARE_CSV, SLOTS_CSV, RateTable, estimate_demand
 from cosim.demand.records import TRIPS_FILE, drop_lines, reason_labels
 from cosim.demand.requests import (
+    HOW_FIELDS,
     LOCATIONS,
     TIME_UNITS,
-    ReplayColumns,
+    TripColumns,
     replay_requests,
     sample_requests,
 )
@@ -122,7 +123,7 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--time-unit", choices=list(TIME_UNITS), default="clock",
                    help="clock: date-times or clock times from --start; seconds: simulation "
                    "seconds (default: clock)")
-    for f in dataclasses.fields(ReplayColumns):
+    for f in _column_fields():
         g.add_argument(f"--{f.name.replace('_', '-')}-column", default=f.default,
                        help=f"column of the {f.name.replace('_', ' ')} "
                        f"(default: {f.default or 'none'})")
@@ -239,17 +240,22 @@ def _build(args) -> dict:
     return fig
 
 
+def _column_fields() -> list[dataclasses.Field]:
+    """The fields of TripColumns that name a column (one ``--X-column`` option each)."""
+    return [f for f in dataclasses.fields(TripColumns) if f.name not in HOW_FIELDS]
+
+
 def _requests(args) -> dict:
     net = _network(args)
     rng = np.random.default_rng(args.seed)
     report = {}
     if args.replay:
-        columns = ReplayColumns(**{f.name: getattr(args, f.name + "_column")
-                                   for f in dataclasses.fields(ReplayColumns)})
+        columns = TripColumns(location=args.location, time_unit=args.time_unit,
+                              **{f.name: getattr(args, f.name + "_column")
+                                 for f in _column_fields()})
         stream, report = replay_requests(args.replay, net, rng, scenario=_scenario(args),
                                          columns=columns, max_snap_m=args.max_snap_m,
-                                         share_probability=args.share_probability,
-                                         location=args.location, time_unit=args.time_unit)
+                                         share_probability=args.share_probability)
     else:
         stream = sample_requests(RateTable.read(args.rates, net), rng, args.share_probability)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -92,13 +92,28 @@ def sample_requests(rates: RateTable, rng: np.random.Generator,
                    rng, share_probability)
 
 
-@dataclass(frozen=True)
-class ReplayColumns:
-    """Column names of a user's trip-record CSV (defaults: those of ``taxi-price.csv``). Which
-    end columns are read depends on the replay's ``location``; ``id`` and ``shares`` are
-    optional ("" = no such column)."""
+#: how a replay's ends are given, and the TripColumns fields each way reads
+LOCATIONS = {"lonlat": ("origin_lon", "origin_lat", "destination_lon", "destination_lat"),
+             "xy": ("origin_x", "origin_y", "destination_x", "destination_y"),
+             "edge": ("origin_edge", "destination_edge")}
+TIME_UNITS = ("clock", "seconds")
 
-    pickup_time: str = "Stime"
+
+@dataclass(frozen=True)
+class TripColumns:
+    """Column names of a trip-record CSV (defaults: the Shenzhen ``taxi-price.csv``), and how
+    its times and ends are given; the scenario's ``[trips_columns]``.
+
+    ``location`` says how the two ends are given: ``lonlat`` (snapped to the nearest junction
+    within ``demand.max_snap_m``), ``xy`` (network metres, snapped likewise) or ``edge`` (SUMO
+    edge ids, used as the pickup and drop-off edges). ``time_unit``: ``clock`` (a date-time or
+    clock time, counted from ``demand.start_hour``) or ``seconds`` (simulation seconds).
+    ``id`` and ``shares`` are optional ("" = none: ids r0, r1, ... in time order, and sharing
+    drawn with ``demand.share_probability``)."""
+
+    time: str = "Stime"
+    time_unit: str = "clock"
+    location: str = "lonlat"
     origin_lon: str = "Lng"
     origin_lat: str = "Lat"
     destination_lon: str = "ELng"
@@ -112,35 +127,35 @@ class ReplayColumns:
     id: str = ""
     shares: str = ""
 
+    def location_columns(self) -> dict[str, str]:
+        """Our name → the CSV's column, for the ends as ``location`` gives them."""
+        return {n: getattr(self, n) for n in LOCATIONS[self.location]}
 
-#: how a replay's ends are given, and the ReplayColumns fields each way reads
-LOCATIONS = {"lonlat": ("origin_lon", "origin_lat", "destination_lon", "destination_lat"),
-             "xy": ("origin_x", "origin_y", "destination_x", "destination_y"),
-             "edge": ("origin_edge", "destination_edge")}
-TIME_UNITS = ("clock", "seconds")
+
+#: the fields of :class:`TripColumns` that are not column names
+HOW_FIELDS = ("time_unit", "location")
 TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "y", "t"), ("0", "false", "no", "n", "f")
 
 
 DEFAULT_SCENARIO = Scenario()
-DEFAULT_COLUMNS = ReplayColumns()
+DEFAULT_COLUMNS = TripColumns()
 
 
 def replay_requests(path: Path, net: Network, rng: np.random.Generator, *,
                     scenario: Scenario = DEFAULT_SCENARIO,
-                    columns: ReplayColumns = DEFAULT_COLUMNS,
+                    columns: TripColumns = DEFAULT_COLUMNS,
                     max_snap_m: float = 300.0,
                     share_probability: float = 1.0,
-                    duration_s: float | None = None,
-                    location: str = "lonlat",
-                    time_unit: str = "clock") -> tuple[RequestStream, dict]:
-    """Requests replayed from a CSV of trips: pickups within the scenario's hours (``clock``:
-    by time of day from the scenario's start; ``seconds``: simulation seconds; within the first
-    ``duration_s`` seconds if given). Ends by ``location``: ``lonlat`` or ``xy`` (network
-    metres) snapped to the nearest junction within ``max_snap_m``, or ``edge`` (SUMO edge ids:
-    the pickup and drop-off edges themselves). Returns the stream and a report: rows read,
-    the rows dropped by each reason (each row counts once, for the first test it fails) and
-    the requests kept."""
+                    duration_s: float | None = None) -> tuple[RequestStream, dict]:
+    """Requests replayed from a CSV of trips: pickups within the scenario's hours (time unit
+    ``clock``: by time of day from the scenario's start; ``seconds``: simulation seconds; within
+    the first ``duration_s`` seconds if given). Ends by ``columns.location``: ``lonlat`` or
+    ``xy`` (network metres) snapped to the nearest junction within ``max_snap_m``, or ``edge``
+    (SUMO edge ids: the pickup and drop-off edges themselves). Returns the stream and a report:
+    rows read, the rows dropped by each reason (each row counts once, for the first test it
+    fails) and the requests kept."""
     _check_probability(share_probability)
+    location, time_unit = columns.location, columns.time_unit
     if location not in LOCATIONS:
         raise DemandError(f"location {location!r}: expected one of {', '.join(LOCATIONS)}")
     if time_unit not in TIME_UNITS:
@@ -148,26 +163,26 @@ def replay_requests(path: Path, net: Network, rng: np.random.Generator, *,
     path = Path(path)
     names = {k: getattr(columns, k) for k in LOCATIONS[location]}
     optional = [c for c in (columns.id, columns.shares) if c]
-    raw = read_columns(path, list(dict.fromkeys([columns.pickup_time, *names.values(),
-                                                 *optional])))
+    raw = read_columns(path, list(dict.fromkeys([columns.time, *names.values(), *optional])))
     return trips_to_stream(raw, path, net, rng, scenario=scenario, columns=columns,
                            max_snap_m=max_snap_m, share_probability=share_probability,
-                           duration_s=duration_s, location=location, time_unit=time_unit)
+                           duration_s=duration_s)
 
 
 def trips_to_stream(raw: pd.DataFrame, path: Path, net: Network, rng: np.random.Generator, *,
-                    scenario: Scenario, columns: ReplayColumns, max_snap_m: float,
-                    share_probability: float, duration_s: float | None, location: str,
-                    time_unit: str) -> tuple[RequestStream, dict]:
+                    scenario: Scenario, columns: TripColumns, max_snap_m: float,
+                    share_probability: float,
+                    duration_s: float | None) -> tuple[RequestStream, dict]:
     """:func:`replay_requests` on a table of text columns already read (``path`` names it in
     messages); a SUMO person file comes here as a table with edge ends in seconds."""
     path = Path(path)
-    names = {k: getattr(columns, k) for k in LOCATIONS[location]}
-    if time_unit == "clock":
-        pickup = parse_times(raw[columns.pickup_time], columns.pickup_time, path)
+    location = columns.location
+    names = columns.location_columns()
+    if columns.time_unit == "clock":
+        pickup = parse_times(raw[columns.time], columns.time, path)
         time_s = (time_of_day_s(pickup) - scenario.start_time_s) % SECONDS_PER_DAY
     else:
-        time_s = parse_numbers(raw[columns.pickup_time], columns.pickup_time, path)
+        time_s = parse_numbers(raw[columns.time], columns.time, path)
     alive = np.ones(len(raw), dtype=bool)
     window_s = scenario.duration_s if duration_s is None else min(duration_s,
                                                                    scenario.duration_s)
@@ -247,8 +262,8 @@ def _check_ids(ids: np.ndarray, column: str, path: Path) -> None:
 
 
 #: the table columns a SUMO person file is read into (see :func:`read_person_file`)
-PERSON_COLUMNS = ReplayColumns(pickup_time="depart", origin_edge="from",
-                               destination_edge="to", id="id")
+PERSON_COLUMNS = TripColumns(time="depart", time_unit="seconds", location="edge",
+                             origin_edge="from", destination_edge="to", id="id")
 
 
 def read_person_file(path: Path) -> tuple[pd.DataFrame, int]:

@@ -166,18 +166,6 @@ def _from_stream(net: Network, stream, scenario: Scenario,
                          kept(stream.origin_edge), kept(stream.destination_edge), kept(stream.ids))
 
 
-def replay_columns(scenario: Scenario):
-    """The scenario's ``[trips_columns]`` as the replay's column names."""
-    import dataclasses
-
-    from cosim.demand import ReplayColumns
-
-    c = dataclasses.asdict(scenario.trips_columns)
-    c["pickup_time"] = c.pop("time")
-    location, time_unit = c.pop("location"), c.pop("time_unit")
-    return ReplayColumns(**c), location, time_unit
-
-
 def _replayed(scenario: Scenario, net: Network, req_rng, dscen) -> tuple[object, dict]:
     """The request stream of ``demand.trips_csv`` or ``demand.persons_file``, and its report."""
     from cosim.demand.requests import (
@@ -189,19 +177,17 @@ def _replayed(scenario: Scenario, net: Network, req_rng, dscen) -> tuple[object,
 
     d = scenario.demand
     if d.trips_csv:
-        columns, location, time_unit = replay_columns(scenario)
         stream, report = replay_requests(Path(d.trips_csv), net, req_rng, scenario=dscen,
-                                         columns=columns, max_snap_m=d.max_snap_m,
+                                         columns=scenario.trips_columns,
+                                         max_snap_m=d.max_snap_m,
                                          share_probability=d.share_probability,
-                                         duration_s=scenario.duration_s, location=location,
-                                         time_unit=time_unit)
+                                         duration_s=scenario.duration_s)
         return stream, {"file": str(d.trips_csv), **report}
     table, skipped = read_person_file(Path(d.persons_file))
     stream, report = trips_to_stream(table, Path(d.persons_file), net, req_rng, scenario=dscen,
                                      columns=PERSON_COLUMNS, max_snap_m=d.max_snap_m,
                                      share_probability=d.share_probability,
-                                     duration_s=scenario.duration_s, location="edge",
-                                     time_unit="seconds")
+                                     duration_s=scenario.duration_s)
     report["rows_read"] += skipped
     report["dropped"] = {"not_one_taxi_ride": skipped, **report["dropped"]}
     return stream, {"file": str(d.persons_file), **report}
