@@ -29,9 +29,11 @@ path of whole segments; a solver branches only where a driver has a choice.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from scipy.sparse.csgraph import dijkstra
 
 from planner.errors import NoRouteError
@@ -52,8 +54,6 @@ class EdgeGraph:
     reverse_order: np.ndarray  # arc index of each entry of the reversed CSR
     forward_indptr: np.ndarray
     reverse_indptr: np.ndarray
-    to_list: list[int]  # edge_to and edge_from as Python lists, for the per-segment loops
-    from_list: list[int]
     arc_conn_m: np.ndarray  # internal-lane length of each arc's connection
     arc_length_m: np.ndarray  # what taking the arc adds to a route: connection + head edge
     arc_key: np.ndarray  # tail × n_edges + head, ascending: :meth:`arcs` looks arcs up in it
@@ -72,7 +72,6 @@ class EdgeGraph:
         return cls(net, tail, head, reverse_order,
                    np.searchsorted(tail, np.arange(n + 1)),
                    np.searchsorted(head[reverse_order], np.arange(n + 1)),
-                   net.edge_to.tolist(), net.edge_from.tolist(),
                    conn_m, conn_m + net.edge_length_m[head], tail * n + head)
 
     def arcs(self, tails, heads) -> np.ndarray:
@@ -102,39 +101,53 @@ class EdgeGraph:
         return self.arc_tail[self.reverse_order[
             self.reverse_indptr[edge]:self.reverse_indptr[edge + 1]]]
 
-    def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False,
-                  predecessors: bool = False):
+    @cached_property
+    def _arc_matrix(self) -> sp.csr_matrix:
+        """The arcs as a scipy matrix, built once (:meth:`shortest_walk` sets its weights)."""
+        n = self.net.n_edges
+        return sp.csr_matrix((np.zeros(len(self.arc_tail)), self.arc_head, self.forward_indptr),
+                             shape=(n, n))
+
+    @cached_property
+    def reverse_tail(self) -> np.ndarray:
+        """The reversed CSR's column of each entry: the arc's tail."""
+        return self.arc_tail[self.reverse_order]
+
+    def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False) -> np.ndarray:
         """Dijkstra over the arcs (weight ∞ = closed), forwards from or backwards to ``source``."""
-        m = self._csr(reverse)
-        m.data[:] = arc_weight[self.reverse_order] if reverse else arc_weight
-        return dijkstra(m, indices=source, return_predecessors=predecessors)
+        if reverse:
+            return shortest_distances(self.reverse_indptr, self.reverse_tail,
+                                      arc_weight[self.reverse_order], source)
+        return shortest_distances(self.forward_indptr, self.arc_head, arc_weight, source)
 
-    def _csr(self, reverse: bool) -> sp.csr_matrix:
-        """The forward or reversed arc matrix, built once; :meth:`distances` only overwrites
-        its weights (building a matrix per call cost more than many a Dijkstra)."""
-        key = "_reverse_csr" if reverse else "_forward_csr"
-        m = self.__dict__.get(key)
-        if m is None:
-            n = self.net.n_edges
-            if reverse:
-                m = sp.csr_matrix((np.zeros(len(self.arc_tail)), self.arc_tail[self.reverse_order],
-                                   self.reverse_indptr), shape=(n, n))
-            else:
-                m = sp.csr_matrix((np.zeros(len(self.arc_tail)), self.arc_head,
-                                   self.forward_indptr), shape=(n, n))
-            object.__setattr__(self, key, m)
-        return m
+    def shortest_walk(self, arc_weight: np.ndarray, dist: np.ndarray, origin: int,
+                      dest: int) -> tuple[int, ...]:
+        """The shortest walk origin → dest (``dist``: :meth:`distances` from the origin), the
+        one the predecessors of scipy's ``dijkstra`` give. Among equally short ways to an edge
+        scipy keeps the first its heap settles; only where that is not the one closest to the
+        origin would its heap decide, and then scipy is asked."""
+        walk = _settled_first_walk(self.reverse_indptr, self.reverse_tail,
+                                   arc_weight[self.reverse_order], dist, origin, dest)
+        if len(walk):
+            return tuple(walk.tolist())
+        m = self._arc_matrix
+        m.data[:] = arc_weight
+        pred = dijkstra(m, indices=origin, return_predecessors=True)[1]
+        route = [dest]
+        while route[-1] != origin:
+            route.append(int(pred[route[-1]]))
+        return tuple(reversed(route))
 
-    def segment_lengths_m(self, segments: list[list[int]]) -> np.ndarray:
-        """:meth:`route_length_m` of many routes at once (each sum in order, edge by edge)."""
-        first = np.array([s[0] for s in segments], dtype=np.int64)
-        n_arcs = np.array([len(s) - 1 for s in segments], dtype=np.int64)
-        out = self.net.edge_length_m[first].astype(float)
-        long = [s for s in segments if len(s) > 1]
-        if long:
-            tails = np.concatenate([s[:-1] for s in long])
-            heads = np.concatenate([s[1:] for s in long])
-            arc_m = self.arc_length_m[self.arcs(tails, heads)]
+    def segment_lengths_m(self, seg_ptr: np.ndarray, seg_edge: np.ndarray) -> np.ndarray:
+        """:meth:`route_length_m` of many routes at once, route s being
+        ``seg_edge[seg_ptr[s]:seg_ptr[s + 1]]`` (each sum in order, edge by edge)."""
+        n_arcs = np.diff(seg_ptr) - 1
+        out = self.net.edge_length_m[seg_edge[seg_ptr[:-1]]].astype(float)
+        inner = np.ones(len(seg_edge), dtype=bool)  # an edge followed by one of its route
+        inner[seg_ptr[1:] - 1] = False
+        if inner.any():
+            at = np.flatnonzero(inner)
+            arc_m = self.arc_length_m[self.arcs(seg_edge[at], seg_edge[at + 1])]
             counts = n_arcs[n_arcs > 0]
             out[n_arcs > 0] += np.add.reduceat(arc_m, np.cumsum(counts) - counts)
         return out
@@ -144,10 +157,10 @@ class EdgeGraph:
 class TripGraph:
     """The pruned, contracted graph of one trip; segment 0 is the route's first segment.
 
-    seg_edges[s]      edges of segment s, in driving order.
+    seg_edges[s]      edges of segment s, in driving order: ``seg_edge[seg_ptr[s]:seg_ptr[s + 1]]``.
     seg_length[s]     its length: its edges and the internal lanes between them.
     seg_junctions[s]  junctions segment s visits: ``to`` of each of its edges but the
-                      destination edge.
+                      destination edge; ``jun[jun_ptr[s]:jun_ptr[s + 1]]``.
     arc_tail/head     segment s may be followed by segment t.
     arc_length[a]     what arc a adds to a route: the connection's internal lanes into the head
                       segment, and that whole segment.
@@ -158,9 +171,11 @@ class TripGraph:
     origin_edge: int
     dest_edge: int
     budget_m: float
-    seg_edges: tuple[np.ndarray, ...]
+    seg_ptr: np.ndarray
+    seg_edge: np.ndarray
     seg_length: np.ndarray
-    seg_junctions: tuple[np.ndarray, ...]
+    jun_ptr: np.ndarray
+    jun: np.ndarray
     arc_tail: np.ndarray
     arc_head: np.ndarray
     arc_length: np.ndarray
@@ -171,26 +186,33 @@ class TripGraph:
 
     @property
     def n_segments(self) -> int:
-        return len(self.seg_edges)
+        return len(self.seg_ptr) - 1
 
     @property
     def n_arcs(self) -> int:
         return len(self.arc_tail)
 
+    @cached_property
+    def seg_edges(self) -> tuple[np.ndarray, ...]:
+        return tuple(np.split(self.seg_edge, self.seg_ptr[1:-1]))
+
+    @cached_property
+    def seg_junctions(self) -> tuple[np.ndarray, ...]:
+        return tuple(np.split(self.jun, self.jun_ptr[1:-1]))
+
     @property
     def edges(self) -> np.ndarray:
         """All edges of all segments."""
-        return np.concatenate(self.seg_edges)
+        return self.seg_edge
 
     def segment_sums(self, edge_values: np.ndarray) -> np.ndarray:
         """Per segment, the sum of a per-network-edge array over the segment's edges."""
-        edges = self.edges
-        starts = np.cumsum([0] + [len(e) for e in self.seg_edges[:-1]])
-        return np.add.reduceat(edge_values[edges], starts)
+        return np.add.reduceat(edge_values[self.seg_edge], self.seg_ptr[:-1])
 
     def route_edges(self, segments) -> tuple[int, ...]:
         """The edge route of a sequence of segments."""
-        return tuple(int(e) for s in segments for e in self.seg_edges[s])
+        ptr = self.seg_ptr
+        return tuple(e for s in segments for e in self.seg_edge[ptr[s]:ptr[s + 1]].tolist())
 
     def successors(self) -> list[list[int]]:
         succ: list[list[int]] = [[] for _ in range(self.n_segments)]
@@ -251,8 +273,76 @@ def forbidden_edges(net: Network, origin: int, dest: int, avoid=()) -> np.ndarra
     return bad
 
 
-def _csr(tail, head, weight, n) -> sp.csr_matrix:
-    return sp.csr_matrix((weight, (tail, head)), shape=(n, n))
+@njit(cache=True)
+def shortest_distances(indptr, indices, weight, source) -> np.ndarray:
+    """Dijkstra from ``source`` over a CSR graph of weights ≥ 0 (∞: no arc), ∞ where
+    unreachable. The same numbers as scipy's ``dijkstra``: with weights ≥ 0 any Dijkstra ends
+    with, at each node, the least floating-point sum over the walks to it."""
+    n = len(indptr) - 1
+    dist = np.full(n, np.inf)
+    done = np.zeros(n, np.bool_)
+    # a binary heap of (distance, node), a node pushed again whenever its distance falls
+    keys, nodes = np.empty(len(weight) + 1), np.empty(len(weight) + 1, np.int64)
+    keys[0], nodes[0], size = 0.0, source, 1
+    dist[source] = 0.0
+    while size:
+        d, u = keys[0], nodes[0]
+        size -= 1
+        _sift_down(keys, nodes, size, keys[size], nodes[size])
+        if done[u]:
+            continue
+        done[u] = True
+        for k in range(indptr[u], indptr[u + 1]):
+            v = indices[k]
+            if d + weight[k] < dist[v]:
+                dist[v] = d + weight[k]
+                i = size
+                size += 1
+                while i > 0 and keys[(i - 1) // 2] > dist[v]:  # sift up
+                    keys[i], nodes[i] = keys[(i - 1) // 2], nodes[(i - 1) // 2]
+                    i = (i - 1) // 2
+                keys[i], nodes[i] = dist[v], v
+    return dist
+
+
+@njit(cache=True)
+def _sift_down(keys, nodes, size, key, node) -> None:
+    """Put (key, node) at the root of the heap ``keys[:size]`` and sift it down."""
+    i = 0
+    while 2 * i + 1 < size:
+        c = 2 * i + 1
+        if c + 1 < size and keys[c + 1] < keys[c]:
+            c += 1
+        if keys[c] >= key:
+            break
+        keys[i], nodes[i] = keys[c], nodes[c]
+        i = c
+    if size:
+        keys[i], nodes[i] = key, node
+
+
+@njit(cache=True)
+def _settled_first_walk(rev_indptr, rev_tail, rev_weight, dist, origin, dest) -> np.ndarray:
+    """The walk origin → dest that scipy's ``dijkstra`` records, or an empty array where its
+    heap would decide. scipy's predecessor of v is the first settled u with d(u) + w(u, v) =
+    d(v); Dijkstra settles by increasing d, so that is the u of least d(u) when it is the only
+    one and d(u) < d(v) (an equal d(u) might be settled after v)."""
+    walk = [dest]
+    v = dest
+    while v != origin:
+        best, best_d, ties = -1, np.inf, 0
+        for k in range(rev_indptr[v], rev_indptr[v + 1]):
+            u = rev_tail[k]
+            if dist[u] + rev_weight[k] == dist[v]:
+                if dist[u] < best_d:
+                    best, best_d, ties = u, dist[u], 1
+                elif dist[u] == best_d:
+                    ties += 1
+        if ties != 1 or not best_d < dist[v] or len(walk) > len(dist):
+            return np.empty(0, np.int64)
+        walk.append(best)
+        v = best
+    return np.array(walk[::-1], dtype=np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,7 +356,8 @@ class TripWalks:
     keep_arc: np.ndarray
     from_origin: np.ndarray
     to_dest: np.ndarray
-    predecessor: np.ndarray
+    edge_graph: EdgeGraph
+    arc_weight: np.ndarray  # the arcs' lengths, ∞ where left out
 
     @property
     def reachable(self) -> bool:
@@ -274,10 +365,8 @@ class TripWalks:
 
     def shortest_walk(self) -> tuple[int, ...]:
         """The shortest walk's edges, origin to destination (the destination must be reachable)."""
-        route = [self.dest]
-        while route[-1] != self.origin:
-            route.append(int(self.predecessor[route[-1]]))
-        return tuple(reversed(route))
+        return self.edge_graph.shortest_walk(self.arc_weight, self.from_origin, self.origin,
+                                             self.dest)
 
 
 def walk_distances(eg: EdgeGraph, origin: int, dest: int, restricted: bool = True,
@@ -291,9 +380,9 @@ def walk_distances(eg: EdgeGraph, origin: int, dest: int, restricted: bool = Tru
     t, h = eg.arc_tail, eg.arc_head
     keep = ~bad[t] & ~bad[h] & (t != dest) & (h != origin)
     w = np.where(keep, eg.arc_length_m, np.inf)
-    a, pred = eg.distances(w, origin, predecessors=True)
+    a = eg.distances(w, origin)
     b = eg.distances(w, dest, reverse=True) if to_dest else np.full(net.n_edges, np.nan)
-    return TripWalks(origin, dest, keep, a, b, pred)
+    return TripWalks(origin, dest, keep, a, b, eg, w)
 
 
 def route_junctions(net: Network, route) -> np.ndarray:
@@ -359,78 +448,113 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
     base = length[origin]
     ok = (base + a[t] + arc_m + b[h] <= limit) & (base + a[t] + b[t] <= limit)
     t, h = t[ok], h[ok]
-    segs = _contract(t, h, origin, dest)
-    seg_of = {}
-    for s, edges in enumerate(segs):
-        for e in edges:
-            seg_of[e] = s
-    source, sink = seg_of[origin], seg_of[dest]
-    # arcs between segments: usable arcs that leave a segment's last edge
-    last = {edges[-1]: s for s, edges in enumerate(segs)}
-    first = {edges[0]: s for s, edges in enumerate(segs)}
-    # (an arc that is not inside a chain always joins a segment's last edge to one's first)
-    pairs = {(last[e], first[f]) for e, f in zip(t.tolist(), h.tolist(), strict=True)
-             if e in last and f in first}
-    pairs = {(s, q) for s, q in pairs if s != q}
+    seg_ptr, seg_edge = _contract(t, h, origin, dest, net.n_edges)
+    n = len(seg_ptr) - 1
+    seg_id = np.repeat(np.arange(n), np.diff(seg_ptr))
+    seg_of = np.full(net.n_edges, -1, dtype=np.int64)
+    seg_of[seg_edge] = seg_id
+    source, sink = int(seg_of[origin]), int(seg_of[dest])
+    first, last = seg_edge[seg_ptr[:-1]], seg_edge[seg_ptr[1:] - 1]
+    # arcs between segments: usable arcs from a segment's last edge to one's first (an arc
+    # that is not inside a chain always joins such edges)
+    is_first, is_last = np.zeros(net.n_edges, dtype=bool), np.zeros(net.n_edges, dtype=bool)
+    is_first[first], is_last[last] = True, True
+    between = is_last[t] & is_first[h]
+    tail, head = seg_of[t[between]], seg_of[h[between]]
     # the junctions each segment visits (not the destination edge's end)
-    to_of, from_of = eg.to_list, eg.from_list
-    jun = [[to_of[e] for e in (edges[:-1] if s == sink else edges)]
-           for s, edges in enumerate(segs)]
+    visit = np.ones(len(seg_edge), dtype=bool)
+    visit[seg_ptr[sink + 1] - 1] = False
+    jun, jun_seg = net.edge_to[seg_edge[visit]].astype(np.int64), seg_id[visit]
+    jun_ptr = np.searchsorted(jun_seg, np.arange(n + 1))
     # every route holds the source and sink segments whole: they must be simple and disjoint
-    fixed = set(jun[source]) | set(jun[sink])
-    if len(fixed) < len(jun[source]) + (len(jun[sink]) if source != sink else 0):
+    at_source = jun[jun_ptr[source]:jun_ptr[source + 1]].tolist()
+    at_sink = jun[jun_ptr[sink]:jun_ptr[sink + 1]].tolist()
+    fixed = set(at_source) | set(at_sink)
+    if len(fixed) < len(at_source) + (len(at_sink) if source != sink else 0):
         raise NoRouteError(f"no simple route from {net.edge_ids[origin]} to {net.edge_ids[dest]} "
                            f"within {budget_m:.1f} m")
     # a segment that repeats a junction, returns to its entry or shares a junction with the
     # source or the sink is unusable; an arc into a segment that re-enters a junction of the
     # one before (a U-turn) is unusable
-    alive = [True] * len(segs)
-    entered = []
-    for s, edges in enumerate(segs):
-        visits = set(jun[s])
-        entry = from_of[edges[0]]
-        if s not in (source, sink) and (len(visits) < len(jun[s]) or entry in visits
-                                         or not fixed.isdisjoint(visits)):
-            alive[s] = False
-        entered.append(visits if s == source else visits | {entry})
-    kept = [(s, q) for s, q in pairs if alive[s] and alive[q]
-            and (not drop_uturns or entered[s].isdisjoint(jun[q]))]
-    return _finish(eg, segs, jun, kept, source, sink, budget_m, origin, dest)
+    entry = net.edge_from[first]
+    by_junction = np.lexsort((jun, jun_seg))
+    sj, ss = jun[by_junction], jun_seg[by_junction]
+    repeat = (ss[1:] == ss[:-1]) & (sj[1:] == sj[:-1])
+    unusable = np.zeros(n, dtype=bool)
+    unusable[ss[1:][repeat]] = True
+    unusable[jun_seg[(jun == entry[jun_seg]) | np.isin(jun, list(fixed))]] = True
+    unusable[[source, sink]] = False
+    keep = ~unusable[tail] & ~unusable[head] & (tail != head)
+    tail, head = tail[keep], head[keep]
+    if drop_uturns and len(tail):
+        # the (segment, junction) pairs each segment enters: its visits and, but for the
+        # source, the junction it starts from; arc s → q is a U-turn if q visits one of s's
+        others = np.flatnonzero(np.arange(n) != source)
+        entered = np.unique(np.concatenate([jun_seg * net.n_junctions + jun,
+                                            others * net.n_junctions + entry[others]]))
+        count = jun_ptr[head + 1] - jun_ptr[head]
+        arc_of = np.repeat(np.arange(len(tail)), count)
+        pos = np.arange(count.sum()) + np.repeat(jun_ptr[head] - (np.cumsum(count) - count),
+                                                 count)
+        uturn = np.zeros(len(tail), dtype=bool)
+        uturn[arc_of[np.isin(tail[arc_of] * net.n_junctions + jun[pos], entered)]] = True
+        tail, head = tail[~uturn], head[~uturn]
+    return _finish(eg, seg_ptr, seg_edge, jun_ptr, jun, tail, head, source, sink, budget_m,
+                   origin, dest)
 
 
-def _contract(t: np.ndarray, h: np.ndarray, origin: int, dest: int) -> list[list[int]]:
-    """Split the usable edges into maximal forced chains."""
+def _contract(t: np.ndarray, h: np.ndarray, origin: int, dest: int,
+              n_edges: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split the usable edges into maximal forced chains, by increasing first edge: chain s is
+    ``edges[ptr[s]:ptr[s + 1]]``. (Edges on a closed loop of forced links are on no chain.)"""
     nodes = np.unique(np.concatenate([t, h, [origin, dest]]))
-    out_deg = dict(zip(*np.unique(t, return_counts=True), strict=True))
-    in_deg = dict(zip(*np.unique(h, return_counts=True), strict=True))
-    nxt = {}
-    for e, f in zip(t.tolist(), h.tolist(), strict=True):
-        if out_deg.get(e, 0) == 1 and in_deg.get(f, 0) == 1 and e != dest and f != origin:
-            nxt[e] = f
-    has_prev = set(nxt.values())
-    segs = []
-    for e in nodes.tolist():
-        if e in has_prev:
-            continue
-        chain = [e]
-        while chain[-1] in nxt:
-            chain.append(nxt[chain[-1]])
-        segs.append(chain)
-    return segs
+    out_deg = np.bincount(t, minlength=n_edges)
+    in_deg = np.bincount(h, minlength=n_edges)
+    forced = (out_deg[t] == 1) & (in_deg[h] == 1) & (t != dest) & (h != origin)
+    nxt = np.full(n_edges, -1, dtype=np.int64)
+    nxt[t[forced]] = h[forced]
+    has_prev = np.zeros(n_edges, dtype=bool)
+    has_prev[h[forced]] = True
+    return _follow_chains(nodes[~has_prev[nodes]], nxt)
 
 
-def _finish(eg, segs, jun, pairs, source, sink, budget_m, origin, dest) -> TripGraph:
+@njit(cache=True)
+def _follow_chains(starts, nxt):
+    """The chains ``e, nxt[e], nxt[nxt[e]], …`` (until −1) from each start, as (ptr, edges)."""
+    ptr = np.zeros(len(starts) + 1, np.int64)
+    edges = np.empty(len(nxt), np.int64)
+    k = 0
+    for s in range(len(starts)):
+        e = starts[s]
+        while e >= 0:
+            edges[k] = e
+            k += 1
+            e = nxt[e]
+        ptr[s + 1] = k
+    return ptr, edges[:k]
+
+
+def _gather(ptr: np.ndarray, flat: np.ndarray, order) -> tuple[np.ndarray, np.ndarray]:
+    """The ragged rows ``order`` of (ptr, flat), in that order."""
+    count = np.diff(ptr)[order]
+    new_ptr = np.concatenate([[0], np.cumsum(count)])
+    at = np.arange(new_ptr[-1]) + np.repeat(ptr[:-1][order] - new_ptr[:-1], count)
+    return new_ptr, flat[at]
+
+
+def _finish(eg, seg_ptr, seg_edge, jun_ptr, jun, tail, head, source, sink, budget_m, origin,
+            dest) -> TripGraph:
     """Re-prune by segment-graph distances, renumber (source first), build the arrays."""
     net = eg.net
-    n = len(segs)
-    seg_len = eg.segment_lengths_m(segs)
-    tail = np.array([p[0] for p in pairs], dtype=np.int64)
-    head = np.array([p[1] for p in pairs], dtype=np.int64)
-    last = np.array([segs[s][-1] for s in tail.tolist()], dtype=np.int64)
-    first = np.array([segs[s][0] for s in head.tolist()], dtype=np.int64)
+    n = len(seg_ptr) - 1
+    seg_len = eg.segment_lengths_m(seg_ptr, seg_edge)
+    last, first = seg_edge[seg_ptr[tail + 1] - 1], seg_edge[seg_ptr[head]]
     arc_len = eg.arc_conn_m[eg.arcs(last, first)] + seg_len[head]
-    fwd = dijkstra(_csr(tail, head, arc_len, n), indices=source) + seg_len[source]
-    bwd = dijkstra(_csr(head, tail, arc_len, n), indices=sink)
+    by_tail, by_head = np.argsort(tail, kind="stable"), np.argsort(head, kind="stable")
+    fwd = shortest_distances(np.searchsorted(tail[by_tail], np.arange(n + 1)), head[by_tail],
+                             arc_len[by_tail], source) + seg_len[source]
+    bwd = shortest_distances(np.searchsorted(head[by_head], np.arange(n + 1)), tail[by_head],
+                             arc_len[by_head], sink)
     limit = budget_m * (1 + BUDGET_RTOL)
     alive = fwd + bwd <= limit
     if not alive[sink]:
@@ -438,17 +562,17 @@ def _finish(eg, segs, jun, pairs, source, sink, budget_m, origin, dest) -> TripG
                            f"within {budget_m:.1f} m")
     ok = alive[tail] & alive[head] & (fwd[tail] + arc_len + bwd[head] <= limit)
     tail, head, arc_len = tail[ok], head[ok], arc_len[ok]
-    order = [source] + [s for s in np.flatnonzero(alive).tolist() if s != source]
+    order = np.concatenate([[source], np.flatnonzero(alive & (np.arange(n) != source))])
     new = np.full(n, -1, dtype=np.int64)
     new[order] = np.arange(len(order))
     arc_order = np.lexsort((new[head], new[tail]))
+    new_seg_ptr, new_seg_edge = _gather(seg_ptr, seg_edge, order)
+    new_jun_ptr, new_jun = _gather(jun_ptr, jun, order)
     return TripGraph(
         origin_edge=origin, dest_edge=dest, budget_m=float(budget_m),
-        seg_edges=tuple(np.asarray(segs[s], dtype=np.int64) for s in order),
-        seg_length=seg_len[order],
-        seg_junctions=tuple(np.array(jun[s], dtype=np.int64) for s in order),
+        seg_ptr=new_seg_ptr, seg_edge=new_seg_edge, seg_length=seg_len[order],
+        jun_ptr=new_jun_ptr, jun=new_jun,
         arc_tail=new[tail][arc_order], arc_head=new[head][arc_order],
         arc_length=arc_len[arc_order], source=0, sink=int(new[sink]),
         to_sink_m=bwd[order], from_source_m=fwd[order],
     )
-

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from scipy.special import expit
@@ -197,18 +198,10 @@ class MatchProbabilityModel:
         """
         junctions = np.asarray(junctions, dtype=np.intp)
         t = self._terms(origin, dest, rates, junctions, rated_columns_only=True)
-        out = np.zeros(len(junctions))
         if t.lam.shape[1] == 0:  # no rate in any row: every sum is 0
-            return out
-        from_origin, whole = t.from_origin, t.whole
-        # L_p ≥ L_s(O, i) > 0 and a finite numerator let the fast kernel skip the formula's
-        # guard; the rest (i = O, or D unreachable from O) take the guarded one
-        fast = (from_origin > 0) & bool(np.isfinite(whole))
-        for cols, kernel in ((fast, _attraction_rows), (~fast, _attraction_rows_guarded)):
-            if cols.any():
-                out[cols] = kernel(t.lam, t.dist, t.to_dest, t.from_dest, from_origin[cols],
-                                   t.via_dest[cols], whole, t.rows[cols])
-        return out
+            return np.zeros(len(junctions))
+        return _attraction_rows(t.lam, t.dist, t.to_dest, t.from_dest, t.from_origin,
+                                t.via_dest, float(t.whole), t.rows)
 
     def attraction_aware(self, origin: int, dest: int, rates: sp.csr_matrix,
                          junctions: np.ndarray, pool_slack_m: float | None) -> np.ndarray:
@@ -232,35 +225,18 @@ class MatchProbabilityModel:
         """
         junctions = np.asarray(junctions, dtype=np.intp)
         t = self._terms(origin, dest, rates, junctions)
-        lam, dist, reach = t.lam, t.dist, np.isfinite(t.raw)
-        alpha = self.params.alpha
-        whole = t.whole
         out = np.zeros(len(junctions))
-        if not np.isfinite(whole):
+        if not np.isfinite(t.whole):
             return out
-        l_jd, l_dj = _finite(t.to_dest), _finite(t.from_dest)
-        ok_jd, ok_dj = np.isfinite(t.to_dest), np.isfinite(t.from_dest)
-        step = max(1, _BLOCK_TERMS // lam.shape[1])
+        slack = math.nan if pool_slack_m is None else float(pool_slack_m)
+        step = max(1, _BLOCK_TERMS // t.lam.shape[1])
+        terms = np.empty((min(step, len(junctions)), t.lam.shape[1]))
         for i0 in range(0, len(junctions), step):
-            rows = t.rows[i0:i0 + step]
-            l_oi = t.from_origin[i0:i0 + step][:, None]
-            l_id = t.via_dest[i0:i0 + step][:, None]
-            l_ij = dist[rows]
-            a_first = l_id + l_dj
-            b_first = l_ij + l_jd
-            order_a = a_first <= b_first
-            ride_a = np.where(order_a, l_id, b_first)
-            ride_b = np.where(order_a, a_first, l_ij)
-            l_p = l_oi + np.minimum(a_first, b_first)
-            ok = (lam[rows] > 0) & reach[rows] & ok_jd[None, :] & ok_dj[None, :] \
-                & np.isfinite(l_p) & (l_p > 0) & (ride_b <= alpha * l_ij)
-            if pool_slack_m is None:
-                ok &= ride_a <= alpha * l_id
-            else:
-                ok &= l_oi + ride_a <= pool_slack_m
-            term = np.zeros(l_ij.shape)
-            term[ok] = lam[rows][ok] * (whole + l_ij[ok]) / (2.0 * l_p[ok])
-            out[i0:i0 + step] = term.sum(axis=1)
+            block = terms[:len(t.rows[i0:i0 + step])]
+            _aware_terms(t.lam, t.dist, t.to_dest, t.from_dest, t.from_origin[i0:],
+                         t.via_dest[i0:], t.rows[i0:], float(t.whole), self.params.alpha,
+                         pool_slack_m is not None, slack, block)
+            out[i0:i0 + step] = block.sum(axis=1)
         return out
 
     def _terms(self, origin: int, dest: int, rates: sp.csr_matrix, junctions: np.ndarray,
@@ -274,7 +250,7 @@ class MatchProbabilityModel:
         ``budget_aware`` sum is numpy's pairwise one, which they would change)."""
         dist = self.distance
         if isinstance(dist, np.ndarray):
-            return _Terms(self._dense_rates(rates), self._finite_distance(), dist, junctions,
+            return _Terms(self._dense_rates(rates), self._finite_distance(), junctions,
                           dist[:, dest], dist[dest], dist[origin, junctions],
                           dist[junctions, dest], dist[origin, dest])
         rated = rates[junctions]
@@ -292,7 +268,7 @@ class MatchProbabilityModel:
         to_dest = np.full(len(cols), np.inf)  # only read where a rate is > 0
         to_dest[has_rate] = dist.column(dest, cols[has_rate])
         via_dest = np.array([r[dest] for r in rows])
-        return _Terms(lam, _finite(raw), raw, np.arange(len(junctions)), to_dest,
+        return _Terms(lam, _finite(raw), np.arange(len(junctions)), to_dest,
                       from_dest[cols], from_origin[junctions], via_dest, from_origin[dest])
 
     def _finite_distance(self) -> np.ndarray:
@@ -359,11 +335,8 @@ class MatchProbabilityModel:
         route_of_sample = seg_route[new_piece][piece_of_sample]
         pairs = cKDTree(xy).sparse_distance_matrix(
             cKDTree(samples), radius_m + spacing / 2, output_type="ndarray")
-        near = np.zeros((len(xy), len(kept)), dtype=bool)
-        inside = np.zeros_like(near)
-        near[pairs["i"], route_of_sample[pairs["j"]]] = True
-        sure = pairs["v"] <= radius_m
-        inside[pairs["i"][sure], route_of_sample[pairs["j"][sure]]] = True
+        near, inside = _near_and_inside(pairs["i"], route_of_sample[pairs["j"]], pairs["v"],
+                                        len(xy), len(kept), radius_m)
         pt, rt = np.nonzero(near & ~inside)
         if len(pt):
             n_seg = np.array([len(r) for r in kept])
@@ -489,8 +462,7 @@ class _Terms:
 
     lam: np.ndarray        # λ rows, 0 on the diagonal and where j is unreachable from i
     dist: np.ndarray       # L_s rows, ∞ → 0
-    raw: np.ndarray        # L_s rows
-    rows: np.ndarray       # each junction's row in lam, dist and raw
+    rows: np.ndarray       # each junction's row in lam and dist
     to_dest: np.ndarray    # L_s(j, D) over all j
     from_dest: np.ndarray  # L_s(D, j) over all j
     from_origin: np.ndarray  # L_s(O, i) per junction
@@ -513,6 +485,19 @@ def node_probability(attraction: np.ndarray, taxis: np.ndarray,
 def edge_log_no_match(p_from: np.ndarray, p_to: np.ndarray, time_s: np.ndarray) -> np.ndarray:
     """log(1 − P) = T̂·log(1 − p_edge) per edge (≤ 0); J = 1 − exp(Σ over the route)."""
     return time_s * np.log1p(-(p_from + p_to) / 2.0)
+
+
+@njit(cache=True)
+def _near_and_inside(point, route, dist, n_points, n_routes, radius) -> tuple[np.ndarray, np.ndarray]:
+    """(point, route) pairs with some sample of the route at ``dist`` from the point: all of
+    them, and those with one within ``radius``."""
+    near = np.zeros((n_points, n_routes), np.bool_)
+    inside = np.zeros((n_points, n_routes), np.bool_)
+    for k in range(len(point)):
+        near[point[k], route[k]] = True
+        if dist[k] <= radius:
+            inside[point[k], route[k]] = True
+    return near, inside
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -552,51 +537,63 @@ def _sample_polylines(seg_a: np.ndarray, seg_b: np.ndarray, seg_route: np.ndarra
 _BLOCK_TERMS = 1 << 16
 
 
+#: rows of λ whose sums :func:`_attraction_rows` runs side by side
+_ATTRACTION_ROWS = 8
+
+
+@njit(cache=True, error_model="numpy")
 def _attraction_rows(lam, dist, to_dest, from_dest, from_origin, via_dest, whole,
                      rows) -> np.ndarray:
-    """λ_Att at junctions ``rows`` with L_s(O, i) > 0 and L_s(O, D) finite: L_p ≥ L_s(O, i) > 0,
-    and a term whose L_p is ∞ comes out 0, as the formula's guard makes it.
+    """λ_Att at junctions ``rows``: per row, Σ_j λ(i,j)·(L_s(O,D) + L_s(i,j)) / (2·L_p) in
+    increasing j, a term with λ = 0 or L_p ∞ or 0 left out (adding +0.0 would change nothing).
 
     lam, dist: λ and L_s (∞ → 0) from :meth:`MatchProbabilityModel._dense_rates` and
     ``_finite_distance``; to_dest, from_dest: L_s(·, D), L_s(D, ·) over all junctions;
-    from_origin, via_dest: L_s(O, i), L_s(i, D) at ``rows``."""
+    from_origin, via_dest: L_s(O, i), L_s(i, D) at ``rows``. A few rows' terms are laid out
+    side by side so that their sums, each still in order, run in parallel."""
     n, k = lam.shape[1], len(rows)
-    step = max(2, _BLOCK_TERMS // n)
     out = np.empty(k)
-    lam_b, l_ij, l_p, other = (np.empty((step, n)) for _ in range(4))
-    terms_t = np.empty((n, step))
-    for i0 in range(0, k, step):
-        i1 = min(i0 + step, k)
-        b = i1 - i0
-        lm, lij, lp, ot, tt = lam_b[:b], l_ij[:b], l_p[:b], other[:b], terms_t[:, :b]
-        np.take(lam, rows[i0:i1], axis=0, out=lm, mode="clip")
-        np.take(dist, rows[i0:i1], axis=0, out=lij, mode="clip")
-        np.add(lij, to_dest, out=lp)                          # O → i → j → D
-        np.add(via_dest[i0:i1, None], from_dest, out=ot)      # O → i → D → j
-        np.minimum(lp, ot, out=lp)
-        np.add(from_origin[i0:i1, None], lp, out=lp)
-        np.multiply(2.0, lp, out=lp)
-        np.add(whole, lij, out=lij)
-        np.divide(lij, lp, out=lij)
-        np.multiply(lm, lij, out=lij)
-        # j down the first axis: numpy reduces it one row after the other, in order (a
-        # single column would be reduced pairwise, so it is accumulated instead)
-        np.copyto(tt, lij.T)
-        if b > 1:
-            np.add.reduce(tt, axis=0, out=out[i0:i1])
-        else:
-            out[i0] = np.add.accumulate(tt[:, 0])[-1]
+    terms = np.zeros((n, _ATTRACTION_ROWS))
+    for r0 in range(0, k, _ATTRACTION_ROWS):
+        b = min(_ATTRACTION_ROWS, k - r0)
+        for r in range(b):
+            i = rows[r0 + r]
+            for j in range(n):
+                l_p = from_origin[r0 + r] + min(dist[i, j] + to_dest[j],
+                                                via_dest[r0 + r] + from_dest[j])
+                if lam[i, j] > 0 and 0 < l_p < np.inf:
+                    terms[j, r] = lam[i, j] * ((whole + dist[i, j]) / (2.0 * l_p))
+                else:
+                    terms[j, r] = 0.0
+        total = np.zeros(_ATTRACTION_ROWS)
+        for j in range(n):
+            for r in range(_ATTRACTION_ROWS):
+                total[r] += terms[j, r]
+        out[r0:r0 + b] = total[:b]
     return out
 
 
-def _attraction_rows_guarded(lam, dist, to_dest, from_dest, from_origin, via_dest, whole,
-                             rows) -> np.ndarray:
-    """As :func:`_attraction_rows` at any junctions, the formula's guard applied term by term
-    (L_p = ∞ or 0 contributes 0); for the few rows the fast kernel cannot take."""
-    lam_r = lam[rows]
-    l_ij = dist[rows]
-    l_p = from_origin[:, None] + np.minimum(l_ij + to_dest, via_dest[:, None] + from_dest)
-    ok = (lam_r > 0) & np.isfinite(l_p) & (l_p > 0)
-    ratio = np.zeros_like(l_p)
-    ratio[ok] = (whole + l_ij[ok]) / (2.0 * l_p[ok])
-    return np.add.accumulate(lam_r * ratio, axis=1)[:, -1]  # sequential in j
+@njit(cache=True, error_model="numpy")
+def _aware_terms(lam, dist, to_dest, from_dest, from_origin, via_dest, rows, whole, alpha,
+                 cumulative, slack, out) -> None:
+    """The terms of :meth:`MatchProbabilityModel.attraction_aware` for the first
+    ``len(out)`` junctions of ``rows`` into ``out`` (0 for a request not accepted), each
+    rounded as its formula reads; the caller sums them with numpy, as it always did. (λ is 0
+    where j cannot be reached from i: :class:`_Terms`.)"""
+    for r in range(out.shape[0]):
+        i, l_oi, l_id = rows[r], from_origin[r], via_dest[r]
+        for j in range(out.shape[1]):
+            out[r, j] = 0.0
+            if not (lam[i, j] > 0 and to_dest[j] < np.inf and from_dest[j] < np.inf):
+                continue
+            l_ij = dist[i, j]
+            a_first = l_id + from_dest[j]
+            b_first = l_ij + to_dest[j]
+            if a_first <= b_first:  # A dropped first
+                ride_a, ride_b, l_p = l_id, a_first, l_oi + a_first
+            else:
+                ride_a, ride_b, l_p = b_first, l_ij, l_oi + b_first
+            if not (0 < l_p < np.inf and ride_b <= alpha * l_ij):
+                continue
+            if (l_oi + ride_a <= slack) if cumulative else (ride_a <= alpha * l_id):
+                out[r, j] = lam[i, j] * (whole + l_ij) / (2.0 * l_p)

@@ -37,8 +37,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import NegativeCycleError, bellman_ford
+from numba import njit
 
 from planner.graph import BUDGET_RTOL, TripGraph
 
@@ -104,27 +103,120 @@ def _longest_walk_values(g: TripGraph, gain: np.ndarray):
     order = np.lexsort((g.arc_tail, g.arc_head))
     indices = g.arc_tail[order]
     indptr = np.searchsorted(g.arc_head[order], np.arange(n + 1))
+    rows = g.arc_head[order]
     length, value = g.arc_length[order], gain[order]
 
     def values_at(mu: float) -> np.ndarray | None:
-        rev = sp.csr_matrix((mu * length - value, indices, indptr), shape=(n, n))
-        try:
-            return -bellman_ford(rev, directed=True, indices=g.sink)
-        except NegativeCycleError:
+        dist = np.empty(n)
+        if not bellman_ford(indptr, indices, rows, mu * length - value, g.sink, dist):
             return None
+        return -dist
 
     return values_at
 
 
-def _envelopes(tables, r_lo: np.ndarray, r_hi: np.ndarray) -> list[tuple[tuple[float, float], ...]]:
-    """Per segment t, the lines μ·r + V_μ(t) lowest somewhere on a grid of [r_lo, r_hi]."""
+#: scipy's Bellman–Ford reports a negative cycle when an arc still has d + w + 1e-15 < d'
+_BF_EPS = 1e-15
+_UNIT_ROUNDOFF = 2.0 ** -53
+
+
+@njit(cache=True)
+def bellman_ford(indptr, indices, rows, weight, source, dist) -> bool:
+    """Shortest distances from ``source`` over a CSR graph (arc k: ``rows[k]`` →
+    ``indices[k]``, ``weight[k]``) into ``dist``; False if scipy's ``bellman_ford`` would raise
+    NegativeCycleError. The same floating-point numbers as scipy's, bit for bit.
+
+    scipy relaxes every arc, node by node in index order, N − 1 times, then looks for an arc
+    with d + w + 1e-15 < d'. This makes the same updates in the same order but skips a node
+    whose distance has not changed since it was last scanned (its arcs can update nothing:
+    distances only fall) and stops after a pass without updates (scipy's later passes and its
+    check would change and find nothing). It also stops once the predecessors close a cycle
+    so negative that scipy's check must find an arc of it, whatever distances up to the
+    bound M it ends with (:func:`_surely_negative_cycle`; below 10⁵ nodes, where M holds)."""
+    n = len(indptr) - 1
+    dist[:] = np.inf
+    dist[source] = 0.0
+    changed = np.zeros(n, np.bool_)
+    changed[source] = True
+    pred = np.full(n, -1, np.int64)  # the arc that last lowered each distance
+    seen = np.zeros(n, np.int64)
+    w_max = 0.0
+    for k in range(len(weight)):
+        w_max = max(w_max, abs(weight[k]))
+    # after p passes a distance is the float sum along a walk of ≤ p·N arcs, so |d| ≤ M
+    # (rounding adds at most a factor (1 + u)^(N²) < 1 + 10⁻³)
+    bound = (float(n) * n + n) * w_max * (1.0 + 1e-3)
+    for _ in range(n - 1):
+        updated = False
+        for j in range(n):
+            if not changed[j]:
+                continue
+            changed[j] = False
+            d1 = dist[j]
+            for k in range(indptr[j], indptr[j + 1]):
+                i = indices[k]
+                if d1 + weight[k] < dist[i]:
+                    dist[i] = d1 + weight[k]
+                    pred[i] = k
+                    changed[i] = True
+                    updated = True
+        if not updated:
+            return True
+        if n < 100_000 and _surely_negative_cycle(rows, weight, pred, seen, bound, w_max):
+            return False
+    for j in range(n):
+        d1 = dist[j]
+        for k in range(indptr[j], indptr[j + 1]):
+            if d1 + weight[k] + _BF_EPS < dist[indices[k]]:
+                return False
+    return True
+
+
+@njit(cache=True)
+def _surely_negative_cycle(rows, weight, pred, seen, bound, w_max) -> bool:
+    """Whether the predecessor arcs close a cycle of weight c < −k·(ε + 3u·(M + W + ε)) (k
+    arcs, ε = 1e-15, u the unit roundoff, W the largest |w|, M the bound on |d|). Were no arc
+    of it to pass scipy's check, d_(i+1) ≤ fl(fl(d_i + w_i) + ε) ≤ d_i + w_i + ε + 2.0001u·(M + W
+    + ε) round the cycle, and summing, 0 ≤ c + k·(ε + 2.0001u·(M + W + ε)). c is summed in
+    floats, off by at most 2ku·Σ|w_i|."""
+    n = len(pred)
+    seen[:] = -1
+    for start in range(n):
+        v = start
+        while v != -1 and seen[v] == -1:
+            seen[v] = start
+            v = rows[pred[v]] if pred[v] >= 0 else -1
+        if v == -1 or seen[v] != start:
+            continue
+        total, size, k_arcs = 0.0, 0.0, 0
+        u = v
+        while True:
+            k = pred[u]
+            total += weight[k]
+            size += abs(weight[k])
+            k_arcs += 1
+            u = rows[k]
+            if u == v:
+                break
+        slack = k_arcs * (_BF_EPS + 3.0 * _UNIT_ROUNDOFF * (bound + w_max + _BF_EPS))
+        if total + 2.0 * k_arcs * _UNIT_ROUNDOFF * size < -slack:
+            return True
+    return False
+
+
+def _envelopes(tables, r_lo: np.ndarray, r_hi: np.ndarray):
+    """Per segment t, the lines μ·r + V_μ(t) lowest somewhere on a grid of [r_lo, r_hi], by
+    increasing table index: (start of each segment's lines, their μ, their V_μ(t))."""
     mus = np.array([mu for mu, _ in tables])
     values = np.array([v for _, v in tables])  # (lines, segments)
     grid = r_lo[:, None] + (r_hi - r_lo)[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
     with np.errstate(invalid="ignore"):
         lowest = np.argmin(mus[:, None, None] * grid[None] + values[:, :, None], axis=0)
-    return [tuple((float(mus[k]), float(values[k, t])) for k in sorted(set(row.tolist())))
-            for t, row in enumerate(lowest)]
+    n = len(r_lo)
+    used = np.zeros((n, len(mus)), dtype=bool)
+    used[np.arange(n)[:, None], lowest] = True
+    seg, k = np.nonzero(used)
+    return np.searchsorted(seg, np.arange(n + 1)), mus[k], values[k, seg]
 
 
 def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
@@ -136,67 +228,96 @@ def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
     deadline = time.perf_counter() + time_limit_s
     n = g.n_segments
     budget = g.budget_m * (1 + BUDGET_RTOL)
-    sink = g.sink
-    if g.source == sink:
+    if g.source == g.sink:
         return SearchOutcome((g.source,), float(weight[g.source]), True, 1)
     tables = lagrangian_tables(g, weight, arc_weight)
     gain = weight[g.arc_head] + (arc_weight if arc_weight is not None else 0.0)
-    to_sink = g.to_sink_m.tolist()
-    bit = {j: k for k, j in enumerate(np.unique(np.concatenate(g.seg_junctions)).tolist())}
-    mask = [sum(1 << bit[j] for j in set(js.tolist())) for js in g.seg_junctions]
     most_left = budget - g.from_source_m  # the most budget left after segment t
-    lines = _envelopes(tables, g.to_sink_m, np.maximum(g.to_sink_m, most_left))
+    line_ptr, line_mu, line_v = _envelopes(tables, g.to_sink_m,
+                                           np.maximum(g.to_sink_m, most_left))
+    # each segment's children, best-looking first (stable, among equals in arc order)
     mu_order, v_order = tables[-1]
-    # children as tuples of everything the inner loop needs: (segment, arc length, to sink,
-    # arc gain, junction mask, bound lines), best-looking first
-    kids: list[list[tuple]] = [[] for _ in range(n)]
-    for t, h, la, wa in zip(g.arc_tail.tolist(), g.arc_head.tolist(), g.arc_length.tolist(),
-                            gain.tolist(), strict=True):
-        kids[t].append((h, la, to_sink[h], wa, mask[h], lines[h]))
-    for s in range(n):
-        kids[s].sort(key=lambda c: -(c[3] - mu_order * c[1] + v_order[c[0]]))
+    order = np.lexsort((-(gain - mu_order * g.arc_length + v_order[g.arc_head]), g.arc_tail))
+    kid = g.arc_head[order]
+    kid_ptr = np.searchsorted(g.arc_tail[order], np.arange(n + 1))
+    # the junctions of each segment, numbered 0, 1, … over the trip
+    jun_ptr, jun = g.jun_ptr, np.unique(g.jun, return_inverse=True)[1].astype(np.int64)
 
-    best_value, best_path = -np.inf, None
-    threshold = -np.inf  # a branch must beat this to be explored
-    path = [g.source]
-    stack = [(kids[g.source], 0, float(g.seg_length[g.source]), float(weight[g.source]),
-              mask[g.source])]
-    nodes = 0
-    finished = True
-    while stack:
-        children, i, used, value, visited = stack[-1]
-        if i == len(children):
-            stack.pop()
-            path.pop()
+    path, child = np.zeros(n + 1, np.int64), np.zeros(n + 1, np.int64)
+    used, value = np.zeros(n + 1), np.zeros(n + 1)
+    path[0], child[0] = g.source, kid_ptr[g.source]
+    used[0], value[0] = g.seg_length[g.source], weight[g.source]
+    visited = np.zeros(int(jun.max(initial=-1)) + 1, dtype=bool)
+    visited[jun[jun_ptr[g.source]:jun_ptr[g.source + 1]]] = True
+    best = np.zeros(n + 1, np.int64)
+    counts = np.zeros(3, np.int64)  # depth, nodes, length of the best route
+    best_value = np.array([-np.inf, -np.inf])  # its value, and what a route must beat
+    while (status := _dfs(kid_ptr, kid, g.arc_length[order], g.to_sink_m[kid], gain[order],
+                          jun_ptr, jun, line_ptr, line_mu, line_v, g.sink, budget,
+                          -1 if node_limit is None else node_limit, path, child, used, value,
+                          visited, best, counts, best_value)) == _CLOCK_CHECK:
+        if time.perf_counter() > deadline:
+            break
+    route = tuple(best[:counts[2]].tolist()) if counts[2] else None
+    return SearchOutcome(route, float(best_value[0]), status == _DONE, int(counts[1]))
+
+
+#: how :func:`_dfs` returned: the search is over, it hit the node limit, or it expanded
+#: another ``NODES_PER_CLOCK_CHECK`` nodes and the caller should look at the clock
+_DONE, _NODE_LIMIT, _CLOCK_CHECK = 0, 1, 2
+
+
+@njit(cache=True)
+def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr, line_mu,
+         line_v, sink, budget, node_limit, path, child, used, value, visited, best, counts,
+         best_value) -> int:
+    """The depth-first search of :func:`search`, resumed from and saved into its state:
+    per depth the segment, its next child, length and weight so far; the junctions on the
+    route; the best route. Children of segment s are ``kid_ptr[s]:kid_ptr[s + 1]``."""
+    depth, nodes, best_len = counts[0], counts[1], counts[2]
+    found, threshold = best_value[0], best_value[1]
+    status = _DONE
+    while depth >= 0:
+        s, c = path[depth], child[depth]
+        if c == kid_ptr[s + 1]:  # all children tried: back up
+            visited[jun[jun_ptr[s]:jun_ptr[s + 1]]] = False
+            depth -= 1
             continue
-        stack[-1] = (children, i + 1, used, value, visited)
-        t, lt, bt, wt, mt, lt_lines = children[i]
-        if mt & visited:
+        child[depth] = c + 1
+        t = kid[c]
+        if visited[jun[jun_ptr[t]:jun_ptr[t + 1]]].any():
             continue
-        new_used = used + lt
+        new_used = used[depth] + kid_length[c]
         remaining = budget - new_used
-        if bt > remaining:
+        if kid_to_sink[c] > remaining:
             continue
-        new_value = value + wt
+        new_value = value[depth] + kid_gain[c]
         if t == sink:
             if new_value > threshold:
-                best_value, best_path = new_value, (*path, t)
-                threshold = best_value + RELATIVE_TOLERANCE * abs(best_value)
+                found = new_value
+                best[:depth + 1] = path[:depth + 1]
+                best[depth + 1] = t
+                best_len = depth + 2
+                threshold = found + RELATIVE_TOLERANCE * abs(found)
             continue
         bound = np.inf
-        for mu, v in lt_lines:
-            line = mu * remaining + v
+        for q in range(line_ptr[t], line_ptr[t + 1]):
+            line = line_mu[q] * remaining + line_v[q]
             if line < bound:
                 bound = line
         if new_value + bound <= threshold:
             continue
         nodes += 1
         if nodes == node_limit:
-            finished = False
+            status = _NODE_LIMIT
             break
-        if nodes % NODES_PER_CLOCK_CHECK == 0 and time.perf_counter() > deadline:
-            finished = False
+        depth += 1
+        path[depth], child[depth] = t, kid_ptr[t]
+        used[depth], value[depth] = new_used, new_value
+        visited[jun[jun_ptr[t]:jun_ptr[t + 1]]] = True
+        if nodes % NODES_PER_CLOCK_CHECK == 0:
+            status = _CLOCK_CHECK
             break
-        path.append(t)
-        stack.append((kids[t], 0, new_used, new_value, visited | mt))
-    return SearchOutcome(best_path, float(best_value), finished, nodes)
+    counts[0], counts[1], counts[2] = depth, nodes, best_len
+    best_value[0], best_value[1] = found, threshold
+    return status
