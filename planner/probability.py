@@ -581,19 +581,18 @@ def _aware_terms(lam, dist, to_dest, from_dest, from_origin, via_dest, rows, who
     rounded as its formula reads; the caller sums them with numpy, as it always did. (λ is 0
     where j cannot be reached from i: :class:`_Terms`.)"""
     for r in range(out.shape[0]):
-        i, l_oi, l_id = rows[r], from_origin[r], via_dest[r]
-        for j in range(out.shape[1]):
-            out[r, j] = 0.0
-            if not (lam[i, j] > 0 and to_dest[j] < np.inf and from_dest[j] < np.inf):
-                continue
-            l_ij = dist[i, j]
-            a_first = l_id + from_dest[j]
+        l_oi, l_id = from_origin[r], via_dest[r]
+        lam_i, dist_i, out_r = lam[rows[r]], dist[rows[r]], out[r]
+        limit_a = alpha * l_id
+        for j in range(len(out_r)):  # without branches, so that it vectorises
+            l_ij = dist_i[j]
+            a_first = l_id + from_dest[j]  # A dropped first, or B
             b_first = l_ij + to_dest[j]
-            if a_first <= b_first:  # A dropped first
-                ride_a, ride_b, l_p = l_id, a_first, l_oi + a_first
-            else:
-                ride_a, ride_b, l_p = b_first, l_ij, l_oi + b_first
-            if not (0 < l_p < np.inf and ride_b <= alpha * l_ij):
-                continue
-            if (l_oi + ride_a <= slack) if cumulative else (ride_a <= alpha * l_id):
-                out[r, j] = lam[i, j] * (whole + l_ij) / (2.0 * l_p)
+            first_a = a_first <= b_first
+            ride_a = l_id if first_a else b_first
+            ride_b = a_first if first_a else l_ij
+            l_p = l_oi + (a_first if first_a else b_first)
+            accept_a = (l_oi + ride_a <= slack) if cumulative else (ride_a <= limit_a)
+            ok = ((lam_i[j] > 0) & (to_dest[j] < np.inf) & (from_dest[j] < np.inf)
+                  & (0 < l_p) & (l_p < np.inf) & (ride_b <= alpha * l_ij) & accept_a)
+            out_r[j] = lam_i[j] * (whole + l_ij) / (2.0 * l_p) if ok else 0.0
