@@ -58,6 +58,8 @@ METRICS: tuple[Metric, ...] = (
     Metric("vehicle_km_per_served", "veh-km / served", ".2f"),
     Metric("plan_ms_p50", "plan p50 ms", ".1f", source="timing"),
     Metric("plan_ms_p95", "plan p95 ms", ".1f", source="timing"),
+    Metric("plan_cpu_ms_p50", "plan CPU p50 ms", ".1f", source="timing"),
+    Metric("plan_cpu_ms_p95", "plan CPU p95 ms", ".1f", source="timing"),
 )
 PAPER_METRICS = tuple(m for m in METRICS if m.paper)
 DIFFERENCE_METRICS = tuple(m for m in METRICS if m.key in (

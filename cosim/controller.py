@@ -183,6 +183,7 @@ class StepCounters:
     refused_routes: int = 0
     planner_errors: int = 0
     plan_times_ms: list[float] = field(default_factory=list)
+    plan_cpu_ms: list[float] = field(default_factory=list)  #: the same plans' CPU time
 
 
 class Controller:
@@ -597,6 +598,7 @@ class Controller:
         if d.edges is None:
             return  # a re-plan whose planner failed: the route stands
         self.counters.plan_times_ms.append(d.plan_ms)
+        self.counters.plan_cpu_ms.append(d.plan_cpu_ms)
         refusal = None
         if d.send:
             refusal = self._apply_route(k, snap, d.edges, planned=True, fallback=d.fallback)
@@ -607,7 +609,8 @@ class Controller:
         self.logs["plans"].write(PlanRow(
             time_s=now, taxi=taxi.id, request_id=trip.request.id, policy=self.s.policy.value,
             plan_time_ms=d.plan_ms, **d.row, edges=" ".join(self.net.edge_ids[d.edges]),
-            applied=refusal is None, refusal=refusal or "", kind=d.kind))
+            applied=refusal is None, refusal=refusal or "", kind=d.kind,
+            plan_cpu_ms=d.plan_cpu_ms))
 
     def _route_ahead(self, k: int, snap: TaxiSnapshot) -> list[int]:
         """The route taxi k is driving, from the edge it is on (as :meth:`_position` names

@@ -65,7 +65,9 @@ class RoutePlan:
     falling back to the shortest path through ``fallback`` if the world refuses; ``send`` is
     False for a re-plan that kept the route the taxi is on. ``edges`` is None when a re-plan's
     planner failed: nothing changes. ``row`` holds the plan's fields of
-    :class:`cosim.records.PlanRow` that the decision knows."""
+    :class:`cosim.records.PlanRow` that the decision knows. ``plan_ms`` is wall-clock time,
+    ``plan_cpu_ms`` the planning thread's CPU time (what the load of a shared machine does not
+    inflate)."""
 
     taxi: int
     edges: list[int] | None
@@ -76,6 +78,7 @@ class RoutePlan:
     ride_bound_m: float | None  #: the rider's new ride bound (planning policies), else None
     planner_error: bool = False
     row: dict = field(default_factory=dict)
+    plan_cpu_ms: float = 0.0
 
 
 def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
@@ -85,7 +88,7 @@ def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
     e, pos, dest = ask.edge, ask.pos_m, ask.dest_edge
     if e == dest and (ask.replan or ask.dropoff_pos_m - pos >= ask.brake_gap_m):
         return None
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     plan = None
     factor = settings.budget_factor
     ridden = ask.ridden_m
@@ -123,6 +126,7 @@ def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
                "length_m": length, "shortest_length_m": length,
                "probabilities_ms": 0.0, "solve_ms": 0.0}
     plan_ms = (time.perf_counter() - t0) * 1000.0
+    plan_cpu_ms = (time.thread_time() - c0) * 1000.0
     planned_ride = ridden + graph.route_ride_length(edges, pos, ask.dropoff_pos_m)
     row.update(direct_distance_m=ask.direct_m, ride_budget_m=factor * ask.direct_m,
                planned_ride_m=planned_ride,
@@ -130,7 +134,7 @@ def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
     kept = ask.replan and ask.route_ahead is not None and edges == list(ask.route_ahead)
     kind = "replan_kept" if kept else "replan" if ask.replan else "pickup"
     return RoutePlan(ask.taxi, edges, kind, not kept, [(e, pos), dropoff], plan_ms, bound,
-                     error, row)
+                     error, row, plan_cpu_ms)
 
 
 def pool_slack(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph) -> dict:

@@ -341,11 +341,13 @@ def close_run(controller: Controller, run_dir: Path, status: str, extra: dict,
     summary.json holds only what the scenario and seed determine (same seed, same bytes);
     wall-clock figures go to timing.json. Returns the summary with the timings merged in."""
     simulated_s = controller.world.time_s
-    plan_ms = np.array(controller.counters.plan_times_ms)
-    timing = {**(timing or {}),
-              "plan_ms_p50": float(np.percentile(plan_ms, 50)) if len(plan_ms) else None,
-              "plan_ms_p95": float(np.percentile(plan_ms, 95)) if len(plan_ms) else None,
-              "plan_ms_max": float(plan_ms.max()) if len(plan_ms) else None}
+    timing = dict(timing or {})
+    for key, times in (("plan_ms", controller.counters.plan_times_ms),
+                       ("plan_cpu_ms", controller.counters.plan_cpu_ms)):
+        ms = np.array(times)
+        timing.update({f"{key}_p50": float(np.percentile(ms, 50)) if len(ms) else None,
+                       f"{key}_p95": float(np.percentile(ms, 95)) if len(ms) else None,
+                       f"{key}_max": float(ms.max()) if len(ms) else None})
     try:
         _write_taxi_distance(run_dir, controller)
         if controller.s.outputs.sumocfg and controller.s.world is not WorldKind.PAPER:

@@ -8,6 +8,7 @@ Brute force enumerates every simple route (tests/test_planner_bruteforce.py) and
 from __future__ import annotations
 
 import csv
+import json
 import math
 from itertools import pairwise
 
@@ -334,6 +335,11 @@ def test_replanning_stops_once_pooled_and_keeps_both_riders_within_alpha(grid, t
     for p in plans:
         assert float(p["planned_ride_m"]) <= float(p["ride_budget_m"]) + 1e-6, p
         assert p["applied"] == "True"
+        assert 0.0 <= float(p["plan_cpu_ms"]) <= float(p["plan_time_ms"]) + 1.0, p
+    timing = json.loads((tmp_path / "run" / "timing.json").read_text())
+    cpu = sorted(float(p["plan_cpu_ms"]) for p in plans)
+    assert timing["plan_cpu_ms_max"] == pytest.approx(cpu[-1])
+    assert timing["plan_cpu_ms_p50"] == pytest.approx(float(np.percentile(cpu, 50)))
 
 
 def test_a_replan_reroutes_towards_new_demand_and_keeps_the_stop(grid, tmp_path):

@@ -77,6 +77,8 @@ def bench_controlled(scenario: Scenario, repeat: int = 1) -> dict:
             "requests": summary.get("requests"), "answer_rate_pct": summary.get("answer_rate_pct"),
             "plans": summary.get("plans"), "plan_ms_p50": summary.get("plan_ms_p50"),
             "plan_ms_p95": summary.get("plan_ms_p95"), "plan_ms_max": summary.get("plan_ms_max"),
+            "plan_cpu_ms_p50": summary.get("plan_cpu_ms_p50"),
+            "plan_cpu_ms_p95": summary.get("plan_cpu_ms_p95"),
             "last_taxi_inserted_s": summary.get("last_taxi_inserted_s"),
             "taxis_never_inserted": summary.get("taxis_never_inserted"),
             "status": summary.get("status")}
@@ -107,7 +109,9 @@ def bench(scenario: Scenario, repeat: int = 1) -> dict:
             "cpu_ratio": cc / bc if bc > 0 else float("nan"),
             "bare_peak_mb": max(mem_bare), "controlled_peak_mb": max(mem_ctrl),
             "plans": summary.get("plans"), "plan_ms_p50": summary.get("plan_ms_p50"),
-            "plan_ms_p95": summary.get("plan_ms_p95"), "status": summary.get("status")}
+            "plan_ms_p95": summary.get("plan_ms_p95"),
+            "plan_cpu_ms_p50": summary.get("plan_cpu_ms_p50"),
+            "plan_cpu_ms_p95": summary.get("plan_cpu_ms_p95"), "status": summary.get("status")}
 
 
 #: (fleet size, requests per hour) of ``bench --scale``: demand grows with the fleet
@@ -140,6 +144,7 @@ SCALE_COLUMNS = (("fleet", "fleet", "d"), ("req/h", "requests_per_hour", "g"),
                  ("world s", "world_step_s", ".1f"), ("ctrl s", "controller_s", ".1f"),
                  ("ctrl ms/req", "controller_ms_per_request", ".1f"),
                  ("plan p50 ms", "plan_ms_p50", ".1f"), ("plan p95 ms", "plan_ms_p95", ".1f"),
+                 ("plan CPU p95 ms", "plan_cpu_ms_p95", ".1f"),
                  ("peak MB", "peak_mb", ".0f"), ("answer %", "answer_rate_pct", ".1f"))
 
 
