@@ -123,6 +123,25 @@ def test_no_import_cycle_among_cosim_modules():
     assert cycles(cosim) == []
 
 
+def test_matching_and_planning_decide_without_a_world():
+    """The deciding modules reach no world (nor the modules that hold one), directly or
+    through what they import; only cosim/world.py imports libsumo."""
+    graph = import_graph()
+
+    def reach(module: str) -> set[str]:
+        seen, todo = set(), [module]
+        while todo:
+            for d in graph.get(todo.pop(), ()):
+                if d not in seen:
+                    seen.add(d)
+                    todo.append(d)
+        return seen
+
+    worlds = {"cosim.world", "cosim.paper_world", "cosim.controller", "cosim.run"}
+    for module in ("cosim.matching", "cosim.planning"):
+        assert reach(module) & worlds == set(), module
+
+
 def test_the_schema_module_is_plain():
     graph = import_graph()
     assert graph["cosim.schema"] == set()
