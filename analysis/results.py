@@ -13,7 +13,8 @@ committed file is what the committed tables render to).
 
 Tables: ``table.csv`` (the paper's Table I per policy and fleet, :func:`analysis.table.format_csv`),
 ``paired.csv`` (every row minus ``proposed``, then minus ``shortest``, paired by seed: the
-``minus`` column names the reference), and for an ablation study
+``minus`` column names the reference, with its variant where that differs from the row's),
+and for an ablation study
 ``ablation.csv`` and ``ablation_pairs.csv`` (:mod:`analysis.ablation`).
 """
 
@@ -76,9 +77,12 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
                 for m in DIFFERENCE_METRICS:
                     v = d.values[m.key]
                     vals += [_num(v.mean), _num(v.half_width)]
+                # the reference's own variant where it differs (noshare, which reads fewer
+                # fields, pairs with each variant of shortest)
+                minus = reference + (f" [{d.reference.variant}]" if d.reference.variant != d.row.variant
+                                     else "")
                 w.writerow([d.row.label + (f" ({d.row.fleet})" if d.row.label == d.row.policy
-                                           else ""), d.row.variant, reference, len(d.seeds),
-                            *vals])
+                                           else ""), d.row.variant, minus, len(d.seeds), *vals])
     rungs = None
     if (study_dir / "study.json").is_file():
         doc = json.loads((study_dir / "study.json").read_text(encoding="utf-8"))

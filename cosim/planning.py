@@ -66,8 +66,8 @@ class RoutePlan:
     False for a re-plan that kept the route the taxi is on. ``edges`` is None when a re-plan's
     planner failed: nothing changes. ``row`` holds the plan's fields of
     :class:`cosim.records.PlanRow` that the decision knows. ``plan_ms`` is wall-clock time,
-    ``plan_cpu_ms`` the planning thread's CPU time (what the load of a shared machine does not
-    inflate)."""
+    ``plan_cpu_ms`` the process's CPU time over the plan (a solver's threads included; a
+    shared machine's load inflates it far less than the wall-clock time)."""
 
     taxi: int
     edges: list[int] | None
@@ -88,7 +88,7 @@ def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
     e, pos, dest = ask.edge, ask.pos_m, ask.dest_edge
     if e == dest and (ask.replan or ask.dropoff_pos_m - pos >= ask.brake_gap_m):
         return None
-    t0, c0 = time.perf_counter(), time.thread_time()
+    t0, c0 = time.perf_counter(), time.process_time()
     plan = None
     factor = settings.budget_factor
     ridden = ask.ridden_m
@@ -99,8 +99,8 @@ def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
         budget = graph.route_budget_m(factor, ask.direct_m, ridden, e, pos, dest,
                                       ask.dropoff_pos_m)
         bound = factor * ask.direct_m
-        rates, fleet, edge_time_s, speed_mps = inputs()
         try:
+            rates, fleet, edge_time_s, speed_mps = inputs()  # the snapshot may be refused too
             plan = planner.plan(e, dest, rates, fleet, edge_time_s, speed_mps, budget_m=budget,
                                 **pool_slack(ask, settings, graph))
         except PlannerError as exc:  # never leave a taxi without a route
@@ -108,7 +108,8 @@ def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
                         "route kept" if ask.replan else "shortest path instead")
             error = True
             if ask.replan:
-                return RoutePlan(ask.taxi, None, "replan", False, [], 0.0, bound, True)
+                return RoutePlan(ask.taxi, edges=None, kind="replan", send=False, fallback=[],
+                                 plan_ms=0.0, ride_bound_m=bound, planner_error=True)
     if plan is not None:
         edges = list(plan.edges)
         row = {"backend": plan.backend, "status": plan.status.value, "J": plan.J,
@@ -126,15 +127,16 @@ def plan_route(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph, planner,
                "length_m": length, "shortest_length_m": length,
                "probabilities_ms": 0.0, "solve_ms": 0.0}
     plan_ms = (time.perf_counter() - t0) * 1000.0
-    plan_cpu_ms = (time.thread_time() - c0) * 1000.0
+    plan_cpu_ms = (time.process_time() - c0) * 1000.0
     planned_ride = ridden + graph.route_ride_length(edges, pos, ask.dropoff_pos_m)
     row.update(direct_distance_m=ask.direct_m, ride_budget_m=factor * ask.direct_m,
                planned_ride_m=planned_ride,
                ride_slack_m=factor * ask.direct_m - planned_ride)
     kept = ask.replan and ask.route_ahead is not None and edges == list(ask.route_ahead)
     kind = "replan_kept" if kept else "replan" if ask.replan else "pickup"
-    return RoutePlan(ask.taxi, edges, kind, not kept, [(e, pos), dropoff], plan_ms, bound,
-                     error, row, plan_cpu_ms)
+    return RoutePlan(ask.taxi, edges=edges, kind=kind, send=not kept,
+                     fallback=[(e, pos), dropoff], plan_ms=plan_ms, ride_bound_m=bound,
+                     planner_error=error, row=row, plan_cpu_ms=plan_cpu_ms)
 
 
 def pool_slack(ask: PlanAsk, settings: PlanSettings, graph: RoadGraph) -> dict:

@@ -68,7 +68,7 @@ class PlanRow:
     planned_ride_m: float
     ride_slack_m: float
     kind: str  #: pickup, replan or replan_kept
-    plan_cpu_ms: float  #: CPU time of the plan (plan_time_ms is wall-clock)
+    plan_cpu_ms: float  #: the process's CPU time over the plan (plan_time_ms: wall-clock)
 
 
 @dataclass(frozen=True)

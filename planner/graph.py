@@ -140,7 +140,11 @@ class EdgeGraph:
 
     def segment_lengths_m(self, seg_ptr: np.ndarray, seg_edge: np.ndarray) -> np.ndarray:
         """:meth:`route_length_m` of many routes at once, route s being
-        ``seg_edge[seg_ptr[s]:seg_ptr[s + 1]]`` (each sum in order, edge by edge)."""
+        ``seg_edge[seg_ptr[s]:seg_ptr[s + 1]]``, bit for bit.
+
+        ``route_length_m`` adds ``arcs.sum()`` to the first edge; ``np.add.reduceat`` would
+        start each slice from its first term (a0 + (a1 + a2), where ``sum`` gives
+        (a0 + a1) + a2), so each slice gets a 0.0 in front to be summed as ``sum`` does."""
         n_arcs = np.diff(seg_ptr) - 1
         out = self.net.edge_length_m[seg_edge[seg_ptr[:-1]]].astype(float)
         inner = np.ones(len(seg_edge), dtype=bool)  # an edge followed by one of its route
@@ -149,7 +153,9 @@ class EdgeGraph:
             at = np.flatnonzero(inner)
             arc_m = self.arc_length_m[self.arcs(seg_edge[at], seg_edge[at + 1])]
             counts = n_arcs[n_arcs > 0]
-            out[n_arcs > 0] += np.add.reduceat(arc_m, np.cumsum(counts) - counts)
+            starts = np.cumsum(counts) - counts
+            padded = np.insert(arc_m, starts, 0.0)
+            out[n_arcs > 0] += np.add.reduceat(padded, starts + np.arange(len(starts)))
         return out
 
 
@@ -157,7 +163,7 @@ class EdgeGraph:
 class TripGraph:
     """The pruned, contracted graph of one trip; segment 0 is the route's first segment.
 
-    seg_edges[s]      edges of segment s, in driving order: ``seg_edge[seg_ptr[s]:seg_ptr[s + 1]]``.
+    seg_edge          edges of segment s, in driving order: ``seg_edge[seg_ptr[s]:seg_ptr[s + 1]]``.
     seg_length[s]     its length: its edges and the internal lanes between them.
     seg_junctions[s]  junctions segment s visits: ``to`` of each of its edges but the
                       destination edge; ``jun[jun_ptr[s]:jun_ptr[s + 1]]``.
@@ -191,10 +197,6 @@ class TripGraph:
     @property
     def n_arcs(self) -> int:
         return len(self.arc_tail)
-
-    @cached_property
-    def seg_edges(self) -> tuple[np.ndarray, ...]:
-        return tuple(np.split(self.seg_edge, self.seg_ptr[1:-1]))
 
     @cached_property
     def seg_junctions(self) -> tuple[np.ndarray, ...]:

@@ -39,9 +39,10 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
+import scipy.sparse as sp
 
 from planner import search as bnb
-from planner.errors import InvalidInputError, NoRouteError
+from planner.errors import InvalidInputError, NoRouteError, PlannerError
 from planner.graph import (
     BUDGET_RTOL,
     EdgeGraph,
@@ -70,6 +71,29 @@ from planner.probability import (
 from sumo_net.network import Network, NetworkError
 
 log = logging.getLogger(__name__)
+
+#: the warm-up plans trips this many junctions long, and gives up after this many trips
+WARM_UP_HOPS = 6
+WARM_UP_TRIPS = 20
+
+
+def _edge_hops_away(eg: EdgeGraph, origin: int, hops: int) -> int | None:
+    """An edge ``hops`` connections from ``origin`` (breadth first), if the origin has a
+    choice of ways to take; None otherwise."""
+    if len(eg.successors_of(origin)) < 2:
+        return None
+    seen, frontier = {origin}, [origin]
+    for _ in range(hops):
+        nxt = []
+        for e in frontier:
+            for f in eg.successors_of(e).tolist():
+                if f not in seen:
+                    seen.add(f)
+                    nxt.append(f)
+        if not nxt:
+            return None
+        frontier = nxt
+    return frontier[-1]
 
 #: the pip package's restricted licence: at most this many variables and this many rows
 GUROBI_PIP_LICENCE_LIMIT = 2000
@@ -210,6 +234,38 @@ class RoutePlanner:
         self._gurobi_env = None
         self._gurobi_unusable = ""
         self._gurobi_size_limited = False
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Plan a few small trips of this network so that numba compiles the planner's kernels
+        now (seconds on a fresh cache, milliseconds from it), not inside a plan's
+        ``time_limit_s``, where the compile time could leave the first plan unproven. The
+        kernels run with the types and layouts real plans give them; the model's caches and
+        the notes are reset afterwards, so no later plan depends on these."""
+        net, eg = self.net, self.edge_graph
+        n = net.n_junctions
+        rates = sp.csr_matrix((np.full(n, 1e-4), (np.arange(n), np.zeros(n, dtype=int))),
+                              shape=(n, n))  # every junction sends requests to junction 0
+        searching = self.params.backend in (Backend.AUTO, Backend.BNB)
+        tried = 0
+        for origin in range(net.n_edges):
+            dest = _edge_hops_away(eg, origin, WARM_UP_HOPS)
+            if dest is None:
+                continue
+            xy = net.junction_xy[net.edge_to[[origin, dest]]]
+            fleet = FleetSnapshot(xy[:1], xy[1:], (np.array([origin, dest]),),
+                                  np.array([origin]), np.zeros(1))
+            tried += 1
+            try:
+                plan = self.plan(origin, dest, rates, fleet, net.edge_length_m / 10.0, 10.0,
+                                 pool_slack_m=1e9 if self.params.budget_aware else None)
+            except PlannerError:
+                plan = None
+            if (plan is not None and (plan.backend == "bnb" or not searching)) \
+                    or tried >= WARM_UP_TRIPS:
+                break
+        self.model.forget()
+        self._noted.clear()
 
     # -- public API -----------------------------------------------------------------------------
     def plan(self, origin_edge, dest_edge, rates, fleet: FleetSnapshot, edge_time_s,

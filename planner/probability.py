@@ -144,18 +144,23 @@ class MatchProbabilityModel:
         table = DistanceTable(net.junction_graph, params.paths.on_demand(net.n_edges),
                               params.paths.cache_mb)
         self.distance = table if table.matrix is None else table.matrix
-        self._last_rates_in = self._last_rates_out = None
         self._dist_finite: np.ndarray | None = None
+        self.forget()
+        self._edges_by_to = np.argsort(net.edge_to, kind="stable")
+        counts = np.bincount(net.edge_to, minlength=net.n_junctions)
+        self._group_starts = (np.cumsum(counts) - counts)[counts > 0]
+        self._into_group = np.where(counts > 0, np.cumsum(counts > 0) - 1, -1)
+
+    def forget(self) -> None:
+        """Drop what is kept from the last inputs (the rates checked, λ made dense, the fcfs
+        ETA rows): a fresh model's state."""
+        self._last_rates_in = self._last_rates_out = None
         self._dense: np.ndarray | None = None
         self._dense_rates_of = None  # the matrix _dense was made from (kept: compared by id)
         # fcfs: fastest times from the end of an edge to the end of every edge, per source
         # edge, for one T̂ (its bytes' hash) and up to a limit (s)
         self._eta_rows: dict[int, np.ndarray] = {}
         self._eta_key: tuple[int, float] = (0, -1.0)
-        self._edges_by_to = np.argsort(net.edge_to, kind="stable")
-        counts = np.bincount(net.edge_to, minlength=net.n_junctions)
-        self._group_starts = (np.cumsum(counts) - counts)[counts > 0]
-        self._into_group = np.where(counts > 0, np.cumsum(counts > 0) - 1, -1)
 
     # -- inputs -----------------------------------------------------------------------------
     def check_rates(self, rates) -> sp.csr_matrix:

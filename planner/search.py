@@ -252,7 +252,8 @@ def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
     best = np.zeros(n + 1, np.int64)
     counts = np.zeros(3, np.int64)  # depth, nodes, length of the best route
     best_value = np.array([-np.inf, -np.inf])  # its value, and what a route must beat
-    while (status := _dfs(kid_ptr, kid, g.arc_length[order], g.to_sink_m[kid], gain[order],
+    kid_length, kid_to_sink, kid_gain = g.arc_length[order], g.to_sink_m[kid], gain[order]
+    while (status := _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain,
                           jun_ptr, jun, line_ptr, line_mu, line_v, g.sink, budget,
                           -1 if node_limit is None else node_limit, path, child, used, value,
                           visited, best, counts, best_value)) == _CLOCK_CHECK:

@@ -338,8 +338,8 @@ def test_replanning_stops_once_pooled_and_keeps_both_riders_within_alpha(grid, t
         assert 0.0 <= float(p["plan_cpu_ms"]) <= float(p["plan_time_ms"]) + 1.0, p
     timing = json.loads((tmp_path / "run" / "timing.json").read_text())
     cpu = sorted(float(p["plan_cpu_ms"]) for p in plans)
-    assert timing["plan_cpu_ms_max"] == pytest.approx(cpu[-1])
-    assert timing["plan_cpu_ms_p50"] == pytest.approx(float(np.percentile(cpu, 50)))
+    assert timing["plan_cpu_ms_max"] == pytest.approx(cpu[-1], abs=1e-3)  # CSV: 6 digits
+    assert timing["plan_cpu_ms_p50"] == pytest.approx(float(np.percentile(cpu, 50)), abs=1e-3)
 
 
 def test_a_replan_reroutes_towards_new_demand_and_keeps_the_stop(grid, tmp_path):

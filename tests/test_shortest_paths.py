@@ -98,3 +98,34 @@ def test_dijkstra_and_the_shortest_walk_are_scipys(seed):
             assert walk.tolist() == scipys[::-1]
             unique += 1
     assert unique > 1000 and decided_by_heap > 50
+
+
+WARM_UP_CHECK = """
+import json
+import sys
+from sumo_net.network import load_network
+import planner.graph as G, planner.probability as P, planner.search as S
+from planner import PlannerParams, RoutePlanner
+aware = sys.argv[2] == "aware"
+kernels = [S.bellman_ford, S._dfs, G.shortest_distances, G._settled_first_walk,
+           G._follow_chains, P._near_and_inside,
+           P._aware_terms if aware else P._attraction_rows]
+before = [len(k.signatures) for k in kernels]
+RoutePlanner(load_network(sys.argv[1]), PlannerParams(budget_aware=aware))
+print(json.dumps([before, [len(k.signatures) for k in kernels]]))
+"""
+
+
+@pytest.mark.parametrize("mode", ["paper", "aware"])
+def test_constructing_a_planner_compiles_every_kernel_a_plan_uses(grid_net, mode):
+    """In a fresh interpreter no kernel is compiled; once a RoutePlanner exists every kernel
+    its plans call is, so no compile time falls inside a plan's time limit."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", WARM_UP_CHECK, str(grid_net), mode],
+                         capture_output=True, text=True, check=True, timeout=600).stdout
+    before, after = json.loads(out.strip().splitlines()[-1])
+    assert before == [0] * 7
+    assert all(n >= 1 for n in after), after

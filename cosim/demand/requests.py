@@ -161,7 +161,7 @@ def replay_requests(path: Path, net: Network, rng: np.random.Generator, *,
     if time_unit not in TIME_UNITS:
         raise DemandError(f"time unit {time_unit!r}: expected one of {', '.join(TIME_UNITS)}")
     path = Path(path)
-    names = {k: getattr(columns, k) for k in LOCATIONS[location]}
+    names = columns.location_columns()
     optional = [c for c in (columns.id, columns.shares) if c]
     raw = read_columns(path, list(dict.fromkeys([columns.time, *names.values(), *optional])))
     return trips_to_stream(raw, path, net, rng, scenario=scenario, columns=columns,
