@@ -79,8 +79,9 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
                     vals += [_num(v.mean), _num(v.half_width)]
                 # the reference's own variant where it differs (noshare, which reads fewer
                 # fields, pairs with each variant of shortest)
-                minus = reference + (f" [{d.reference.variant}]" if d.reference.variant != d.row.variant
-                                     else "")
+                ref_variant = d.reference.variant
+                minus = reference + (f" [{ref_variant}]" if ref_variant and
+                                     ref_variant != d.row.variant else "")
                 w.writerow([d.row.label + (f" ({d.row.fleet})" if d.row.label == d.row.policy
                                            else ""), d.row.variant, minus, len(d.seeds), *vals])
     rungs = None
