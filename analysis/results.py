@@ -59,6 +59,7 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
             include_check_failed: bool = False) -> Path:
     """Write ``study_dir``'s aggregated tables and source.json into ``docs/studies/<name>/``."""
     study_dir = Path(study_dir)
+    commit = _commit()  # before the tables below change tracked files
     run_set = find_runs([study_dir], include_check_failed=include_check_failed)
     runs = require_runs(run_set, "python -m analysis publish")
     out = docs / "studies" / name
@@ -96,7 +97,7 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
         total, study_file = len(runs), ""
     source = {"study": name, "study_file": Path(study_file).name if study_file else "",
               "command": command or f"python -m analysis publish {study_dir} --name {name}",
-              "commit": _commit(), "published": time.strftime("%Y-%m-%d"),
+              "commit": commit, "published": time.strftime("%Y-%m-%d"),
               "model_versions": sorted({r.model_version for r in runs}),
               "runs_used": len(runs), "grid_points": total,
               "left_out": [f"{p.name}: {why}" for p, why in run_set.skipped]}
