@@ -70,9 +70,9 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["row", "variant", "minus", "paired_seeds",
                     *[c for m in DIFFERENCE_METRICS for c in (m.key, f"{m.key}_ci95")]])
-        for reference in PAIRED_REFERENCES:
+        for i, reference in enumerate(PAIRED_REFERENCES):
             for d in paired_differences(rows, reference):
-                if reference != "proposed" and d.row.policy == "proposed":
+                if d.row.policy in PAIRED_REFERENCES[:i]:
                     continue  # proposed − shortest is shortest − proposed, sign turned
                 vals = []
                 for m in DIFFERENCE_METRICS:

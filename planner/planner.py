@@ -240,8 +240,20 @@ class RoutePlanner:
         """Plan a few small trips of this network so that numba compiles the planner's kernels
         now (seconds on a fresh cache, milliseconds from it), not inside a plan's
         ``time_limit_s``, where the compile time could leave the first plan unproven. The
-        kernels run with the types and layouts real plans give them; the model's caches and
-        the notes are reset afterwards, so no later plan depends on these."""
+        kernels run with the types and layouts real plans give them; what they log is held
+        back, and the model's caches and the notes are reset afterwards, so no later plan or
+        message depends on these."""
+        quiet = logging.getLogger("planner")
+        level = quiet.level
+        quiet.setLevel(logging.CRITICAL)
+        try:
+            self._plan_warm_up_trips()
+        finally:
+            quiet.setLevel(level)
+        self.model.forget()
+        self._noted.clear()
+
+    def _plan_warm_up_trips(self) -> None:
         net, eg = self.net, self.edge_graph
         n = net.n_junctions
         rates = sp.csr_matrix((np.full(n, 1e-4), (np.arange(n), np.zeros(n, dtype=int))),
@@ -264,8 +276,6 @@ class RoutePlanner:
             if (plan is not None and (plan.backend == "bnb" or not searching)) \
                     or tried >= WARM_UP_TRIPS:
                 break
-        self.model.forget()
-        self._noted.clear()
 
     # -- public API -----------------------------------------------------------------------------
     def plan(self, origin_edge, dest_edge, rates, fleet: FleetSnapshot, edge_time_s,

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 from cosim.planning import PlanAsk, PlanSettings, plan_route, pool_slack
 from cosim.routing import RoadGraph
 from cosim.scenario import DetourRule, Policy
 from planner import FleetSnapshot, PlannerParams, RoutePlanner
 from planner.errors import NoRouteError
+from tests.test_aware import uniform_rates
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +38,7 @@ def ask(net, graph, edge, pos, dest, drop, ridden=0.0, replan=False, ahead=None,
 
 
 def inputs(net):
-    n = net.n_junctions
-    rates = sp.csr_matrix(np.full((n, n), 1e-4) - np.diag(np.full(n, 1e-4)))
+    rates = uniform_rates(net, 1e-4)
     fleet = FleetSnapshot(np.zeros((0, 2)), np.zeros((0, 2)), ())
     return lambda: (rates, fleet, net.edge_length_m / 10.0, 10.0)
 

@@ -15,7 +15,7 @@ from cosim.demand.requests import RequestStream, TripColumns, replay_requests, s
 
 __all__ = [
     "BackgroundRoutes", "DemandConfig", "DemandError", "DemandModel", "GridSpec", "RateTable",
-    "TripColumns", "RequestStream", "Scenario", "TripFilters", "background_trips",
+    "RequestStream", "Scenario", "TripColumns", "TripFilters", "background_trips",
     "estimate_demand", "load_rates", "replay_requests", "sample_requests",
     "write_background_routes",
 ]
