@@ -167,16 +167,29 @@ def pooling_check(b: Waiting, taxis: list[int], fleet: Fleet, routes: Routes,
     e, pos, gap = fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
     ob, pb = b.origin_edge, b.pickup_pos_m
     db, pdb = b.destination_edge, b.dropoff_pos_m
-    ride = routes.ride_lengths
-    to_b = ride(e, pos, ob, pb, gap)
-    b_to_da, b_to_db = ride(ob, pb, da, pa), ride(ob, pb, db, pdb)
-    da_to_db, db_to_da = ride(da, pa, db, pdb), ride(db, pdb, da, pa)
+    # every leg in one call (ride_lengths is element-wise): taxi → B, B → A's drop-off,
+    # A's → B's drop-off, B's → A's, [taxi → A's drop-off], then B's direct ride
+    n = len(taxis)
+    legs = 5 if rule is DetourRule.REMAINING else 4
+    b_o, b_p = np.full(n, ob), np.full(n, pb)
+    b_d, b_dp = np.full(n, db), np.full(n, pdb)
+    starts = [e, b_o, da, b_d, e][:legs]
+    ends = [b_o, da, b_d, da, da][:legs]
+    from_pos = [pos, b_p, pa, b_dp, pos][:legs]
+    to_pos = [b_p, pa, b_dp, pa, pa][:legs]
+    gaps = [gap, np.zeros(3 * n), gap][:legs - 2]
+    rides = routes.ride_lengths(
+        np.concatenate([*starts, [ob]]), np.concatenate([*from_pos, [pb]]),
+        np.concatenate([*ends, [db]]), np.concatenate([*to_pos, [pdb]]),
+        np.concatenate([*gaps, [0.0]]))
+    to_b, b_to_da, da_to_db, db_to_da = (rides[i * n:(i + 1) * n] for i in range(4))
+    b_to_db = rides[-1]
     order_a = b_to_da + da_to_db <= b_to_db + db_to_da
     rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
     ride_a = done_a + rest_a
     ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
     if rule is DetourRule.REMAINING:
-        bound_a = done_a + alpha * ride(e, pos, da, pa, gap)
+        bound_a = done_a + alpha * rides[4 * n:5 * n]
     else:
         bound_a = alpha * direct_a
     slack_a = bound_a - ride_a
@@ -214,8 +227,9 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
         decisions.append(PartialChecked(w.trip, PartialStage(
             len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
             float(check.slack_a.max()))))
-        feasible = [i for i in np.argsort(etas) if check.ok[i]]
-        if feasible:
+        by_eta = np.argsort(etas)
+        feasible = by_eta[check.ok[by_eta]]
+        if len(feasible):
             i = int(feasible[0])
             decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
                                   float(check.ride_a[i]), float(check.ride_b[i]),

@@ -127,17 +127,30 @@ class CsvLog:
         self.columns = columns
         self._file = path.open("w", newline="", encoding="utf-8")
         self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="raise")
+        self._fields: tuple[str, ...] | None = None  # of the row dataclass, once seen
         self._writer.writeheader()
         self._file.flush()
 
     def write(self, row) -> None:
         """One row: a dict by column, or a row dataclass (its fields are the columns)."""
-        self._writer.writerow(_cells(row))
+        self._write_rows([row])
         self._file.flush()
 
     def write_many(self, rows) -> None:
-        self._writer.writerows(_cells(r) for r in rows)
+        self._write_rows(rows)
         self._file.flush()
+
+    def _write_rows(self, rows) -> None:
+        for row in rows:
+            if is_dataclass(row):  # its fields are the columns, in order (columns())
+                if self._fields is None:
+                    self._fields = tuple(f.name for f in fields(row))
+                    if list(self._fields) != self.columns:
+                        raise ValueError(f"{type(row).__name__} fields are not the columns "
+                                         f"of {self.path.name}")
+                self._writer.writer.writerow([_fmt(getattr(row, n)) for n in self._fields])
+            else:
+                self._writer.writerow({k: _fmt(v) for k, v in row.items()})
 
     def close(self) -> None:
         if not self._file.closed:
@@ -166,12 +179,6 @@ class PositionLog(CsvLog):
              "edge": road, "aboard": len(tx.aboard),
              "state": TAXI_STATES[bool(tx.to_pick) + 2 * bool(tx.aboard)]}
             for tx, (x, y), road in zip(taxis, snap.xy, snap.road, strict=True)])
-
-
-def _cells(row) -> dict:
-    if is_dataclass(row):
-        return {f.name: _fmt(getattr(row, f.name)) for f in fields(row)}
-    return {k: _fmt(v) for k, v in row.items()}
 
 
 def _fmt(v):

@@ -92,13 +92,13 @@ class RoadGraph:
         a, b = np.broadcast_arrays(np.asarray(a), np.asarray(b))
         pos_a, pos_b = np.asarray(pos_a, float), np.asarray(pos_b, float)
         length = self.net.edge_length_m
-        ahead = pos_b - pos_a
-        cycle = np.zeros(a.shape)  # cycle_m is computed lazily above the on-demand threshold
-        on_own_edge = a == b
-        cycle[on_own_edge] = self.cycle_m[a[on_own_edge]]
-        same = np.where(ahead >= stop_gap_m, ahead, ahead + cycle)
-        other = (length[a] - pos_a) + self.dist_m[a, b] - (length[b] - pos_b)
-        return np.where(a == b, same, other)
+        out = np.array((length[a] - pos_a) + self.dist_m[a, b] - (length[b] - pos_b), float)
+        own = a == b
+        if own.any():  # on its own edge: ahead, or round the block (cycle_m is lazy on big nets)
+            ahead = np.broadcast_to(pos_b - pos_a, out.shape)[own]
+            gap = np.broadcast_to(stop_gap_m, out.shape)[own]
+            out[own] = np.where(ahead >= gap, ahead, ahead + self.cycle_m[a[own]])
+        return out
 
     def shortest_path(self, a: int, b: int) -> list[int]:
         """Edges of the shortest path by length from edge ``a`` to edge ``b`` (both included)."""
@@ -176,7 +176,11 @@ class _Cycles:
         self.values = np.full(graph.n, np.inf if graph.table.matrix is not None else np.nan)
 
     def __getitem__(self, edges):
-        missing = np.unique(np.asarray(edges)[np.isnan(self.values[edges])])
+        values = self.values[edges]
+        unknown = np.isnan(values)
+        if not unknown.any():
+            return values
+        missing = np.unique(np.asarray(edges)[unknown])
         g = self.graph
         for e in missing.tolist():
             succ = g.net.successors_of(e)

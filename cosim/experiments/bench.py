@@ -5,7 +5,9 @@ invocation, (a) the scenario with its background traffic and taxis but no contro
 and (b) the full controlled run, each in a fresh process, and prints wall times of the stepping
 loops (median over repeats), the ratio (b)/(a), the same for each process's CPU time (user +
 system, whole run including set-up: robust when other work shares the machine), and each
-process's peak resident memory. ``--controlled-only`` skips the bare run: the controlled run's
+process's peak resident memory. The controlled loop is split into SUMO's own steps
+(``sumo_step_ratio``: those steps against the bare run's) and the controller's Python around them
+(``controller_share_of_bare``), so the ratio says whose time it is. ``--controlled-only`` skips the bare run: the controlled run's
 set-up and loop wall times, CPU time, peak memory and planner p50/p95, for scale checks such as
 ``--fleet 1000 --set demand.requests_per_hour=[8000] --duration 300``.
 
@@ -88,6 +90,7 @@ def bench(scenario: Scenario, repeat: int = 1) -> dict:
     """Median wall times (s) of bare and controlled runs, their ratio, peak memory (MB)."""
     ctx = multiprocessing.get_context("spawn")
     bare, ctrl, bare_cpu, ctrl_cpu, mem_bare, mem_ctrl = [], [], [], [], [], []
+    ctrl_world = []
     summary: dict = {}
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as tmp, ctx.Pool(1) as pool:
@@ -98,13 +101,20 @@ def bench(scenario: Scenario, repeat: int = 1) -> dict:
         with tempfile.TemporaryDirectory() as tmp, ctx.Pool(1) as pool:
             w, c, m, summary = pool.apply(_controlled, (scenario, tmp))
             ctrl.append(w)
+            ctrl_world.append(summary.get("world_step_time_s") or 0.0)
             ctrl_cpu.append(c)
             mem_ctrl.append(m)
     b, c = statistics.median(bare), statistics.median(ctrl)
+    world = statistics.median(ctrl_world)
     bc, cc = statistics.median(bare_cpu), statistics.median(ctrl_cpu)
     return {"policy": scenario.policy.value, "duration_s": scenario.duration_s,
             "background_veh_h": scenario.background.vehicles_per_hour, "repeat": repeat,
             "bare_wall_s": b, "controlled_wall_s": c, "ratio": c / b if b > 0 else float("nan"),
+            # where the extra time goes: SUMO's own steps in the controlled run (persons, stops,
+            # dispatches and re-routes make them slower than bare ones) and our Python around them
+            "controlled_sumo_step_s": world, "sumo_step_ratio": world / b if b > 0 else float("nan"),
+            "controller_s": c - world,
+            "controller_share_of_bare": (c - world) / b if b > 0 else float("nan"),
             "bare_cpu_s": bc, "controlled_cpu_s": cc,
             "cpu_ratio": cc / bc if bc > 0 else float("nan"),
             "bare_peak_mb": max(mem_bare), "controlled_peak_mb": max(mem_ctrl),
