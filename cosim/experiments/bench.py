@@ -7,7 +7,8 @@ loops (median over repeats), the ratio (b)/(a), the same for each process's CPU 
 system, whole run including set-up: robust when other work shares the machine), and each
 process's peak resident memory. The controlled loop is split into SUMO's own steps
 (``sumo_step_ratio``: those steps against the bare run's) and the controller's Python around them
-(``controller_share_of_bare``), so the ratio says whose time it is. ``--controlled-only`` skips the bare run: the controlled run's
+(``controller_share_of_bare``), so the ratio says whose time it is. ``--controlled-only``
+skips the bare run: the controlled run's
 set-up and loop wall times, CPU time, peak memory and planner p50/p95, for scale checks such as
 ``--fleet 1000 --set demand.requests_per_hour=[8000] --duration 300``.
 
