@@ -191,6 +191,11 @@ def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
     return _markdown(head, body)
 
 
+#: what the studies say together, written by hand above the generated tables; every figure in it
+#: names the study (and so the table and command) it comes from
+FINDINGS = "findings.md"
+
+
 def render(docs: Path = DOCS) -> str:
     """docs/results.md from every published study under ``docs/studies/``."""
     studies = sorted(p for p in (docs / "studies").glob("*") if (p / "source.json").is_file())
@@ -199,6 +204,9 @@ def render(docs: Path = DOCS) -> str:
            "by the command in its `source.json` at the commit named there. Intervals are 95 % "
            "Student-t over seeds; differences are paired by seed (a seed fixes the requests "
            "whatever the policy). The paper's Table I values are one run each.", ""]
+    findings = docs / "studies" / FINDINGS
+    if findings.is_file():  # the studies read together, by hand, each figure naming its study
+        out += [findings.read_text(encoding="utf-8").strip(), ""]
     if not studies:
         out += ["No study has been published yet.", ""]
     for d in studies:

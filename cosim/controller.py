@@ -431,7 +431,8 @@ class Controller:
         """Where every taxi is (:meth:`_where`), the empty ones in the network and the partial
         ones whose rider shares, with that rider."""
         edges, pos, _ = self._where(snap)
-        empty = tuple(k for k, tx in enumerate(self.taxis) if tx.is_empty and snap.in_network[k])
+        in_network = snap.in_network.tolist()
+        empty = tuple(k for k, tx in enumerate(self.taxis) if tx.is_empty and in_network[k])
         partial = {}
         for k, tx in enumerate(self.taxis):
             if tx.is_partial and (a := self.trips[tx.aboard[0]]).request.shares:

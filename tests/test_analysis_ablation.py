@@ -120,6 +120,11 @@ def test_publish_writes_the_tables_and_results_md_renders_them(tmp_path, capsys)
     # rendering depends on the CSVs only
     (docs / "results.md").unlink()
     assert results.render(docs) == md
+    # the hand-written findings go above the first study's tables
+    (docs / "studies" / "findings.md").write_text("## What the studies say\n\nP < S.\n")
+    with_findings = results.render(docs)
+    assert with_findings.index("P < S.") < with_findings.index("## ablation")
+    assert with_findings.replace("## What the studies say\n\nP < S.\n\n", "") == md
 
 
 def test_committed_results_md_is_what_the_committed_tables_render_to():

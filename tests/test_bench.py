@@ -74,3 +74,25 @@ def test_travel_time_version_moves_only_when_the_speeds_change():
     assert tt.version == 1 and np.array_equal(tt.edge_time_s, before)
     tt.update(20.0, n, v, 2000.0)
     assert tt.version == 2 and np.all(tt.edge_time_s > before)
+
+
+def test_reverse_time_graph_refilled_in_place_is_the_one_built_from_scratch():
+    """The transposed time graph reuses its layout across T̂ updates; arcs, order and weights
+    must be exactly those of building it anew (Dijkstra's ties follow the storage order)."""
+    import numpy as np
+
+    from cosim import routing
+    from tests.test_worlds import grid3
+
+    net = grid3()
+    graph = routing.RoadGraph(net)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        t = rng.uniform(0.0, 30.0, net.n_edges)
+        t[0] = 0.0  # a free edge: the arc weight is floored, never an explicit zero
+        got = graph.reverse_time_graph(t)
+        arc_s = t[net.conn_to] + net.conn_length_m / np.maximum(net.edge_speed_mps[net.conn_to], 1.0)
+        want = graph._graph(arc_s).T.tocsr()
+        assert np.array_equal(got.indptr, want.indptr)
+        assert np.array_equal(got.indices, want.indices)
+        assert np.array_equal(got.data, want.data)

@@ -304,6 +304,31 @@ def test_cli_build_json(net, tmp_path, capsys):
     assert rc == 0 and "duration > 10 h" in text and "requests per hour  360.0" in text
 
 
+def test_build_reports_trip_lengths_by_hand(net, tmp_path, capsys):
+    """Kept records a0→b, b→a1, a0→c, a1→b, a1→c on the path a0–a1–b(–e), a0–c: their
+    shortest distances by hand from the edge lengths, metered (3 + 3 + 2 + 3 + 2.5) / 5 km;
+    the model's mean weighted by its OD share."""
+    from scipy.sparse.csgraph import dijkstra
+
+    data = write_demand_data(tmp_path / "data")
+    net.write_tables(tmp_path / "net")
+    assert demand_cli(["build", "--json", "--data-dir", str(data), "--net", str(tmp_path / "net"),
+                       "--out", str(tmp_path / "out"), "--start", "08:00",
+                       "--requests-per-hour", "360"]) == 0
+    got = json.loads(capsys.readouterr().out)["trip_lengths"]
+    length = {(int(a), int(b)): float(m) for a, b, m in
+              zip(net.edge_from, net.edge_to, net.edge_length_m, strict=True)}
+    l01, l12, l03 = length[0, 1], length[1, 2], length[0, 3]
+    by_hand = [l01 + l12, l12, l03, l12, l01 + l03]
+    assert got["records"] == 5
+    assert got["records_mean_km"] == pytest.approx(np.mean(by_hand) / 1000.0)
+    assert got["records_median_km"] == pytest.approx(np.median(by_hand) / 1000.0)
+    assert got["records_metered_mean_km"] == pytest.approx(2.7)
+    share = RateTable.read(tmp_path / "out", net).share.tocoo()
+    d = dijkstra(net.junction_graph, directed=True)[share.row, share.col]
+    assert got["model_mean_km"] == pytest.approx(np.sum(share.data * d) / share.data.sum() / 1000)
+
+
 # -- bad input ----------------------------------------------------------------------------------
 
 def test_missing_column(net, tmp_path):

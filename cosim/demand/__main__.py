@@ -26,7 +26,14 @@ from cosim.demand.config import (
     TripFilters,
     clock,
 )
-from cosim.demand.rates import PROVENANCE_JSON, SHARE_CSV, SLOTS_CSV, RateTable, estimate_demand
+from cosim.demand.rates import (
+    PROVENANCE_JSON,
+    SHARE_CSV,
+    SLOTS_CSV,
+    RateTable,
+    estimate_demand,
+    trip_lengths,
+)
 from cosim.demand.records import TRIPS_FILE, drop_lines, reason_labels
 from cosim.demand.requests import (
     HOW_FIELDS,
@@ -217,6 +224,11 @@ def _print_build(fig: dict, filters: TripFilters) -> None:
           f"({fig['grid_trips_used']:,.0f}, {fig['grid_cells_on_network']} cells); "
           f"{fig['records_share_inside_network']:.1%} of the profile trips")
     print(f"snapped OD pairs   {fig['od_pairs']:,} junction pairs")
+    t = fig["trip_lengths"]
+    print(f"trip length        shortest network distance: λ-weighted mean "
+          f"{t['model_mean_km']:.2f} km (median {t['model_median_km']:.2f}); the "
+          f"{t['records']:,} kept records {t['records_mean_km']:.2f} km (median "
+          f"{t['records_median_km']:.2f}), metered {t['records_metered_mean_km']:.2f} km")
     sc = fig["scenario"]
     schedule = "/".join(f"{r:g}" for r in sc["hourly_requests"])
     print(f"scenario           {len(sc['hourly_requests'])} h from {clock(sc['start_time_s'])}, "
@@ -232,9 +244,11 @@ def _build(args) -> dict:
     filters = TripFilters(**{f.name: getattr(args, f.name)
                              for f in dataclasses.fields(TripFilters)})
     config = DemandConfig(filters=filters, scenario=_scenario(args))
-    rates = estimate_demand(_network(args), args.data_dir, config).rates(config.scenario)
+    net = _network(args)
+    rates = estimate_demand(net, args.data_dir, config).rates(config.scenario)
     rates.write(args.out)
     fig = build_figures(rates, args.out)
+    fig["trip_lengths"] = trip_lengths(net, rates.share, args.data_dir, config)
     if not args.json:
         _print_build(fig, filters)
     return fig

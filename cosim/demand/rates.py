@@ -325,6 +325,38 @@ def estimate_demand(net: Network, data: Path | None = None,
     return DemandModel(net.junction_ids, share, profile.pickup_s.to_numpy(), provenance)
 
 
+def trip_lengths(net: Network, share: sp.csr_matrix, data: Path | None = None,
+                 config: DemandConfig = DEFAULT_CONFIG) -> dict:
+    """How long the rides are, which decides how busy a fleet is: the shortest network
+    distance (junction graph, km) of the model's OD pairs weighted by their share (mean and
+    median), and of the trip records that start and end on the network, with those records'
+    metered mean."""
+    from sumo_net.shortest import DistanceTable, PathSettings
+
+    table = DistanceTable(net.junction_graph, PathSettings().on_demand(net.n_edges))
+    od = share.tocoo()
+    model_km = np.asarray(table[od.row, od.col], dtype=float) / 1000.0
+    kept = clean_trips(read_trip_records(verified_file(TRIPS_FILE, data_dir(data))),
+                       config.filters, JunctionSnapper(net, config.filters.max_snap_m))[1]
+    records_km = np.asarray(table[kept.origin.to_numpy(), kept.destination.to_numpy()],
+                            dtype=float) / 1000.0
+    reached = np.isfinite(records_km)
+
+    def weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+        order = np.argsort(x, kind="stable")
+        cum = np.cumsum(w[order])
+        return float(x[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+    on = np.isfinite(model_km)
+    w = od.data[on]
+    return {"model_mean_km": float(np.sum(w * model_km[on]) / np.sum(w)),
+            "model_median_km": weighted_median(model_km[on], w),
+            "records": int(reached.sum()),
+            "records_mean_km": float(records_km[reached].mean()),
+            "records_median_km": float(np.median(records_km[reached])),
+            "records_metered_mean_km": float(kept.distance_m.to_numpy()[reached].mean() / 1000.0)}
+
+
 def load_rates(net: Network, config: DemandConfig = DEFAULT_CONFIG,
                data: Path | None = None) -> RateTable:
     """λ for ``config.scenario``, estimated from the data directory (a few seconds)."""
