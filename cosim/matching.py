@@ -167,21 +167,19 @@ def pooling_check(b: Waiting, taxis: list[int], fleet: Fleet, routes: Routes,
     e, pos, gap = fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
     ob, pb = b.origin_edge, b.pickup_pos_m
     db, pdb = b.destination_edge, b.dropoff_pos_m
-    # every leg in one call (ride_lengths is element-wise): taxi → B, B → A's drop-off,
-    # A's → B's drop-off, B's → A's, [taxi → A's drop-off], then B's direct ride
+    # every leg in one call (ride_lengths is element-wise): (from edge, position, to edge,
+    # position, stop gap) per partial taxi, then B's own ride once
     n = len(taxis)
-    legs = 5 if rule is DetourRule.REMAINING else 4
-    b_o, b_p = np.full(n, ob), np.full(n, pb)
-    b_d, b_dp = np.full(n, db), np.full(n, pdb)
-    starts = [e, b_o, da, b_d, e][:legs]
-    ends = [b_o, da, b_d, da, da][:legs]
-    from_pos = [pos, b_p, pa, b_dp, pos][:legs]
-    to_pos = [b_p, pa, b_dp, pa, pa][:legs]
-    gaps = [gap, np.zeros(3 * n), gap][:legs - 2]
-    rides = routes.ride_lengths(
-        np.concatenate([*starts, [ob]]), np.concatenate([*from_pos, [pb]]),
-        np.concatenate([*ends, [db]]), np.concatenate([*to_pos, [pdb]]),
-        np.concatenate([*gaps, [0.0]]))
+    b_origin, b_pickup = np.full(n, ob), np.full(n, pb)
+    b_dest, b_dropoff, no_gap = np.full(n, db), np.full(n, pdb), np.zeros(n)
+    legs = [(e, pos, b_origin, b_pickup, gap),  # the taxi to B's pickup
+            (b_origin, b_pickup, da, pa, no_gap),  # B's pickup to A's drop-off
+            (da, pa, b_dest, b_dropoff, no_gap),  # A's drop-off to B's
+            (b_dest, b_dropoff, da, pa, no_gap)]  # B's drop-off to A's
+    if rule is DetourRule.REMAINING:
+        legs.append((e, pos, da, pa, gap))  # the taxi straight to A's drop-off
+    legs.append(([ob], [pb], [db], [pdb], [0.0]))
+    rides = routes.ride_lengths(*(np.concatenate(column) for column in zip(*legs, strict=True)))
     to_b, b_to_da, da_to_db, db_to_da = (rides[i * n:(i + 1) * n] for i in range(4))
     b_to_db = rides[-1]
     order_a = b_to_da + da_to_db <= b_to_db + db_to_da
