@@ -178,7 +178,7 @@ def pooling_check(b: Waiting, taxis: list[int], fleet: Fleet, routes: Routes,
             (b_dest, b_dropoff, da, pa, no_gap)]  # B's drop-off to A's
     if rule is DetourRule.REMAINING:
         legs.append((e, pos, da, pa, gap))  # the taxi straight to A's drop-off
-    legs.append(([ob], [pb], [db], [pdb], [0.0]))
+    legs.append((np.array([ob]), np.array([pb]), np.array([db]), np.array([pdb]), np.zeros(1)))
     rides = routes.ride_lengths(*(np.concatenate(column) for column in zip(*legs, strict=True)))
     to_b, b_to_da, da_to_db, db_to_da = (rides[i * n:(i + 1) * n] for i in range(4))
     b_to_db = rides[-1]
