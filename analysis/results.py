@@ -81,8 +81,9 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
                 # the reference's own variant where it differs (noshare, which reads fewer
                 # fields, pairs with each variant of shortest)
                 ref_variant = d.reference.variant
-                minus = reference + (f" [{ref_variant}]" if ref_variant and
-                                     ref_variant != d.row.variant else "")
+                minus = reference + (f" ({d.reference.fleet})" if d.reference.fleet != d.row.fleet
+                                     else "") + (f" [{ref_variant}]" if ref_variant and
+                                                 ref_variant != d.row.variant else "")
                 w.writerow([d.row.label + (f" ({d.row.fleet})" if d.row.label == d.row.policy
                                            else ""), d.row.variant, minus, len(d.seeds), *vals])
     rungs = None

@@ -252,14 +252,19 @@ def paired_differences(rows: Sequence[TableRow], reference: str = "proposed") ->
     A seed fixes the requests (times, origins, destinations, willingness to share) whatever the
     policy, so the per-seed difference removes the demand's variation from the comparison and
     its interval is much narrower than the two rows' intervals side by side. Rows with fewer
-    than two seeds in common with the reference are left out.
+    than two seeds in common with the reference are left out. Where the reference was run at
+    several fleet sizes, a row pairs with the reference of its own fleet (a fleet sweep of
+    every policy); else with the reference's one fleet (noshare's extra fleets against
+    proposed's).
     """
     out = []
-    for ref in rows:
-        if ref.policy != reference:
-            continue
+    refs = [ref for ref in rows if ref.policy == reference]
+    for ref in refs:
         for r in rows:
             if r is ref or not _same_variant(r, ref):
+                continue
+            own_fleet = any(x.fleet == r.fleet and _same_variant(r, x) for x in refs)
+            if own_fleet and ref.fleet != r.fleet:
                 continue
             common = tuple(sorted(set(r.seeds) & set(ref.seeds)))
             if len(common) < 2:

@@ -112,6 +112,27 @@ def test_paired_differences_by_hand(tmp_path, world):
     assert paired_differences(one) == []
 
 
+def test_a_fleet_sweep_pairs_each_fleet_with_its_own_reference(tmp_path, world):
+    """proposed and shortest at fleets 60 and 100: shortest (60) − proposed (60) only; noshare
+    at 110 alone pairs with the one proposed fleet it can (100 and 60 both exist: none
+    shares its fleet, so both)."""
+    rates = {("proposed", 60): (60.0, 62.0), ("shortest", 60): (63.0, 66.0),
+             ("proposed", 100): (80.0, 84.0), ("shortest", 100): (78.0, 79.0),
+             ("noshare", 110): (81.0, 80.0)}
+    for (policy, fleet), per_seed in rates.items():
+        for seed, rate in zip((1, 2), per_seed, strict=True):
+            write_fake_run(tmp_path, world, policy, seed, fleet=fleet,
+                           metrics={"answer_rate_pct": rate})
+    rows = build_table(require_runs(find_runs([tmp_path])))
+    got = {(d.row.policy, d.row.fleet, d.reference.fleet): d.values["answer_rate_pct"].mean
+           for d in paired_differences(rows)}
+    assert got[("shortest", 60, 60)] == pytest.approx(3.5)  # (3 + 4) / 2
+    assert got[("shortest", 100, 100)] == pytest.approx(-3.5)
+    assert ("shortest", 60, 100) not in got and ("shortest", 100, 60) not in got
+    assert got[("noshare", 110, 100)] == pytest.approx(-1.5)
+    assert got[("noshare", 110, 60)] == pytest.approx(19.5)
+
+
 def test_one_seed_says_n1_and_no_interval(tmp_path, world, capsys):
     write_fake_run(tmp_path, world, "proposed", 1, metrics={"answer_rate_pct": 70.0})
     assert main(["table", str(tmp_path)]) == 0
