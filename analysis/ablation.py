@@ -69,8 +69,9 @@ class RungResult:
     sign_change: str  #: "" or e.g. "+ → −" where the sign differs from the previous rung
 
 
-def load_ladder(study_dir: str | Path) -> list[Rung]:
-    """The rungs of a swept ablation study, in the study file's order."""
+def load_ladder(study_dir: str | Path, include_check_failed: bool = False) -> list[Rung]:
+    """The rungs of a swept ablation study, in the study file's order (complete runs, and with
+    ``include_check_failed`` those that failed an end-of-run check)."""
     study_dir = Path(study_dir)
     path = study_dir / "study.json"
     if not path.is_file():
@@ -92,7 +93,9 @@ def load_ladder(study_dir: str | Path) -> list[Rung]:
         run = None
         if (run_dir / "summary.json").is_file():
             run = load_run(run_dir)
-            if run.status != RunStatus.COMPLETE:
+            kept = (RunStatus.COMPLETE, RunStatus.CHECK_FAILED) if include_check_failed \
+                else (RunStatus.COMPLETE,)
+            if run.status not in kept:
                 run = None
         for r in rungs:
             if r not in members:

@@ -90,7 +90,7 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
     if (study_dir / "study.json").is_file():
         doc = json.loads((study_dir / "study.json").read_text(encoding="utf-8"))
         if doc.get("rungs"):
-            rungs = ablation.analyse(ablation.load_ladder(study_dir))
+            rungs = ablation.analyse(ablation.load_ladder(study_dir, include_check_failed))
             ablation.write_csvs(rungs, out)
         total = len(doc.get("points", []))
         study_file = doc.get("study_file", "")
