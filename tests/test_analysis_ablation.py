@@ -59,6 +59,21 @@ def test_ladder_pairs_by_seed_finds_the_fleet_match_and_the_sign_change(tmp_path
     assert paper.aware_vs_shortest == {}
 
 
+def test_a_check_failed_run_counts_only_when_asked(tmp_path):
+    """sumo's shortest seed 3 fails an end-of-run check: left out, the rung pairs seeds 1–2
+    (−5, −5); included, all three (−14.5 / 3)."""
+    study = _study(tmp_path)
+    doc = json.loads((study / "study.json").read_text())
+    run = next(study / p["run_id"] for p in doc["points"] if p["run_id"].startswith("sumo-shortest-s3"))
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "status": "check_failed"}))
+    left_out = ablation.analyse(ablation.load_ladder(study))[1]
+    assert left_out.vs_shortest["answer_rate_pct"].n == 2
+    assert left_out.vs_shortest["answer_rate_pct"].mean == pytest.approx(-5.0)
+    kept = ablation.analyse(ablation.load_ladder(study, include_check_failed=True))[1]
+    assert kept.vs_shortest["answer_rate_pct"].mean == pytest.approx(-14.5 / 3)
+
+
 def test_ablation_command_prints_the_table_and_writes_both_csvs(tmp_path, capsys):
     out = _study(tmp_path)
     assert cli(["ablation", str(out), "--out", str(tmp_path / "tables")]) == 0
