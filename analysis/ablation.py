@@ -85,6 +85,8 @@ def load_ladder(study_dir: str | Path, include_check_failed: bool = False) -> li
     if not order:
         raise RunError(f"{path}: the study has no rungs (label its [[grid]] tables with "
                        "rung = \"...\")")
+    kept = (RunStatus.COMPLETE, RunStatus.CHECK_FAILED) if include_check_failed \
+        else (RunStatus.COMPLETE,)
     members: dict[str, list[Run]] = {r: [] for r in order}
     missing = dict.fromkeys(order, 0)
     for point in doc.get("points", []):
@@ -93,8 +95,6 @@ def load_ladder(study_dir: str | Path, include_check_failed: bool = False) -> li
         run = None
         if (run_dir / "summary.json").is_file():
             run = load_run(run_dir)
-            kept = (RunStatus.COMPLETE, RunStatus.CHECK_FAILED) if include_check_failed \
-                else (RunStatus.COMPLETE,)
             if run.status not in kept:
                 run = None
         for r in rungs:

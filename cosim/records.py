@@ -127,6 +127,7 @@ class CsvLog:
         self.columns = columns
         self._file = path.open("w", newline="", encoding="utf-8")
         self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="raise")
+        self._rows = csv.writer(self._file)  # the dialect DictWriter writes with
         self._fields: tuple[str, ...] | None = None  # of the row dataclass, once seen
         self._writer.writeheader()
         self._file.flush()
@@ -148,7 +149,7 @@ class CsvLog:
                     if list(self._fields) != self.columns:
                         raise ValueError(f"{type(row).__name__} fields are not the columns "
                                          f"of {self.path.name}")
-                self._writer.writer.writerow([_fmt(getattr(row, n)) for n in self._fields])
+                self._rows.writerow([_fmt(getattr(row, n)) for n in self._fields])
             else:
                 self._writer.writerow({k: _fmt(v) for k, v in row.items()})
 

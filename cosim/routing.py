@@ -34,7 +34,12 @@ class RoadGraph:
         self._arc_index = {(int(a), int(b)): k for k, (a, b) in
                            enumerate(zip(net.conn_from, net.conn_to, strict=True))}
         self._length_graph = self._graph(self.arc_length_m)
-        self._reverse_layout: tuple | None = None  # see reverse_time_graph
+        # the transposed time graph's layout depends on the arcs only: found once, with arc k
+        # weighted k + 1, then filled with each T̂ (arcs in the order scipy stores them); None
+        # if duplicate arcs were summed
+        probe = self._graph(np.arange(1.0, len(net.conn_from) + 1.0)).T.tocsr()
+        self._reverse_layout = ((probe.indices, probe.indptr, probe.data.astype(np.int64) - 1)
+                                if probe.nnz == len(net.conn_from) else None)
         # all-pairs lengths once per run: 4k edges -> 65 MB as float32, ~2 s
         self.table = DistanceTable(self._length_graph, paths.on_demand(self.n), paths.cache_mb,
                                    np.float32)
@@ -156,13 +161,6 @@ class RoadGraph:
         t = edge_time_s[self.net.conn_to] + self.net.conn_length_m / np.maximum(
             self.net.edge_speed_mps[self.net.conn_to], 1.0)
         if self._reverse_layout is None:
-            # the transposed matrix's layout depends on the arcs only: found once, with arc k
-            # weighted k + 1, and then filled with each T̂ (arcs in the order scipy stores them)
-            probe = self._graph(np.arange(1.0, len(t) + 1.0)).T.tocsr()
-            order = probe.data.astype(np.int64) - 1
-            unique = len(order) == len(t) and np.array_equal(np.sort(order), np.arange(len(t)))
-            self._reverse_layout = (probe.indices, probe.indptr, order) if unique else ()
-        if not self._reverse_layout:  # duplicate arcs were summed: build it the long way
             return self._graph(t).T.tocsr()
         indices, indptr, order = self._reverse_layout
         return sp.csr_matrix((np.maximum(t, 1e-3)[order], indices, indptr), shape=(self.n, self.n))

@@ -90,7 +90,8 @@ def test_planned_ride_stays_within_budget_factor_times_direct(grid, ridden):
     assert d.row["planned_ride_m"] == pytest.approx(
         ridden + graph.route_ride_length(d.edges, a.pos_m, a.dropoff_pos_m))
     assert d.edges[0] == a.edge and d.edges[-1] == a.dest_edge
-    # one thread's CPU time cannot exceed the wall-clock time it took (1-ms clock slack)
+    # the plan runs on one thread here, so the process's CPU time over it cannot exceed the
+    # wall-clock time it took (1-ms clock slack)
     assert 0.0 < d.plan_cpu_ms <= d.plan_ms + 1.0
 
 

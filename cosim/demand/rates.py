@@ -36,6 +36,7 @@ from cosim.demand.records import (
 from cosim.demand.spatial import JunctionSnapper, cell_weights
 from sumo_net.data import data_dir, read_provenance, verified_file
 from sumo_net.network import Network
+from sumo_net.shortest import DistanceTable, PathSettings
 
 log = logging.getLogger(__name__)
 
@@ -331,8 +332,6 @@ def trip_lengths(net: Network, share: sp.csr_matrix, data: Path | None = None,
     distance (junction graph, km) of the model's OD pairs weighted by their share (mean and
     median), and of the trip records that start and end on the network, with those records'
     metered mean."""
-    from sumo_net.shortest import DistanceTable, PathSettings
-
     table = DistanceTable(net.junction_graph, PathSettings().on_demand(net.n_edges))
     od = share.tocoo()
     model_km = np.asarray(table[od.row, od.col], dtype=float) / 1000.0
