@@ -101,6 +101,9 @@ class DemandSettings:
     slot_minutes: int = 15
     share_probability: float = 1.0
     max_snap_m: float = 300.0
+    #: an ablation: OD pairs closer than this on the junction graph (m) get no requests, the
+    #: schedule's totals kept, so rides are longer with the same number of requests (0: all)
+    min_ride_m: float = 0.0
     trips_csv: str = ""  #: replay a user's trip CSV instead of sampling λ (columns: [trips_columns])
     #: a SUMO route/person file: every <person> with one taxi ride (<ride lines="taxi"/> or
     #: <personTrip modes="taxi"/>) is a request (see cosim.demand.source)
@@ -272,7 +275,8 @@ class Scenario:
         ``matching.detour_rule`` for ``noshare`` (which never pools). ``outputs`` (which SUMO
         files are written) and ``routing`` (how distances are stored, not what they are) are
         left out; ``trips_columns`` unless a trip CSV is replayed,
-        ``demand.persons_file`` when unset, and ``sumo_dispatch`` except for ``sumo-*``."""
+        ``demand.persons_file`` and ``demand.min_ride_m`` when unset, and ``sumo_dispatch``
+        except for ``sumo-*``."""
         d = scenario_to_dict(self)
         del d["record_positions_s"]
         del d["outputs"]
@@ -281,6 +285,8 @@ class Scenario:
             del d["trips_columns"]
         if not self.demand.persons_file:
             del d["demand"]["persons_file"]
+        if self.demand.min_ride_m == 0:
+            del d["demand"]["min_ride_m"]
         if self.policy.sumo_dispatch is None:
             del d["sumo_dispatch"]
         if self.policy not in PLANNING_POLICIES:
@@ -417,6 +423,11 @@ def validate(s: Scenario) -> Scenario:
            "a probability in [0, 1]")
     _check(0 < d.max_snap_m <= 10000, "demand.max_snap_m", d.max_snap_m,
            "a distance in (0, 10000] m")
+    _check(0 <= d.min_ride_m <= 100000, "demand.min_ride_m", d.min_ride_m,
+           "a distance in [0, 100000] m (0: every OD pair)")
+    _check(d.min_ride_m == 0 or not (d.trips_csv or d.persons_file or d.synthetic_uniform),
+           "demand.min_ride_m", d.min_ride_m, "0 unless the requests are drawn from the "
+           "Shenzhen λ (a replayed or synthetic demand keeps its own rides)")
     f = s.fleet
     _check(1 <= f.size <= 100000, "fleet.size", f.size, "at least 1 taxi (at most 100000)")
     _check(f.capacity in (1, 2), "fleet.capacity", f.capacity, "1 or 2 (pooling of two riders)")

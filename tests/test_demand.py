@@ -329,6 +329,42 @@ def test_build_reports_trip_lengths_by_hand(net, tmp_path, capsys):
     assert got["model_mean_km"] == pytest.approx(np.sum(share.data * d) / share.data.sum() / 1000)
 
 
+def test_without_short_rides_keeps_the_long_pairs_and_every_slot_total(net):
+    """Pairs a0→a1 (one edge), a0→b (two edges) and a1→b (one edge) with shares ½, ¼, ¼: a
+    minimum ride between the one- and two-edge distances keeps a0→b alone, with share 1, the
+    slot rates unchanged and its distance as the mean ride."""
+    from cosim.demand import without_short_rides
+
+    length = {(int(a), int(b)): float(m) for a, b, m in
+              zip(net.edge_from, net.edge_to, net.edge_length_m, strict=True)}
+    l01, l12 = length[0, 1], length[1, 2]
+    share = sp.csr_matrix(([0.5, 0.25, 0.25], ([0, 0, 1], [1, 2, 2])), shape=(5, 5))
+    rates = RateTable(net.junction_ids, share, np.array([0.1, 0.3]), 900.0)
+    long = without_short_rides(rates, net, max(l01, l12) + 1.0)
+    assert long.share.toarray()[0, 2] == pytest.approx(1.0) and long.share.nnz == 1
+    np.testing.assert_array_equal(long.slot_rate_per_s, rates.slot_rate_per_s)
+    assert long.provenance["kept_share"] == pytest.approx(0.25)
+    assert long.provenance["mean_ride_km"] == pytest.approx((l01 + l12) / 1000.0)
+    assert without_short_rides(rates, net, 0.0).share.nnz == 3
+    with pytest.raises(DemandError, match=r"demand\.min_ride_m = .* leaves no OD pair"):
+        without_short_rides(rates, net, l01 + l12 + 1.0)
+
+
+def test_min_ride_m_is_checked_and_left_out_of_default_run_ids():
+    from cosim.scenario import ScenarioError, load_scenario
+
+    base = load_scenario(None, ["policy=shortest"])
+    assert load_scenario(None, ["policy=shortest", "demand.min_ride_m=0"]).run_id() == \
+        base.run_id()
+    assert load_scenario(None, ["policy=shortest", "demand.min_ride_m=3000"]).run_id() != \
+        base.run_id()
+    with pytest.raises(ScenarioError, match=r"demand\.min_ride_m = -1\.0: expected a distance"):
+        load_scenario(None, ["demand.min_ride_m=-1"])
+    with pytest.raises(ScenarioError, match=r"demand\.min_ride_m = 3000\.0: expected 0 unless"):
+        load_scenario(None, ["demand.min_ride_m=3000", "demand.synthetic_uniform=true",
+                             "background.vehicles_per_hour=0"])
+
+
 # -- bad input ----------------------------------------------------------------------------------
 
 def test_missing_column(net, tmp_path):

@@ -10,12 +10,18 @@ background traffic.
 
 from cosim.demand.background import BackgroundRoutes, background_trips, write_background_routes
 from cosim.demand.config import DemandConfig, DemandError, GridSpec, Scenario, TripFilters
-from cosim.demand.rates import DemandModel, RateTable, estimate_demand, load_rates
+from cosim.demand.rates import (
+    DemandModel,
+    RateTable,
+    estimate_demand,
+    load_rates,
+    without_short_rides,
+)
 from cosim.demand.requests import RequestStream, TripColumns, replay_requests, sample_requests
 
 __all__ = [
     "BackgroundRoutes", "DemandConfig", "DemandError", "DemandModel", "GridSpec", "RateTable",
     "RequestStream", "Scenario", "TripColumns", "TripFilters", "background_trips",
     "estimate_demand", "load_rates", "replay_requests", "sample_requests",
-    "write_background_routes",
+    "without_short_rides", "write_background_routes",
 ]

@@ -326,15 +326,43 @@ def estimate_demand(net: Network, data: Path | None = None,
     return DemandModel(net.junction_ids, share, profile.pickup_s.to_numpy(), provenance)
 
 
+def _pair_distances_km(net: Network, share: sp.csr_matrix) -> np.ndarray:
+    """Shortest junction-graph distance (km) of each stored pair of ``share``, in CSR order."""
+    share = _canonical(share)
+    rows = np.repeat(np.arange(share.shape[0]), np.diff(share.indptr))
+    table = DistanceTable(net.junction_graph, PathSettings().on_demand(net.n_edges))
+    return np.asarray(table[rows, share.indices], dtype=float) / 1000.0
+
+
+def without_short_rides(rates: RateTable, net: Network, min_ride_m: float) -> RateTable:
+    """``rates`` with no requests between junctions closer than ``min_ride_m`` on the junction
+    graph (or unreachable), the other pairs scaled up so every slot keeps its total rate: rides
+    get longer, the number of requests stays. An ablation, not an estimate."""
+    km = _pair_distances_km(net, rates.share)
+    keep = np.isfinite(km) & (km * 1000.0 >= min_ride_m)
+    s = rates.share
+    kept = float(s.data[keep].sum())
+    if kept == 0:
+        raise DemandError(f"demand.min_ride_m = {min_ride_m:g} m leaves no OD pair with demand; "
+                          "expected a distance shorter than the network's longest rides")
+    share = sp.csr_matrix((np.where(keep, s.data, 0.0) / kept, s.indices, s.indptr),
+                          shape=s.shape, copy=True)
+    share.eliminate_zeros()  # in place: hence the copy, ``rates`` keeps its index arrays
+    w = s.data[keep]
+    prov = {**rates.provenance, "min_ride_m": min_ride_m, "kept_share": kept,
+            "mean_ride_km": float(np.sum(w * km[keep]) / np.sum(w))}
+    return RateTable(rates.junction_ids, share, rates.slot_rate_per_s, rates.slot_length_s,
+                     rates.start_time_s, prov)
+
+
 def trip_lengths(net: Network, share: sp.csr_matrix, data: Path | None = None,
                  config: DemandConfig = DEFAULT_CONFIG) -> dict:
     """How long the rides are, which decides how busy a fleet is: the shortest network
     distance (junction graph, km) of the model's OD pairs weighted by their share (mean and
     median), and of the trip records that start and end on the network, with those records'
     metered mean."""
+    model_km = _pair_distances_km(net, share)
     table = DistanceTable(net.junction_graph, PathSettings().on_demand(net.n_edges))
-    od = share.tocoo()
-    model_km = np.asarray(table[od.row, od.col], dtype=float) / 1000.0
     kept = clean_trips(read_trip_records(verified_file(TRIPS_FILE, data_dir(data))),
                        config.filters, JunctionSnapper(net, config.filters.max_snap_m))[1]
     records_km = np.asarray(table[kept.origin.to_numpy(), kept.destination.to_numpy()],
@@ -347,7 +375,7 @@ def trip_lengths(net: Network, share: sp.csr_matrix, data: Path | None = None,
         return float(x[order][np.searchsorted(cum, 0.5 * cum[-1])])
 
     on = np.isfinite(model_km)
-    w = od.data[on]
+    w = _canonical(share).data[on]
     return {"model_mean_km": float(np.sum(w * model_km[on]) / np.sum(w)),
             "model_median_km": weighted_median(model_km[on], w),
             "records": int(reached.sum()),

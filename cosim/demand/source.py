@@ -212,6 +212,7 @@ def prepare_demand(scenario: Scenario, net: Network, net_path: Path | None,
         TripFilters,
         estimate_demand,
         sample_requests,
+        without_short_rides,
         write_background_routes,
     )
 
@@ -229,6 +230,8 @@ def prepare_demand(scenario: Scenario, net: Network, net_path: Path | None,
     model = estimate_demand(net, None, DemandConfig(filters=TripFilters(max_snap_m=d.max_snap_m),
                                                     scenario=dscen))
     rates = model.rates(dscen)
+    if d.min_ride_m > 0:
+        rates = without_short_rides(rates, net, d.min_ride_m)
 
     slot_matrix: dict[int, sp.csr_matrix] = {}
 
