@@ -115,6 +115,15 @@ def test_study_runs_every_point_then_a_rerun_skips_them(grid_net, tmp_path, caps
     assert all(run_id in printed for run_id in table)
 
 
+def test_the_dry_run_estimate_counts_each_world_at_its_own_cost(grid_net, tmp_path, capsys):
+    """Two 3-h points in SUMO and two in the paper world: 2 × (5.5 + 0.4) min."""
+    grid = UNIFORM_GRID.replace("seed = [1, 2]", 'seed = [1]\nworld = ["sumo", "paper"]')
+    path = write_study(tmp_path, grid_net, grid)
+    path.write_text(path.read_text().replace("duration_s = 150", "duration_s = 10800"))
+    assert cli(["sweep", "--config", str(path), "--out", str(tmp_path / "out"), "--dry-run"]) == 0
+    assert "estimate: 4 runs ≈ 11.8 core-min" in capsys.readouterr().out
+
+
 def test_a_failing_run_is_retried_once_and_its_error_recorded(grid_net, tmp_path):
     grid = UNIFORM_GRID.replace('["shortest", "noshare"]', '["shortest"]').replace(
         "[1, 2]", "[1]") + """

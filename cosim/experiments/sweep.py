@@ -155,6 +155,7 @@ from cosim.scenario import (
     Scenario,
     ScenarioError,
     load_scenario,
+    WorldKind,
     scenario_to_toml,
     valid_name,
 )
@@ -167,7 +168,9 @@ TUNE_FIELDS = ("metric",)
 RUNG_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9 _.+=,()-]{0,59}")
 PATH_KEYS = ("net", "demand.trips_csv")  #: relative values are relative to the study file
 RETRY_STATUSES = (RunStatus.FAILED, RunStatus.INTERRUPTED, RunStatus.TIMEOUT, RunStatus.LOST)
-MINUTES_PER_3H_RUN = 5.5  #: rough CPU cost of one default run, for --dry-run's estimate
+#: rough CPU minutes of one default 3-h run in each world, for --dry-run's estimate (the
+#: sweeps of studies/sumo_ladder.toml and studies/supply.toml on this 2-core machine)
+MINUTES_PER_3H_RUN = {WorldKind.SUMO: 5.5, WorldKind.SUMO_MESO: 2.0, WorldKind.PAPER: 0.4}
 TUNE_KEYS = ("planner.zeta", "planner.eta")
 #: the numeric summary.json fields a tuning may maximise (cosim.run.summarise)
 TUNE_METRICS = (*METRICS, "one_aboard_km", "requests", "completed", "picked_up", "cancelled",
@@ -767,14 +770,15 @@ def dry_run(study: Study, out: Path, workers: int) -> str:
                 else "dead"
         states[state] = states.get(state, 0) + 1
         if state != RunStatus.COMPLETE:
-            cost_min += MINUTES_PER_3H_RUN * p.scenario.duration_s / 10800.0
+            cost_min += MINUTES_PER_3H_RUN[p.scenario.world] * p.scenario.duration_s / 10800.0
         lines.append(f"{state:<12} {p.run_id:<{width}}  {p.label()}")
     todo = len(study.points) - states.get(RunStatus.COMPLETE, 0)
     lines += ["", "on disk: " + ", ".join(f"{k} {v}" for k, v in sorted(states.items())),
               f"complete {states.get('complete', 0)} of {len(study.points)}; to run {todo}",
               *_stale_note(study, out),
               f"estimate: {todo} runs ≈ {cost_min:.1f} core-min ≈ {cost_min / 60:.1f} core-h "
-              f"(at ~{MINUTES_PER_3H_RUN:g} min per simulated 3 h, rough), ≈ "
+              "(per simulated 3 h, rough: " + ", ".join(
+                  f"{w.value} ~{m:g} min" for w, m in MINUTES_PER_3H_RUN.items()) + "), ≈ "
               f"{cost_min / 60 / max(workers, 1):.1f} h on {workers} workers"]
     return "\n".join(lines)
 
