@@ -13,7 +13,10 @@ module reports
 - the fleet at which ``noshare`` answers as many requests as ``proposed`` (linear interpolation
   between the swept fleets; the paper: +20 %);
 - the sign of ``proposed − shortest`` in answer rate (``+``/``−`` when the CI excludes zero,
-  ``0`` when it does not) and the rung at which it changes.
+  ``0`` when it does not) and the rung at which it changes;
+- how often one run of each policy, on different seeds (the paper reports one run each and does
+  not say its policies saw the same requests), shows ``proposed`` ahead by the paper's 1.4 points
+  or more: the share of seed pairs (i, j), i ≠ j, with proposed_i − shortest_j ≥ 1.4.
 
 Outputs (``--out``, default the study folder): ``ablation.csv`` (rung × policy × fleet, the metrics'
 means and CI half-widths) and ``ablation_pairs.csv`` (one row per rung: the paired differences, the
@@ -32,6 +35,7 @@ from pathlib import Path
 from analysis.runs import Run, RunError, load_run
 from analysis.table import (
     PAPER_METRICS,
+    PAPER_TABLE,
     MeanCI,
     TableRow,
     build_table,
@@ -42,6 +46,8 @@ from analysis.table import (
 from cosim.schema import RunStatus
 
 PAIRED_KEYS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "empty_km")
+#: the paper's proposed − shortest in answer rate, points (Table I, one run each)
+PAPER_GAIN_PTS = round(PAPER_TABLE["proposed"][0] - PAPER_TABLE["shortest"][0], 6)
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,8 @@ class RungResult:
     match_note: str  #: "", "bound" (noshare already there at its smallest fleet) or "beyond"
     sign: str  #: "+", "−" or "0" for proposed − shortest in answer rate
     sign_change: str  #: "" or e.g. "+ → −" where the sign differs from the previous rung
+    #: share of seed pairs i ≠ j with proposed_i − shortest_j ≥ PAPER_GAIN_PTS (None: < 2 seeds)
+    one_run_share: float | None = None
 
 
 def load_ladder(study_dir: str | Path, include_check_failed: bool = False) -> list[Rung]:
@@ -128,6 +136,18 @@ def _paired(runs: Sequence[Run], a: tuple[str, int], b: tuple[str, int]) -> dict
     return out
 
 
+def _one_run_share(runs: Sequence[Run], fleet: int) -> float | None:
+    """How often proposed on one seed answers ≥ PAPER_GAIN_PTS more than shortest on another."""
+    answer = next(m for m in PAPER_METRICS if m.key == "answer_rate_pct")
+
+    def rates(policy: str) -> dict[int, float]:
+        return {r.seed: metric_value(r, answer) for r in runs
+                if r.policy == policy and r.fleet == fleet}
+    p, s = rates("proposed"), rates("shortest")
+    gaps = [p[i] - s[j] for i in p for j in s if i != j]
+    return sum(g >= PAPER_GAIN_PTS - 1e-9 for g in gaps) / len(gaps) if gaps else None
+
+
 def _sign(d: MeanCI | None) -> str:
     if d is None or d.n < 2 or not math.isfinite(d.half_width):
         return "?"
@@ -170,7 +190,8 @@ def analyse(rungs: Sequence[Rung]) -> list[RungResult]:
             change = f"{previous} → {sign}"
         if sign != "?":
             previous = sign
-        out.append(RungResult(rung, rows, vs_s, vs_n, vs_a, match, pct, note, sign, change))
+        one = _one_run_share(rung.runs, fleet) if prop else None
+        out.append(RungResult(rung, rows, vs_s, vs_n, vs_a, match, pct, note, sign, change, one))
     return out
 
 
@@ -206,7 +227,12 @@ def _answer(r: RungResult, policy: str) -> str:
 
 HEADINGS = ("rung", "seeds", "proposed %", "shortest %", "noshare %", "proposed − shortest pts",
             "proposed − noshare pts", "noshare matches proposed at", "sign of P − S",
-            "proposed-aware − shortest pts")
+            "proposed-aware − shortest pts",
+            f"one run each: P − S ≥ +{PAPER_GAIN_PTS:g} (paper)")
+
+
+def _share(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.0f} %"
 
 
 def table_cells(results: Sequence[RungResult]) -> list[list[str]]:
@@ -221,7 +247,8 @@ def table_cells(results: Sequence[RungResult]) -> list[list[str]]:
         rows.append([r.rung.label, n, _answer(r, "proposed"), _answer(r, "shortest"),
                      _answer(r, "noshare"), _fmt(r.vs_shortest.get("answer_rate_pct"), 2, True),
                      _fmt(r.vs_noshare.get("answer_rate_pct"), 2, True), _match_cell(r), sign,
-                     _fmt(r.aware_vs_shortest.get("answer_rate_pct"), 2, True)])
+                     _fmt(r.aware_vs_shortest.get("answer_rate_pct"), 2, True),
+                     _share(r.one_run_share)])
     return rows
 
 
@@ -272,7 +299,8 @@ def write_csvs(results: Sequence[RungResult], out: Path) -> list[Path]:
                      for k in PAIRED_KEYS for suffix in ("", "_ci95")]
         w.writerow(["rung_index", "rung", "paired_seeds", "runs_missing", *diff_cols,
                     "noshare_match_fleet", "noshare_match_increase_pct", "noshare_match_note",
-                    "sign_proposed_minus_shortest", "sign_change"])
+                    "sign_proposed_minus_shortest", "sign_change",
+                    "one_run_each_share_proposed_gain_at_least_paper"])
         for i, r in enumerate(results):
             vals = []
             for d in (r.vs_shortest, r.vs_noshare, r.aware_vs_shortest):
@@ -282,7 +310,7 @@ def write_csvs(results: Sequence[RungResult], out: Path) -> list[Path]:
             n = r.vs_shortest.get("answer_rate_pct")
             w.writerow([i, r.rung.label, n.n if n else 0, r.rung.missing, *vals,
                         _num(r.noshare_match_fleet), _num(r.noshare_match_pct), r.match_note,
-                        r.sign, r.sign_change])
+                        r.sign, r.sign_change, _num(r.one_run_share)])
     return [groups, pairs]
 
 

@@ -160,6 +160,10 @@ def _render_paired(rows: list[dict]) -> list[str]:
     return _markdown(head, body)
 
 
+def _percent(share: str) -> str:
+    return f"{100 * float(share):.0f} %" if share else "–"
+
+
 def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
     head = list(ablation.HEADINGS)
     body = []
@@ -188,7 +192,8 @@ def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
                      _signed(p["proposed_minus_noshare_answer_rate_pct"],
                              p["proposed_minus_noshare_answer_rate_pct_ci95"]), match, sign,
                      _signed(p.get("proposed_aware_minus_shortest_answer_rate_pct", ""),
-                             p.get("proposed_aware_minus_shortest_answer_rate_pct_ci95", ""))])
+                             p.get("proposed_aware_minus_shortest_answer_rate_pct_ci95", "")),
+                     _percent(p.get("one_run_each_share_proposed_gain_at_least_paper", ""))])
     return _markdown(head, body)
 
 

@@ -56,6 +56,10 @@ def test_ladder_pairs_by_seed_finds_the_fleet_match_and_the_sign_change(tmp_path
     assert sumo.rung.missing == 1 and sumo.noshare_match_fleet is None
     # proposed-aware − shortest on the rung that has it: +1, +0.5, +0.5
     assert sumo.aware_vs_shortest["answer_rate_pct"].mean == pytest.approx(2.0 / 3)
+    # one run each on different seeds, proposed_i − shortest_j (i ≠ j) in the paper world: 82 −
+    # 79, 82 − 79.5, 80 − 80, 80 − 79.5, 81 − 80, 81 − 79 = 3, 2.5, 0, 0.5, 1, 2: three of six
+    # reach the paper's +1.4; in sumo none does
+    assert paper.one_run_share == pytest.approx(0.5) and sumo.one_run_share == 0.0
     assert paper.aware_vs_shortest == {}
 
 
