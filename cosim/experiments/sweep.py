@@ -154,8 +154,8 @@ from cosim.scenario import (
     NAME_PATTERN,
     Scenario,
     ScenarioError,
-    load_scenario,
     WorldKind,
+    load_scenario,
     scenario_to_toml,
     valid_name,
 )
