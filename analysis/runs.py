@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from cosim import is_current
 from cosim.schema import COLUMNS, NUMERIC_COLUMNS, RunStatus
 
 log = logging.getLogger(__name__)
@@ -258,10 +259,13 @@ def find_runs(paths: Iterable[str | Path], include_interrupted: bool = False,
     for p, why in skipped:
         log.warning("left out %s: %s", p, why)
     versions = sorted({r.model_version for r in runs})
-    if len(versions) > 1:
-        log.warning("these runs come from %d model versions (%s; summary.json model_version): "
-                    "a run's outcome depends on it, so compare runs of one version only",
-                    len(versions), ", ".join(map(str, versions)))
+    stale = [r for r in runs if not is_current(r.model_version, str(r.scenario.get("world",
+                                                                                 "sumo")))]
+    if len(versions) > 1 and stale:
+        log.warning("these runs come from %d model versions (%s; summary.json model_version), "
+                    "and %d of them (e.g. %s) from a version that simulated their world otherwise "
+                    "than today's: compare runs of one version only", len(versions),
+                    ", ".join(map(str, versions)), len(stale), stale[0].path.name)
     return RunSet(tuple(runs), tuple(skipped))
 
 

@@ -602,14 +602,16 @@ class SumoMesoWorld(SumoWorld):
             seen.pos_m = max(seen.pos_m, start + min(driven, 0.99 * length))
             pos[k] = seen.pos_m
             gap[k] = start + length - seen.pos_m + MESO_BOUNDARY_M
-        odometer = np.array([self._drive(t, e, float(p)) for t, e, p in
-                             zip(snap.ids, road, pos, strict=True)])
+        odometer = np.array([self._drive(t, e, float(p), int(i)) for t, e, p, i in
+                             zip(snap.ids, road, pos, snap.route_index, strict=True)])
         return dataclasses.replace(snap, road=tuple(road), lane_pos_m=pos, odometer_m=odometer,
                                    brake_gap_m=gap)
 
-    def _drive(self, taxi_id: str, edge: str, pos: float) -> float:
+    def _drive(self, taxi_id: str, edge: str, pos: float, route_index: int) -> float:
         """Metres from where the taxi was last seen to ``pos`` on ``edge``, along its route
-        (edges it passed within the step included), added to its odometer."""
+        (edges it passed within the step included), added to its odometer. ``route_index``
+        (SUMO's, of the taxi's current edge) says which pass of an edge the route is on: a
+        route round the block holds some edges twice."""
         last = self._last_seen.get(taxi_id)
         if edge not in self._length:  # not inserted yet
             return self._odometer.setdefault(taxi_id, 0.0)
@@ -621,7 +623,10 @@ class SumoMesoWorld(SumoWorld):
             d = max(pos - p0, 0.0)
         else:
             route = self.route(taxi_id)
-            i = route.index(edge) if edge in route else -1
+            if 0 <= route_index < len(route) and route[route_index] == edge:
+                i = route_index
+            else:
+                i = route.index(edge) if edge in route else -1
             j = max((k for k in range(i) if route[k] == e0), default=-1) if i > 0 else -1
             between = route[j + 1:i] if j >= 0 else ()
             d = (self._length[e0] - p0 + sum(self._length[x] for x in between) + pos)

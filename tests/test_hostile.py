@@ -23,7 +23,7 @@ import psutil
 import pytest
 
 from analysis.__main__ import main as analysis_main
-from cosim import MODEL_VERSION
+from cosim import MODEL_VERSION, current_version
 from cosim.__main__ import main as cosim_main
 from cosim.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
 from planner.bench import main as bench_main
@@ -556,7 +556,7 @@ def test_sweep_installs_a_redo_without_losing_a_complete_run(old, new, kept, tmp
     out = tmp_path / "out"
     run_dir = out / "t-shortest-s1-0123456789"
     if old == "outdated":
-        _fake_run_folder(run_dir, "complete", MODEL_VERSION - 1)
+        _fake_run_folder(run_dir, "complete", current_version("sumo") - 1)
     elif old is not None:
         _fake_run_folder(run_dir, old)
     work = _fake_run_folder(out / ".sweep" / "new" / run_dir.name, new)

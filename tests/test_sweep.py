@@ -11,7 +11,7 @@ import pytest
 
 from analysis.sweep_report import report
 from analysis.table import crossing
-from cosim import MODEL_VERSION
+from cosim import MODEL_VERSION, current_version, is_current
 from cosim.__main__ import main as cli
 from cosim.experiments.sweep import (
     StudyError,
@@ -115,6 +115,23 @@ def test_study_runs_every_point_then_a_rerun_skips_them(grid_net, tmp_path, caps
     assert all(run_id in printed for run_id in table)
 
 
+def test_a_model_version_outdates_only_the_runs_of_the_worlds_it_changed(tmp_path):
+    """Version 5 changed sumo-meso alone: a version-4 meso run is outdated, version-4 runs of
+    sumo and the paper world are not; nothing is current from before version 4 or after today."""
+    from cosim.experiments.sweep_child import read_status
+
+    assert MODEL_VERSION == 5 and current_version("sumo-meso") == 5
+    assert current_version("sumo") == current_version("paper") == 4
+    assert not is_current(3, "sumo") and not is_current(MODEL_VERSION + 1, "paper")
+    for world, status in (("sumo-meso", "outdated"), ("sumo", "complete"),
+                          ("paper", "complete")):
+        run = tmp_path / world
+        run.mkdir()
+        (run / "summary.json").write_text(json.dumps(
+            {"status": "complete", "model_version": 4, "scenario": {"world": world}}))
+        assert read_status(run) == status
+
+
 def test_the_dry_run_estimate_counts_each_world_at_its_own_cost(grid_net, tmp_path, capsys):
     """Two 3-h points in SUMO and two in the paper world: 2 × (5.5 + 0.4) min."""
     grid = UNIFORM_GRID.replace("seed = [1, 2]", 'seed = [1]\nworld = ["sumo", "paper"]')
@@ -168,7 +185,7 @@ def test_runs_killed_or_interrupted_are_redone_on_rerun(grid_net, tmp_path, monk
     done = sorted(r["run_id"] for r in first.records.values() if r["status"] == "complete")
     assert len(done) == 3
     changes = ({"status": "running"}, {"status": "interrupted"},
-               {"model_version": MODEL_VERSION - 1})
+               {"model_version": current_version("sumo") - 1})
     for run_id, change in zip(done, changes, strict=True):
         p = out / run_id / "summary.json"
         summary = json.loads(p.read_text())

@@ -257,6 +257,23 @@ def meso_world(grid_net, tmp_path):
     return SumoMesoWorld(cmd, list(load_network(grid_net).edge_ids))
 
 
+def test_the_meso_odometer_counts_the_pass_of_an_edge_the_route_is_on():
+    """A route round the block that holds edges twice (as a pooled taxi's can: it passes B's
+    drop-off edge on the way to the pick-up): from the second pass of R onto the second pass of
+    S is the 40 m between them, not the loop from the first pass of R (the first occurrence of
+    S in the route is the wrong one). Lengths: R 10 m, S 30 m, A 100 m, B 200 m, C 50 m."""
+    world = object.__new__(SumoMesoWorld)
+    world._length = {"R": 10.0, "S": 30.0, "A": 100.0, "B": 200.0, "C": 50.0}
+    world._odometer, world._last_seen = {}, {}
+    route = ("R", "A", "S", "B", "C", "R", "S")
+    world.route = lambda taxi_id: route
+    assert world._drive("t", "R", 2.0, 0) == 0.0  # first seen
+    assert world._drive("t", "A", 50.0, 1) == pytest.approx(8.0 + 50.0)
+    assert world._drive("t", "C", 5.0, 4) == pytest.approx(58.0 + 50.0 + 30.0 + 200.0 + 5.0)
+    assert world._drive("t", "R", 4.0, 5) == pytest.approx(343.0 + 45.0 + 4.0)
+    assert world._drive("t", "S", 10.0, 6) == pytest.approx(392.0 + 6.0 + 10.0)
+
+
 def test_meso_positions_move_with_the_taxi_and_a_stop_on_its_segment_is_behind(grid_net,
                                                                                  tmp_path):
     """Meso reports a taxi at its segment's start; the world moves it along the segment at its

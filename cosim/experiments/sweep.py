@@ -59,7 +59,8 @@ Execution, retry and resume
 The run id is :meth:`Scenario.run_id` of the resolved grid point (a hash of the scenario). A run
 whose ``summary.json`` says ``complete`` is skipped; any other run found on disk (``failed``,
 ``check_failed``, ``interrupted``, ``running`` left by a process that died, or ``outdated``: complete
-but simulated by an older :data:`cosim.MODEL_VERSION`) is redone in ``.sweep/new/<run_id>/`` and
+but simulated by a :data:`cosim.MODEL_VERSION` older than the last one that changed its world,
+:func:`cosim.is_current`) is redone in ``.sweep/new/<run_id>/`` and
 swapped in when it ends; an outdated run is replaced only by a finished one, so a complete summary
 never turns into ``running`` (see :mod:`cosim.experiments.sweep_child`). A folder at a run's
 place that is not a run folder, or that a live ``python -m cosim run`` holds, is left alone and the

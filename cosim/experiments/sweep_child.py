@@ -42,7 +42,7 @@ import time
 import traceback
 from pathlib import Path
 
-from cosim import MODEL_VERSION
+from cosim import is_current
 from cosim.schema import RunStatus
 
 FINAL = (RunStatus.COMPLETE, RunStatus.CHECK_FAILED, RunStatus.FAILED, RunStatus.INTERRUPTED)
@@ -56,7 +56,8 @@ def sweep_dir(run_dir: Path) -> Path:
 
 def read_status(run_dir: Path) -> str:
     """The ``status`` in the run's summary.json; ``missing`` if none, ``unreadable`` if broken,
-    ``outdated`` if it is complete but simulated by another :data:`cosim.MODEL_VERSION`."""
+    ``outdated`` if it is complete but simulated by a model version that changed its world
+    since (:func:`cosim.is_current`)."""
     path = run_dir / "summary.json"
     if not path.is_file():
         return RunStatus.MISSING
@@ -65,7 +66,8 @@ def read_status(run_dir: Path) -> str:
     except (OSError, ValueError):
         return "unreadable"
     status = str(summary.get("status", "unreadable"))
-    if status == RunStatus.COMPLETE and summary.get("model_version", 1) != MODEL_VERSION:
+    world = (summary.get("scenario") or {}).get("world", "sumo")
+    if status == RunStatus.COMPLETE and not is_current(summary.get("model_version", 1), world):
         return RunStatus.OUTDATED
     return status
 
