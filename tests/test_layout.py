@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("sumo_net", "cosim", "planner", "analysis")
 #: the one cosim module analysis may import: plain names of the run files, columns, statuses
-ANALYSIS_MAY_IMPORT = {"cosim", "cosim.schema"}
+ANALYSIS_MAY_IMPORT = {"cosim", "cosim.schema"}  # cosim: the model versions
 
 
 def module_name(path: Path) -> str:
