@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import time
+from pathlib import Path
 
 import psutil
 import pytest
@@ -130,6 +131,20 @@ def test_a_model_version_outdates_only_the_runs_of_the_worlds_it_changed(tmp_pat
         (run / "summary.json").write_text(json.dumps(
             {"status": "complete", "model_version": 4, "scenario": {"world": world}}))
         assert read_status(run) == status
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parent.parent / "studies")
+                                         .glob("*.toml")), ids=lambda p: p.stem)
+def test_every_committed_study_file_loads(path):
+    """The studies the docs cite load (every override a scenario field with a valid value);
+    in a ladder every point belongs to a rung, and the rides rungs say what they vary."""
+    study = load_study(path)
+    assert study.points and study.name == path.stem
+    if study.rung_order:
+        assert all(study.rungs.get(p.run_id) for p in study.points)
+    if path.stem == "rides":
+        ride = {p.scenario.demand.min_ride_m for p in study.points}
+        assert ride == {0.0, 3000.0, 4500.0, 6000.0} and len(study.rung_order) == 4
 
 
 def test_the_dry_run_estimate_counts_each_world_at_its_own_cost(grid_net, tmp_path, capsys):
