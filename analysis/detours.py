@@ -28,6 +28,8 @@ Groups are policy × fleet × the other scenario fields, as in the table; mean �
 
 from __future__ import annotations
 
+import json
+
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -133,6 +135,7 @@ class DetourRow:
     fleet: int
     seeds: tuple[int, ...]
     values: dict[str, MeanCI]
+    variant: str = ""  #: the scenario fields that tell this group from the others ("" if none)
 
 
 def detour_table(runs: Sequence[Run], network_dir: str | Path | None = None) -> list[DetourRow]:
@@ -142,16 +145,21 @@ def detour_table(runs: Sequence[Run], network_dir: str | Path | None = None) -> 
     for r in runs:
         key = (r.policy, r.fleet, scenario_key(r, ("policy", "fleet.size", "seed")))
         groups.setdefault(key, []).append((r, run_detours(r, net)))
+    fields = {key: json.loads(key[2]) for key in groups}
+    differ = sorted({n for f in fields.values() for n in f
+                     if len({json.dumps(g.get(n), default=str) for g in fields.values()}) > 1})
     rows = [DetourRow(policy, fleet, tuple(sorted(r.seed for r, _ in members)),
-                      {m.key: mean_ci([v[m.key] for _, v in members]) for m in DETOUR_METRICS})
-            for (policy, fleet, _), members in groups.items()]
-    rows.sort(key=lambda t: (POLICY_ORDER.get(t.policy, 9), t.fleet))
+                      {m.key: mean_ci([v[m.key] for _, v in members]) for m in DETOUR_METRICS},
+                      ", ".join(f"{n}={fields[key].get(n, 'unset')}" for n in differ))
+            for key, members in groups.items() for policy, fleet, _ in [key]]
+    rows.sort(key=lambda t: (POLICY_ORDER.get(t.policy, 9), t.fleet, t.variant))
     return rows
 
 
 def format_detours(rows: Sequence[DetourRow]) -> str:
     """Fixed-width text: one line per metric, one column per group."""
-    heads = [f"{r.policy} {r.fleet} (n={len(r.seeds)})" for r in rows]
+    heads = [f"{r.policy} {r.fleet}" + (f" [{r.variant}]" if r.variant else "")
+             + f" (n={len(r.seeds)})" for r in rows]
     width = max(len(m.heading) for m in DETOUR_METRICS)
     cells = [[r.values[m.key].format(m.fmt) for r in rows] for m in DETOUR_METRICS]
     colw = [max(len(h), *(len(c[k]) for c in cells)) for k, h in enumerate(heads)]

@@ -368,6 +368,12 @@ def test_detours_by_hand(tmp_path, world):
     assert math.isnan(rows[1].values["planned_over_walk"].mean)
     assert not math.isnan(rows[1].values["planned_ride_over_direct"].mean)
     assert main(["detours", str(tmp_path), "--network-dir", str(world.network_dir)]) == 0
+    # a second proposed variant is its own column, named by the field that tells it apart
+    write_fake_run(tmp_path, world, "proposed", 1, matching__alpha=1.3)
+    rows = detour_table(find_runs([tmp_path]).runs, world.network_dir)
+    assert [(r.policy, r.variant) for r in rows] == [
+        ("proposed", "matching.alpha=1.2"), ("proposed", "matching.alpha=1.3"),
+        ("shortest", "matching.alpha=1.2")]
 
 
 def test_runs_of_two_model_versions_are_flagged(tmp_path, world, caplog):
