@@ -29,7 +29,6 @@ Groups are policy × fleet × the other scenario fields, as in the table; mean �
 from __future__ import annotations
 
 import json
-
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
