@@ -19,7 +19,7 @@ from pathlib import Path
 import pandas as pd
 
 from cosim import is_current
-from cosim.schema import COLUMNS, NUMERIC_COLUMNS, RunStatus
+from cosim.schema import ADDED_FIELD_DEFAULTS, COLUMNS, NUMERIC_COLUMNS, RunStatus
 
 log = logging.getLogger(__name__)
 
@@ -198,6 +198,12 @@ def load_run(path: str | Path) -> Run:
     for key in ("policy", "seed"):
         if key not in scenario:
             raise RunError(f"{summary_path}: scenario lacks the field {key}")
+    for dotted, default in ADDED_FIELD_DEFAULTS.items():  # older runs ran at the default
+        *sections, name = dotted.split(".")
+        section = scenario
+        for part in sections:
+            section = section.setdefault(part, {})
+        section.setdefault(name, default)
     timing_path = path / "timing.json"
     timing = _read_json(timing_path) if timing_path.is_file() else {}
     return Run(path, summary, timing, scenario)

@@ -376,6 +376,24 @@ def test_detours_by_hand(tmp_path, world):
         ("shortest", "matching.alpha=1.2")]
 
 
+def test_a_run_older_than_a_field_groups_with_runs_at_its_default(tmp_path, world):
+    """Three shortest runs: one made before demand.min_ride_m existed (its scenario lacks it),
+    one at the default 0, one at 3000 m: the first two are one group, the third its own."""
+    from cosim.scenario import Scenario
+    from cosim.schema import ADDED_FIELD_DEFAULTS
+
+    for dotted, default in ADDED_FIELD_DEFAULTS.items():  # the schema's defaults are the code's
+        section, name = dotted.split(".")
+        assert getattr(getattr(Scenario(), section), name) == default
+    old = write_fake_run(tmp_path, world, "shortest", 1)
+    write_fake_run(tmp_path, world, "shortest", 2, demand__min_ride_m=0.0)
+    write_fake_run(tmp_path, world, "shortest", 3, demand__min_ride_m=3000.0)
+    assert "min_ride_m" not in (old / "scenario.toml").read_text()
+    rows = build_table(find_runs([tmp_path]).runs)
+    assert sorted((r.seeds, r.variant) for r in rows) == [
+        ((1, 2), "demand.min_ride_m=0"), ((3,), "demand.min_ride_m=3000")]
+
+
 def test_runs_of_two_model_versions_are_flagged(tmp_path, world, caplog):
     """A run without model_version is version 1; mixing versions warns, one version does not."""
     _two_by_two(tmp_path, world)
