@@ -231,7 +231,8 @@ HEADINGS = ("rung", "seeds", "proposed %", "shortest %", "noshare %", "proposed 
             f"one run each: P − S ≥ +{PAPER_GAIN_PTS:g} (paper)")
 
 
-def _share(x: float | None) -> str:
+def format_share(x: float | None) -> str:
+    """A share in [0, 1] as a whole percentage ("–" for none)."""
     return "–" if x is None else f"{100 * x:.0f} %"
 
 
@@ -248,7 +249,7 @@ def table_cells(results: Sequence[RungResult]) -> list[list[str]]:
                      _answer(r, "noshare"), _fmt(r.vs_shortest.get("answer_rate_pct"), 2, True),
                      _fmt(r.vs_noshare.get("answer_rate_pct"), 2, True), _match_cell(r), sign,
                      _fmt(r.aware_vs_shortest.get("answer_rate_pct"), 2, True),
-                     _share(r.one_run_share)])
+                     format_share(r.one_run_share)])
     return rows
 
 

@@ -160,10 +160,6 @@ def _render_paired(rows: list[dict]) -> list[str]:
     return _markdown(head, body)
 
 
-def _percent(share: str) -> str:
-    return f"{100 * float(share):.0f} %" if share else "–"
-
-
 def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
     head = list(ablation.HEADINGS)
     body = []
@@ -184,6 +180,7 @@ def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
             match = "beyond the swept fleets"
         seeds = p["paired_seeds"] + (f" ({p['runs_missing']} runs to go)"
                                      if p["runs_missing"] not in ("", "0") else "")
+        one = p.get("one_run_each_share_proposed_gain_at_least_paper", "")
         sign = p["sign_proposed_minus_shortest"] + (
             f", changes here ({p['sign_change']})" if p["sign_change"] else "")
         body.append([p["rung"], seeds, rate("proposed"), rate("shortest"), rate("noshare"),
@@ -193,7 +190,7 @@ def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
                              p["proposed_minus_noshare_answer_rate_pct_ci95"]), match, sign,
                      _signed(p.get("proposed_aware_minus_shortest_answer_rate_pct", ""),
                              p.get("proposed_aware_minus_shortest_answer_rate_pct_ci95", "")),
-                     _percent(p.get("one_run_each_share_proposed_gain_at_least_paper", ""))])
+                     ablation.format_share(float(one) if one else None)])
     return _markdown(head, body)
 
 

@@ -326,11 +326,15 @@ def estimate_demand(net: Network, data: Path | None = None,
     return DemandModel(net.junction_ids, share, profile.pickup_s.to_numpy(), provenance)
 
 
-def _pair_distances_km(net: Network, share: sp.csr_matrix) -> np.ndarray:
-    """Shortest junction-graph distance (km) of each stored pair of ``share``, in CSR order."""
+def _junction_table(net: Network) -> DistanceTable:
+    return DistanceTable(net.junction_graph, PathSettings().on_demand(net.n_edges))
+
+
+def _pair_distances_km(table: DistanceTable, share: sp.csr_matrix) -> np.ndarray:
+    """Shortest distance (km, from a junction-graph ``table``) of each stored pair of
+    ``share``, in CSR order."""
     share = _canonical(share)
     rows = np.repeat(np.arange(share.shape[0]), np.diff(share.indptr))
-    table = DistanceTable(net.junction_graph, PathSettings().on_demand(net.n_edges))
     return np.asarray(table[rows, share.indices], dtype=float) / 1000.0
 
 
@@ -338,7 +342,7 @@ def without_short_rides(rates: RateTable, net: Network, min_ride_m: float) -> Ra
     """``rates`` with no requests between junctions closer than ``min_ride_m`` on the junction
     graph (or unreachable), the other pairs scaled up so every slot keeps its total rate: rides
     get longer, the number of requests stays. An ablation, not an estimate."""
-    km = _pair_distances_km(net, rates.share)
+    km = _pair_distances_km(_junction_table(net), rates.share)
     keep = np.isfinite(km) & (km * 1000.0 >= min_ride_m)
     s = rates.share
     kept = float(s.data[keep].sum())
@@ -361,8 +365,8 @@ def trip_lengths(net: Network, share: sp.csr_matrix, data: Path | None = None,
     distance (junction graph, km) of the model's OD pairs weighted by their share (mean and
     median), and of the trip records that start and end on the network, with those records'
     metered mean."""
-    model_km = _pair_distances_km(net, share)
-    table = DistanceTable(net.junction_graph, PathSettings().on_demand(net.n_edges))
+    table = _junction_table(net)  # one table for the model's pairs and the records'
+    model_km = _pair_distances_km(table, share)
     kept = clean_trips(read_trip_records(verified_file(TRIPS_FILE, data_dir(data))),
                        config.filters, JunctionSnapper(net, config.filters.max_snap_m))[1]
     records_km = np.asarray(table[kept.origin.to_numpy(), kept.destination.to_numpy()],
