@@ -11,6 +11,7 @@
   python -m analysis ablation STUDY_DIR      the ablation ladder: proposed vs shortest rung by rung
   python -m analysis publish STUDY_DIR --name NAME   a study's tables into docs/studies/NAME/
   python -m analysis results                 docs/results.md from the published study tables
+  python -m analysis restore docs/studies/NAME --into runs/NAME   a published study's runs back
   python -m analysis view RUN_DIR... --out F one self-contained HTML page to look at the runs
   python -m analysis notebooks               the notebooks executed on runs/, as HTML
 
@@ -113,6 +114,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="the command that made the runs (for the record)")
     pb.add_argument("--include-check-failed", action="store_true",
                     help="also use runs whose status is check_failed")
+    rt = sub.add_parser("restore", help="write a published study's runs (docs/studies/NAME/"
+                                        "runs.jsonl) back as summary-only run folders, so its "
+                                        "sweep runs only what is missing")
+    rt.add_argument("published", type=Path, help="docs/studies/NAME (or its runs.jsonl)")
+    rt.add_argument("--into", type=Path, required=True,
+                    help="the study's output folder (runs/NAME); folders there are kept")
     rs = sub.add_parser("results", help="render docs/results.md from docs/studies/*/")
     rs.add_argument("--docs", type=Path, default=Path("docs"), help="docs folder (./docs)")
     v = sub.add_parser("view", help="one self-contained HTML page (opens offline) to look at runs: "
@@ -149,6 +156,13 @@ def _dispatch(args) -> int:
         return 0
     if args.command in ("publish", "results", "ablation"):
         return _dispatch_study(args)
+    if args.command == "restore":
+        from analysis.results import restore
+
+        restored, kept = restore(args.published, args.into)
+        print(f"restored {restored} run(s) into {args.into}"
+              + (f"; {kept} already there, kept" if kept else ""))
+        return 0
     if args.command == "view":
         from analysis.viewer import build_view, section_sizes
 

@@ -25,6 +25,8 @@ log = logging.getLogger(__name__)
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_RUNS = PROJECT_ROOT / "runs"
+#: a run folder written back from a published study (``analysis restore``): no CSV records
+RESTORED_MARKER = "restored.json"
 #: what summary.json may say
 STATUSES = (RunStatus.RUNNING, RunStatus.COMPLETE, RunStatus.INTERRUPTED, RunStatus.FAILED,
             RunStatus.CHECK_FAILED)
@@ -138,8 +140,13 @@ class Run:
         """Path of one of the run's files; :class:`MissingInputError` naming it if absent."""
         path = self.path / name
         if not path.is_file():
+            restored = ""
+            if (self.path / RESTORED_MARKER).is_file():
+                restored = (" (the run was restored from its published summary, which keeps no "
+                            "records: run it again, e.g. with the study's sweep after removing "
+                            "its folder, to have them)")
             raise MissingInputError(f"{path} not found: {purpose} needs {name} of run "
-                                    f"{self.run_id}")
+                                    f"{self.run_id}{restored}")
         return path
 
     def read_csv(self, name: str, purpose: str = "this step") -> pd.DataFrame:

@@ -114,7 +114,7 @@ def test_publish_writes_the_tables_and_results_md_renders_them(tmp_path, capsys)
                 "--command", "python -m cosim sweep --config studies/ablation.toml"]) == 0
     out = docs / "studies" / "ablation"
     assert {p.name for p in out.iterdir()} == {"table.csv", "paired.csv", "ablation.csv",
-                                               "ablation_pairs.csv", "source.json"}
+                                               "ablation_pairs.csv", "source.json", "runs.jsonl"}
     src = json.loads((out / "source.json").read_text())
     assert src["runs_used"] == 27 and src["grid_points"] == 28
     # every row minus proposed, then minus shortest (proposed itself left out of the latter)
@@ -144,6 +144,52 @@ def test_publish_writes_the_tables_and_results_md_renders_them(tmp_path, capsys)
     with_findings = results.render(docs)
     assert with_findings.index("P < S.") < with_findings.index("## ablation")
     assert with_findings.replace("## What the studies say\n\nP < S.\n\n", "") == md
+
+
+def test_a_published_study_restored_on_a_new_machine_tables_the_same_and_resumes(tmp_path,
+                                                                               capsys):
+    """publish → runs.jsonl; restore into an empty folder → the same tables again, the sweep
+    sees the runs complete, and what needs a record says the run was restored."""
+    from analysis.runs import MissingInputError, load_run
+    from cosim.experiments.sweep_child import read_status
+
+    study = _study(tmp_path)
+    docs = tmp_path / "docs"
+    assert cli(["publish", str(study), "--name", "ablation", "--docs", str(docs)]) == 0
+    published = docs / "studies" / "ablation"
+    lines = (published / "runs.jsonl").read_text().splitlines()
+    assert len(lines) == 27 and lines == sorted(lines)
+    first = {name: (published / name).read_text() for name in
+             ("table.csv", "paired.csv", "ablation.csv", "ablation_pairs.csv")}
+
+    new = tmp_path / "new-machine" / "ablation"
+    assert cli(["restore", str(published), "--into", str(new)]) == 0
+    assert "restored 27 run(s)" in capsys.readouterr().out
+    # the sweep writes study.json when it runs; a run it never ran has no line
+    (new / "study.json").write_text((study / "study.json").read_text())
+    run_dirs = sorted(p for p in new.iterdir() if p.is_dir())
+    assert len(run_dirs) == 27
+    assert all(read_status(d) == read_status(study / d.name) for d in run_dirs)
+    again = tmp_path / "docs2"
+    assert cli(["publish", str(new), "--name", "ablation", "--docs", str(again)]) == 0
+    republished = again / "studies" / "ablation"
+    for name, text in first.items():
+        assert (republished / name).read_text() == text, name
+    assert json.loads((republished / "source.json").read_text())["runs_restored"] == 27
+    assert json.loads((published / "source.json").read_text())["runs_restored"] == 0
+    assert (republished / "runs.jsonl").read_text().splitlines() == lines
+    with pytest.raises(MissingInputError, match="restored from its published summary"):
+        load_run(run_dirs[0]).read_csv("requests.csv")
+
+    # a second restore keeps every folder; a new run of the sweep would replace none
+    assert cli(["restore", str(published), "--into", str(new)]) == 0
+    assert "restored 0 run(s)" in capsys.readouterr().out
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(lines[0] + "\n" + '{"run_id": "../escape", "summary": {}}\n')
+    assert cli(["restore", str(bad), "--into", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "line 2: field run_id = '../escape', expected a run folder name" in err
+    assert not (tmp_path / "escape").exists()
 
 
 def test_committed_results_md_is_what_the_committed_tables_render_to():
