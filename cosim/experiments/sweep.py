@@ -66,6 +66,8 @@ never turns into ``running`` (see :mod:`cosim.experiments.sweep_child`). A folde
 place that is not a run folder, or that a live ``python -m cosim run`` holds, is left alone and the
 run fails saying so. ``name`` must match :data:`cosim.scenario.NAME_PATTERN` (one path component).
 If nothing is left to run, no cluster is started.
+On a new machine, ``python -m analysis restore docs/studies/NAME --into runs/NAME`` first
+writes a published study's runs back (summary-only folders, complete), so only the rest runs.
 
 Each run is one dask task (:func:`cosim.experiments.sweep_child.execute_run`), and the task runs
 the simulation in a fresh ``python -m cosim.experiments.sweep_child`` subprocess. libsumo holds
