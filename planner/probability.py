@@ -40,7 +40,6 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 from scipy.sparse.csgraph import dijkstra
-from scipy.spatial import cKDTree
 from scipy.special import expit
 
 from planner.errors import InvalidInputError
@@ -303,7 +302,7 @@ class MatchProbabilityModel:
         count = np.zeros(len(junctions))
         for points in (fleet.empty_xy, fleet.drop_xy):
             if len(points):
-                count += cKDTree(points).query_ball_point(xy, r=radius_m, return_length=True)
+                count += _count_within(points, xy, float(radius_m))
         if fleet.partial_routes and self.params.partial_taxi_weight > 0:
             count += self.params.partial_taxi_weight * self._routes_near(
                 fleet.partial_routes, xy, radius_m)
@@ -338,10 +337,9 @@ class MatchProbabilityModel:
         samples, piece_of_sample = _sample_polylines(seg_a, seg_b, seg_piece,
                                                      int(seg_piece[-1]) + 1, spacing)
         route_of_sample = seg_route[new_piece][piece_of_sample]
-        pairs = cKDTree(xy).sparse_distance_matrix(
-            cKDTree(samples), radius_m + spacing / 2, output_type="ndarray")
-        near, inside = _near_and_inside(pairs["i"], route_of_sample[pairs["j"]], pairs["v"],
-                                        len(xy), len(kept), radius_m)
+        near, inside = _near_and_inside(np.ascontiguousarray(xy, dtype=float), samples,
+                                        route_of_sample, len(kept), float(radius_m),
+                                        radius_m + spacing / 2)
         pt, rt = np.nonzero(near & ~inside)
         if len(pt):
             n_seg = np.array([len(r) for r in kept])
@@ -493,15 +491,38 @@ def edge_log_no_match(p_from: np.ndarray, p_to: np.ndarray, time_s: np.ndarray) 
 
 
 @njit(cache=True)
-def _near_and_inside(point, route, dist, n_points, n_routes, radius) -> tuple[np.ndarray, np.ndarray]:
-    """(point, route) pairs with some sample of the route at ``dist`` from the point: all of
-    them, and those with one within ``radius``."""
-    near = np.zeros((n_points, n_routes), np.bool_)
-    inside = np.zeros((n_points, n_routes), np.bool_)
-    for k in range(len(point)):
-        near[point[k], route[k]] = True
-        if dist[k] <= radius:
-            inside[point[k], route[k]] = True
+def _count_within(points, xy, radius) -> np.ndarray:
+    """How many of ``points`` lie within ``radius`` of each row of ``xy``: the squared
+    distance (dx² + dy², as scipy's k-d tree sums it) ≤ radius², pair by pair."""
+    bound = radius * radius
+    count = np.zeros(len(xy))
+    for i in range(len(xy)):
+        n = 0
+        for k in range(len(points)):
+            dx, dy = xy[i, 0] - points[k, 0], xy[i, 1] - points[k, 1]
+            if dx * dx + dy * dy <= bound:
+                n += 1
+        count[i] = n
+    return count
+
+
+@njit(cache=True)
+def _near_and_inside(xy, samples, route_of_sample, n_routes, radius,
+                     reach) -> tuple[np.ndarray, np.ndarray]:
+    """(point, route) pairs with some sample of the route within ``reach`` of the point: all
+    of them, and those with one within ``radius``. Distances as scipy's k-d tree measures
+    them (the square root of dx² + dy², compared squared with reach²)."""
+    near = np.zeros((len(xy), n_routes), np.bool_)
+    inside = np.zeros((len(xy), n_routes), np.bool_)
+    bound = reach * reach
+    for i in range(len(xy)):
+        for k in range(len(samples)):
+            dx, dy = xy[i, 0] - samples[k, 0], xy[i, 1] - samples[k, 1]
+            d2 = dx * dx + dy * dy
+            if d2 <= bound:
+                near[i, route_of_sample[k]] = True
+                if np.sqrt(d2) <= radius:
+                    inside[i, route_of_sample[k]] = True
     return near, inside
 
 
