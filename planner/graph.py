@@ -113,12 +113,17 @@ class EdgeGraph:
         """The reversed CSR's column of each entry: the arc's tail."""
         return self.arc_tail[self.reverse_order]
 
-    def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False) -> np.ndarray:
-        """Dijkstra over the arcs (weight ∞ = closed), forwards from or backwards to ``source``."""
+    def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False,
+                  limit: float = np.inf, target: int = -1) -> np.ndarray:
+        """Dijkstra over the arcs (weight ∞ = closed), forwards from or backwards to ``source``;
+        exact within ``limit`` and up to ``target``'s distance, ∞ beyond
+        (:func:`shortest_distances`)."""
         if reverse:
             return shortest_distances(self.reverse_indptr, self.reverse_tail,
-                                      arc_weight[self.reverse_order], source)
-        return shortest_distances(self.forward_indptr, self.arc_head, arc_weight, source)
+                                      arc_weight[self.reverse_order], source, float(limit),
+                                      int(target))
+        return shortest_distances(self.forward_indptr, self.arc_head, arc_weight, source,
+                                  float(limit), int(target))
 
     def shortest_walk(self, arc_weight: np.ndarray, dist: np.ndarray, origin: int,
                       dest: int) -> tuple[int, ...]:
@@ -276,10 +281,14 @@ def forbidden_edges(net: Network, origin: int, dest: int, avoid=()) -> np.ndarra
 
 
 @njit(cache=True)
-def shortest_distances(indptr, indices, weight, source) -> np.ndarray:
+def shortest_distances(indptr, indices, weight, source, limit=np.inf, target=-1) -> np.ndarray:
     """Dijkstra from ``source`` over a CSR graph of weights ≥ 0 (∞: no arc), ∞ where
     unreachable. The same numbers as scipy's ``dijkstra``: with weights ≥ 0 any Dijkstra ends
-    with, at each node, the least floating-point sum over the walks to it."""
+    with, at each node, the least floating-point sum over the walks to it.
+
+    It may stop early: once every node within ``limit`` is settled and, given a ``target``,
+    every node as near as the target; nodes farther away are then left at ∞. The distances
+    it keeps are exact, as Dijkstra settles nodes by increasing distance."""
     n = len(indptr) - 1
     dist = np.full(n, np.inf)
     done = np.zeros(n, np.bool_)
@@ -287,13 +296,21 @@ def shortest_distances(indptr, indices, weight, source) -> np.ndarray:
     keys, nodes = np.empty(len(weight) + 1), np.empty(len(weight) + 1, np.int64)
     keys[0], nodes[0], size = 0.0, source, 1
     dist[source] = 0.0
+    bound = np.inf if target >= 0 else limit  # target: max(limit, dist[target]) once settled
     while size:
         d, u = keys[0], nodes[0]
+        if d > bound:  # every key left is as large: the nodes not settled are farther
+            for v in range(n):
+                if not done[v]:
+                    dist[v] = np.inf
+            break
         size -= 1
         _sift_down(keys, nodes, size, keys[size], nodes[size])
         if done[u]:
             continue
         done[u] = True
+        if u == target:
+            bound = max(limit, d)
         for k in range(indptr[u], indptr[u + 1]):
             v = indices[k]
             if d + weight[k] < dist[v]:
@@ -351,7 +368,8 @@ def _settled_first_walk(rev_indptr, rev_tail, rev_weight, dist, origin, dest) ->
 class TripWalks:
     """Shortest connection-valid walks of one trip (junction repeats allowed), forbidden edges
     left out: ``from_origin[e]`` is the length driven after the origin edge up to the end of e,
-    ``to_dest[e]`` after e up to the end of the destination (edges and internal lanes)."""
+    ``to_dest[e]`` after e up to the end of the destination (edges and internal lanes); both
+    exact up to ``limit_m`` (``from_origin`` also up to the destination's), ∞ beyond."""
 
     origin: int
     dest: int
@@ -360,6 +378,7 @@ class TripWalks:
     to_dest: np.ndarray
     edge_graph: EdgeGraph
     arc_weight: np.ndarray  # the arcs' lengths, ∞ where left out
+    limit_m: float = np.inf
 
     @property
     def reachable(self) -> bool:
@@ -372,19 +391,22 @@ class TripWalks:
 
 
 def walk_distances(eg: EdgeGraph, origin: int, dest: int, restricted: bool = True,
-                   avoid=(), to_dest: bool = True) -> TripWalks:
+                   avoid=(), to_dest: bool = True, limit_m: float = np.inf) -> TripWalks:
     """Dijkstra from the origin and back from the destination over the allowed arcs (all arcs
     if not ``restricted``; see :func:`forbidden_edges` for ``avoid``); without ``to_dest``
-    only the first (``TripWalks.to_dest`` is then NaN)."""
+    only the first (``TripWalks.to_dest`` is then NaN). Distances beyond ``limit_m`` (and,
+    from the origin, beyond the destination's) are left at ∞: a trip graph of a budget up to
+    ``limit_m`` reads no other."""
     net = eg.net
     bad = (forbidden_edges(net, origin, dest, avoid) if restricted
            else np.zeros(net.n_edges, bool))
     t, h = eg.arc_tail, eg.arc_head
     keep = ~bad[t] & ~bad[h] & (t != dest) & (h != origin)
     w = np.where(keep, eg.arc_length_m, np.inf)
-    a = eg.distances(w, origin)
-    b = eg.distances(w, dest, reverse=True) if to_dest else np.full(net.n_edges, np.nan)
-    return TripWalks(origin, dest, keep, a, b, eg, w)
+    a = eg.distances(w, origin, limit=limit_m, target=dest)
+    b = (eg.distances(w, dest, reverse=True, limit=limit_m) if to_dest
+         else np.full(net.n_edges, np.nan))
+    return TripWalks(origin, dest, keep, a, b, eg, w, limit_m)
 
 
 def route_junctions(net: Network, route) -> np.ndarray:
@@ -445,6 +467,8 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
     length = net.edge_length_m
     a, b = walks.from_origin, walks.to_dest
     limit = budget_m * (1 + BUDGET_RTOL)
+    if limit > walks.limit_m:
+        raise ValueError(f"walks known up to {walks.limit_m} m, not the {limit} m of the budget")
     t, h = eg.arc_tail[walks.keep_arc], eg.arc_head[walks.keep_arc]
     arc_m = eg.arc_length_m[walks.keep_arc]
     base = length[origin]
@@ -554,9 +578,9 @@ def _finish(eg, seg_ptr, seg_edge, jun_ptr, jun, tail, head, source, sink, budge
     arc_len = eg.arc_conn_m[eg.arcs(last, first)] + seg_len[head]
     by_tail, by_head = np.argsort(tail, kind="stable"), np.argsort(head, kind="stable")
     fwd = shortest_distances(np.searchsorted(tail[by_tail], np.arange(n + 1)), head[by_tail],
-                             arc_len[by_tail], source) + seg_len[source]
+                             arc_len[by_tail], source, np.inf, -1) + seg_len[source]
     bwd = shortest_distances(np.searchsorted(head[by_head], np.arange(n + 1)), tail[by_head],
-                             arc_len[by_head], sink)
+                             arc_len[by_head], sink, np.inf, -1)
     limit = budget_m * (1 + BUDGET_RTOL)
     alive = fwd + bwd <= limit
     if not alive[sink]:

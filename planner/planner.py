@@ -387,7 +387,7 @@ class RoutePlanner:
             raise InvalidInputError(f"speed_mps must be a positive number, got {speed_mps!r}")
         if not isinstance(fleet, FleetSnapshot):
             raise InvalidInputError("fleet must be a FleetSnapshot")
-        walks, shortest, status, ends, drivable = self._shortest_route(origin, dest)
+        walks, shortest, status, ends, drivable = self._shortest_route(origin, dest, budget_m)
         if budget_m is None:
             budget = self.params.alpha * self._length(drivable)
         else:
@@ -471,16 +471,17 @@ class RoutePlanner:
     def _drivable(self, origin: int, dest: int) -> tuple[int, ...] | None:
         """The shortest drivable route (junctions may repeat), None if there is none."""
         anyhow = walk_distances(self.edge_graph, origin, dest, restricted=False,
-                                to_dest=False)
+                                to_dest=False, limit_m=0.0)  # only the way to dest is read
         return anyhow.shortest_walk() if anyhow.reachable else None
 
-    def _shortest_route(self, origin: int, dest: int):
+    def _shortest_route(self, origin: int, dest: int, budget_m: float | None = math.inf):
         """(walks of the free middle, the shortest valid route, status, forced ends, the
         shortest drivable route).
 
         Walks are None when there is nothing to choose: the route is forced (status OPTIMAL) or
         no route is valid (status NO_SIMPLE_ROUTE, with the shortest connection-valid route).
-        NoRouteError when the destination cannot be reached at all.
+        They hold the distances a trip graph of ``budget_m`` reads (None: the default budget,
+        :meth:`plan`; ∞: all). NoRouteError when the destination cannot be reached at all.
         """
         net, eg = self.net, self.edge_graph
         ids = net.edge_ids
@@ -492,13 +493,19 @@ class RoutePlanner:
             raise NoRouteError(f"destination edge {ids[dest]} cannot be reached from origin "
                                f"edge {ids[origin]} through the network's connections")
         start, end = ends.prefix[-1], ends.suffix[0]
-        walks = walk_distances(eg, start, end, avoid=ends.avoid)
+        budget = self.params.alpha * self._length(drivable) if budget_m is None else budget_m
+        limit = math.inf
+        if math.isfinite(budget):  # the trip graph's limit (build_trip_graph), with a margin
+            limit = abs((budget - ends.fixed_length(eg)) * (1 + BUDGET_RTOL)) * (1 + 1e-9)
+        walks = walk_distances(eg, start, end, avoid=ends.avoid, limit_m=limit)
         if not walks.reachable:  # only by entering some junction twice
             return None, drivable, PlanStatus.NO_SIMPLE_ROUTE, ends, drivable
         walk = walks.shortest_walk()
         if is_simple(net, walk):
             return walks, ends.route(walk), PlanStatus.OPTIMAL, ends, drivable
         # the shortest walk repeats a junction: search simple routes in growing ellipses
+        if math.isfinite(walks.limit_m):
+            walks = walk_distances(eg, start, end, avoid=ends.avoid)
         walk_len = self._length(walk)
         for factor in (1.1, 1.3, 1.7, 2.5, 4.0, math.inf):
             budget = walk_len * factor if factor < math.inf else float(net.edge_length_m.sum())
