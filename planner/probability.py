@@ -575,26 +575,26 @@ def _attraction_rows(lam, dist, to_dest, from_dest, from_origin, via_dest, whole
 
     lam, dist: λ and L_s (∞ → 0) from :meth:`MatchProbabilityModel._dense_rates` and
     ``_finite_distance``; to_dest, from_dest: L_s(·, D), L_s(D, ·) over all junctions;
-    from_origin, via_dest: L_s(O, i), L_s(i, D) at ``rows``. A few rows' terms are laid out
-    side by side so that their sums, each still in order, run in parallel."""
+    from_origin, via_dest: L_s(O, i), L_s(i, D) at ``rows``. A row's terms are computed
+    without branches (so that they vectorise), and a few rows are summed side by side (each
+    sum still in order), so that the sums run in parallel."""
     n, k = lam.shape[1], len(rows)
     out = np.empty(k)
-    terms = np.zeros((n, _ATTRACTION_ROWS))
+    terms = np.zeros((_ATTRACTION_ROWS, n))
     for r0 in range(0, k, _ATTRACTION_ROWS):
         b = min(_ATTRACTION_ROWS, k - r0)
         for r in range(b):
             i = rows[r0 + r]
+            lam_i, dist_i, terms_r = lam[i], dist[i], terms[r]
+            l_oi, l_id = from_origin[r0 + r], via_dest[r0 + r]
             for j in range(n):
-                l_p = from_origin[r0 + r] + min(dist[i, j] + to_dest[j],
-                                                via_dest[r0 + r] + from_dest[j])
-                if lam[i, j] > 0 and 0 < l_p < np.inf:
-                    terms[j, r] = lam[i, j] * ((whole + dist[i, j]) / (2.0 * l_p))
-                else:
-                    terms[j, r] = 0.0
-        total = np.zeros(_ATTRACTION_ROWS)
+                l_p = l_oi + min(dist_i[j] + to_dest[j], l_id + from_dest[j])
+                ok = (lam_i[j] > 0) & (0 < l_p) & (l_p < np.inf)
+                terms_r[j] = lam_i[j] * ((whole + dist_i[j]) / (2.0 * l_p)) if ok else 0.0
+        total = np.zeros(_ATTRACTION_ROWS)  # (rows past b, in the last block, are not read)
         for j in range(n):
             for r in range(_ATTRACTION_ROWS):
-                total[r] += terms[j, r]
+                total[r] += terms[r, j]
         out[r0:r0 + b] = total[:b]
     return out
 
