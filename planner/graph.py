@@ -91,6 +91,8 @@ class EdgeGraph:
         route = np.asarray(route, dtype=np.int64)
         if len(route) == 0:
             return 0.0
+        if len(route) == 1:  # no arc: the edge (+ 0.0, the empty sum, changes no bit)
+            return float(self.net.edge_length_m[route[0]])
         return float(self.net.edge_length_m[route[0]]
                      + self.arc_length_m[self.arcs(route[:-1], route[1:])].sum())
 
@@ -246,10 +248,13 @@ class ForcedEnds:
         """The whole route around a middle route ``prefix[-1], …, suffix[0]``."""
         return (*self.prefix[:-1], *(int(e) for e in middle), *self.suffix[1:])
 
-    def fixed_length(self, eg: EdgeGraph) -> float:
-        """Length of the forced parts outside the middle route (their connections included)."""
-        return (eg.route_length_m(self.prefix) - float(eg.net.edge_length_m[self.prefix[-1]])
-                + eg.route_length_m(self.suffix) - float(eg.net.edge_length_m[self.suffix[0]]))
+    def fixed_length(self, eg: EdgeGraph, route_length_m=None) -> float:
+        """Length of the forced parts outside the middle route (their connections included);
+        ``route_length_m``: a function that measures routes as :meth:`EdgeGraph.route_length_m`
+        (default)."""
+        length = route_length_m or eg.route_length_m
+        return (length(self.prefix) - float(eg.net.edge_length_m[self.prefix[-1]])
+                + length(self.suffix) - float(eg.net.edge_length_m[self.suffix[0]]))
 
 
 def forced_ends(eg: EdgeGraph, origin: int, dest: int) -> ForcedEnds:
@@ -271,11 +276,31 @@ def forced_ends(eg: EdgeGraph, origin: int, dest: int) -> ForcedEnds:
     return ForcedEnds(tuple(prefix), tuple(suffix), False, frozenset(visited))
 
 
+def marked(indices, n: int) -> np.ndarray:
+    """A mask of length ``n``, True at ``indices``."""
+    mask = np.zeros(n, dtype=bool)
+    mask[np.asarray(indices, dtype=np.int64)] = True
+    return mask
+
+
+def distinct(values: np.ndarray, n: int) -> np.ndarray:
+    """``np.unique(values)`` of integers in 0..n−1 (the same array), by a mask of length n."""
+    return np.flatnonzero(marked(values, n)).astype(values.dtype, copy=False)
+
+
+def is_in_sorted(values: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """``np.isin(values, sorted_keys)`` for keys sorted ascending, by binary search."""
+    if not len(sorted_keys):
+        return np.zeros(len(values), dtype=bool)
+    at = np.minimum(np.searchsorted(sorted_keys, values), len(sorted_keys) - 1)
+    return sorted_keys[at] == values
+
+
 def forbidden_edges(net: Network, origin: int, dest: int, avoid=()) -> np.ndarray:
     """Edges no route from ``origin`` to ``dest`` may use: those entering O^A = to[origin]
     (every route starts there) or a junction of ``avoid``, except the origin and destination
     edges themselves (the destination edge's end is no visit)."""
-    bad = np.isin(net.edge_to, [int(net.edge_to[origin]), *avoid])
+    bad = marked([int(net.edge_to[origin]), *avoid], net.n_junctions)[net.edge_to]
     bad[[origin, dest]] = False
     return bad
 
@@ -508,7 +533,8 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
     repeat = (ss[1:] == ss[:-1]) & (sj[1:] == sj[:-1])
     unusable = np.zeros(n, dtype=bool)
     unusable[ss[1:][repeat]] = True
-    unusable[jun_seg[(jun == entry[jun_seg]) | np.isin(jun, list(fixed))]] = True
+    at_fixed = marked(list(fixed), net.n_junctions)[jun]
+    unusable[jun_seg[(jun == entry[jun_seg]) | at_fixed]] = True
     unusable[[source, sink]] = False
     keep = ~unusable[tail] & ~unusable[head] & (tail != head)
     tail, head = tail[keep], head[keep]
@@ -523,7 +549,7 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
         pos = np.arange(count.sum()) + np.repeat(jun_ptr[head] - (np.cumsum(count) - count),
                                                  count)
         uturn = np.zeros(len(tail), dtype=bool)
-        uturn[arc_of[np.isin(tail[arc_of] * net.n_junctions + jun[pos], entered)]] = True
+        uturn[arc_of[is_in_sorted(tail[arc_of] * net.n_junctions + jun[pos], entered)]] = True
         tail, head = tail[~uturn], head[~uturn]
     return _finish(eg, seg_ptr, seg_edge, jun_ptr, jun, tail, head, source, sink, budget_m,
                    origin, dest)
@@ -533,7 +559,7 @@ def _contract(t: np.ndarray, h: np.ndarray, origin: int, dest: int,
               n_edges: int) -> tuple[np.ndarray, np.ndarray]:
     """Split the usable edges into maximal forced chains, by increasing first edge: chain s is
     ``edges[ptr[s]:ptr[s + 1]]``. (Edges on a closed loop of forced links are on no chain.)"""
-    nodes = np.unique(np.concatenate([t, h, [origin, dest]]))
+    nodes = distinct(np.concatenate([t, h, [origin, dest]]), n_edges)
     out_deg = np.bincount(t, minlength=n_edges)
     in_deg = np.bincount(h, minlength=n_edges)
     forced = (out_deg[t] == 1) & (in_deg[h] == 1) & (t != dest) & (h != origin)

@@ -49,6 +49,7 @@ from planner.graph import (
     ForcedEnds,
     TripGraph,
     build_trip_graph,
+    distinct,
     forced_ends,
     is_simple,
     walk_distances,
@@ -94,6 +95,9 @@ def _edge_hops_away(eg: EdgeGraph, origin: int, hops: int) -> int | None:
             return None
         frontier = nxt
     return frontier[-1]
+
+#: route lengths :meth:`RoutePlanner._length` keeps (it forgets them all when full)
+ROUTE_LENGTHS_KEPT = 64
 
 #: the pip package's restricted licence: at most this many variables and this many rows
 GUROBI_PIP_LICENCE_LIMIT = 2000
@@ -234,6 +238,7 @@ class RoutePlanner:
         self._gurobi_env = None
         self._gurobi_unusable = ""
         self._gurobi_size_limited = False
+        self._lengths: dict[tuple[int, ...], float] = {}  # route → length (:meth:`_length`)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -251,6 +256,7 @@ class RoutePlanner:
         finally:
             quiet.setLevel(level)
         self.model.forget()
+        self._lengths.clear()
         self._noted.clear()
 
     def _plan_warm_up_trips(self) -> None:
@@ -401,7 +407,8 @@ class RoutePlanner:
         if walks is not None:
             try:
                 graph = build_trip_graph(
-                    self.edge_graph, walks, budget - ends.fixed_length(self.edge_graph),
+                    self.edge_graph, walks, budget - ends.fixed_length(self.edge_graph,
+                                                                       self._length),
                     drop_uturns=self.params.formulation is Formulation.SIMPLE_PATH)
             except NoRouteError:  # no simple route within the budget
                 status = PlanStatus.SHORTEST_DRIVABLE_NO_SIMPLE_FIT
@@ -414,8 +421,9 @@ class RoutePlanner:
         edges = np.array(trip.shortest + trip.drivable, dtype=np.int64)
         if trip.graph is not None:
             edges = np.concatenate([edges, trip.graph.edges, trip.ends.prefix, trip.ends.suffix])
-        edges = np.unique(edges)
-        junctions = np.unique(np.concatenate([net.edge_from[edges], net.edge_to[edges]]))
+        edges = distinct(edges, net.n_edges)
+        junctions = distinct(np.concatenate([net.edge_from[edges], net.edge_to[edges]]),
+                             net.n_junctions)
         nodes = self.model.node_probabilities(int(net.edge_to[trip.origin]),
                                               int(net.edge_from[trip.dest]),
                                               rates, fleet, junctions, speed, pool_slack_m,
@@ -465,7 +473,16 @@ class RoutePlanner:
         return t
 
     def _length(self, route) -> float:
-        return self.edge_graph.route_length_m(route)
+        """:meth:`EdgeGraph.route_length_m`; a plan measures the same few routes (the shortest,
+        the drivable one, the plan's) more than once, so the last few tuples' are kept."""
+        if not isinstance(route, tuple):
+            return self.edge_graph.route_length_m(route)
+        length = self._lengths.get(route)
+        if length is None:
+            if len(self._lengths) >= ROUTE_LENGTHS_KEPT:
+                self._lengths.clear()
+            length = self._lengths[route] = self.edge_graph.route_length_m(route)
+        return length
 
     # -- the shortest route -----------------------------------------------------------------------
     def _drivable(self, origin: int, dest: int) -> tuple[int, ...] | None:
@@ -496,7 +513,8 @@ class RoutePlanner:
         budget = self.params.alpha * self._length(drivable) if budget_m is None else budget_m
         limit = math.inf
         if math.isfinite(budget):  # the trip graph's limit (build_trip_graph), with a margin
-            limit = abs((budget - ends.fixed_length(eg)) * (1 + BUDGET_RTOL)) * (1 + 1e-9)
+            limit = (abs((budget - ends.fixed_length(eg, self._length)) * (1 + BUDGET_RTOL))
+                     * (1 + 1e-9))
         walks = walk_distances(eg, start, end, avoid=ends.avoid, limit_m=limit)
         if not walks.reachable:  # only by entering some junction twice
             return None, drivable, PlanStatus.NO_SIMPLE_ROUTE, ends, drivable
