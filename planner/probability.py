@@ -534,27 +534,53 @@ def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.n
     return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
 
 
+@njit(cache=True)
 def _sample_polylines(seg_a: np.ndarray, seg_b: np.ndarray, seg_route: np.ndarray,
                       n_routes: int, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Points every ``spacing`` metres along each connected polyline (segments a → b, grouped
-    by polyline in order) and at its end, with the polyline of each point."""
-    seg_len = np.linalg.norm(seg_b - seg_a, axis=1)
-    cum = np.cumsum(seg_len)
-    counts = np.bincount(seg_route, minlength=n_routes)
-    last = np.cumsum(counts) - 1
-    base = cum[last] - np.bincount(seg_route, weights=seg_len, minlength=n_routes)
-    end = cum - base[seg_route]  # each segment's end, in metres along its route
-    total = end[last]
-    n_samples = np.ceil(total / spacing).astype(np.int64) + 1
-    route = np.repeat(np.arange(n_routes), n_samples)
-    k = np.arange(n_samples.sum()) - np.repeat(np.cumsum(n_samples) - n_samples, n_samples)
-    at = np.minimum(k * spacing, total[route])
-    at[np.cumsum(n_samples) - 1] = total  # the end of every route
+    by polyline in order) and at its end, with the polyline of each point. (Each step is
+    rounded as numpy rounds its vectorised form: lengths √(dx² + dy²), running sums from the
+    first segment on.)"""
+    m = len(seg_a)
+    seg_len, end = np.empty(m), np.empty(m)
+    last = np.zeros(n_routes, np.int64)  # each polyline's last segment
+    own = np.zeros(n_routes)  # each polyline's length, summed segment by segment
+    cum = 0.0
+    for s in range(m):
+        dx, dy = seg_b[s, 0] - seg_a[s, 0], seg_b[s, 1] - seg_a[s, 1]
+        seg_len[s] = np.sqrt(dx * dx + dy * dy)
+        cum += seg_len[s]
+        end[s] = cum  # the running sum over all polylines, made relative below
+        own[seg_route[s]] += seg_len[s]
+        last[seg_route[s]] = s
+    base = np.empty(n_routes)
+    for r in range(n_routes):
+        base[r] = end[last[r]] - own[r]
+    for s in range(m):
+        end[s] = end[s] - base[seg_route[s]]  # each segment's end, in metres along its route
+    total = np.empty(n_routes)
+    n_samples = np.empty(n_routes, np.int64)
+    for r in range(n_routes):
+        total[r] = end[last[r]]
+        n_samples[r] = np.int64(np.ceil(total[r] / spacing)) + 1
     span = total.max() + 1.0  # route r's metres live in [r·span, r·span + total_r]
-    seg = np.minimum(np.searchsorted(seg_route * span + end, route * span + at), last[route])
-    start = end[seg] - seg_len[seg]
-    frac = np.clip((at - start) / np.where(seg_len[seg] > 0, seg_len[seg], 1.0), 0.0, 1.0)
-    points = seg_a[seg] + frac[:, None] * (seg_b[seg] - seg_a[seg])
+    keys = np.empty(m)
+    for s in range(m):
+        keys[s] = seg_route[s] * span + end[s]
+    n = n_samples.sum()
+    points, route = np.empty((n, 2)), np.empty(n, np.int64)
+    q = 0
+    for r in range(n_routes):
+        for k in range(n_samples[r]):
+            at = total[r] if k == n_samples[r] - 1 else min(k * spacing, total[r])
+            seg = min(np.searchsorted(keys, r * span + at), last[r])
+            length = seg_len[seg]
+            start = end[seg] - length
+            frac = min(max((at - start) / (length if length > 0 else 1.0), 0.0), 1.0)
+            for c in range(2):
+                points[q, c] = seg_a[seg, c] + frac * (seg_b[seg, c] - seg_a[seg, c])
+            route[q] = r
+            q += 1
     return points, route
 
 
