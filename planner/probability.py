@@ -340,16 +340,9 @@ class MatchProbabilityModel:
         near, inside = _near_and_inside(np.ascontiguousarray(xy, dtype=float), samples,
                                         route_of_sample, len(kept), float(radius_m),
                                         radius_m + spacing / 2)
-        pt, rt = np.nonzero(near & ~inside)
-        if len(pt):
-            n_seg = np.array([len(r) for r in kept])
-            first = np.cumsum(n_seg) - n_seg
-            reps = n_seg[rt]
-            starts = np.cumsum(reps) - reps
-            seg = np.repeat(first[rt], reps) + np.arange(reps.sum()) - np.repeat(starts, reps)
-            dist = _point_segment_distance(xy[np.repeat(pt, reps)], seg_a[seg], seg_b[seg])
-            hit = np.minimum.reduceat(dist, starts) <= radius_m
-            inside[pt[hit], rt[hit]] = True
+        n_seg = np.array([len(r) for r in kept])
+        _inside_by_segments(np.ascontiguousarray(xy, dtype=float), seg_a, seg_b,
+                            np.cumsum(n_seg) - n_seg, n_seg, near, inside, float(radius_m))
         return inside.sum(axis=1).astype(float)
 
     # -- fcfs competition ------------------------------------------------------------------------
@@ -526,12 +519,27 @@ def _near_and_inside(xy, samples, route_of_sample, n_routes, radius,
     return near, inside
 
 
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    den = np.einsum("ij,ij->i", ab, ab)
-    t = np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0)
-    t = np.clip(t, 0.0, 1.0)
-    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+@njit(cache=True)
+def _inside_by_segments(xy, seg_a, seg_b, route_first, route_segments, near, inside,
+                        radius) -> None:
+    """Mark (point, route) pairs ``near`` but not yet ``inside`` as inside when the point is
+    within ``radius`` of one of the route's segments (route r: segments ``route_first[r]``
+    on, ``route_segments[r]`` of them); the distance to a segment is rounded as numpy's
+    ``einsum`` and ``norm`` round it (projection clipped to the segment)."""
+    for i in range(near.shape[0]):
+        for r in range(near.shape[1]):
+            if not near[i, r] or inside[i, r]:
+                continue
+            for s in range(route_first[r], route_first[r] + route_segments[r]):
+                abx, aby = seg_b[s, 0] - seg_a[s, 0], seg_b[s, 1] - seg_a[s, 1]
+                den = abx * abx + aby * aby
+                t = (((xy[i, 0] - seg_a[s, 0]) * abx + (xy[i, 1] - seg_a[s, 1]) * aby)
+                     / (den if den > 0 else 1.0))
+                t = min(max(t, 0.0), 1.0)
+                dx, dy = xy[i, 0] - (seg_a[s, 0] + t * abx), xy[i, 1] - (seg_a[s, 1] + t * aby)
+                if np.sqrt(dx * dx + dy * dy) <= radius:
+                    inside[i, r] = True
+                    break
 
 
 @njit(cache=True)
