@@ -289,7 +289,8 @@ def distinct(values: np.ndarray, n: int) -> np.ndarray:
 
 
 def is_in_sorted(values: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
-    """``np.isin(values, sorted_keys)`` for keys sorted ascending, by binary search."""
+    """``np.isin(values, sorted_keys)`` for keys sorted ascending (repeats allowed), by
+    binary search."""
     if not len(sorted_keys):
         return np.zeros(len(values), dtype=bool)
     at = np.minimum(np.searchsorted(sorted_keys, values), len(sorted_keys) - 1)
@@ -442,8 +443,8 @@ def route_junctions(net: Network, route) -> np.ndarray:
 
 def is_simple(net: Network, route) -> bool:
     """No junction in :func:`route_junctions` twice."""
-    j = route_junctions(net, route)
-    return len(np.unique(j)) == len(j)
+    j = route_junctions(net, route).tolist()
+    return len(set(j)) == len(j)
 
 
 def route_problems(net: Network, route, origin: int, dest: int, budget_m: float = np.inf,
@@ -542,8 +543,8 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
         # the (segment, junction) pairs each segment enters: its visits and, but for the
         # source, the junction it starts from; arc s → q is a U-turn if q visits one of s's
         others = np.flatnonzero(np.arange(n) != source)
-        entered = np.unique(np.concatenate([jun_seg * net.n_junctions + jun,
-                                            others * net.n_junctions + entry[others]]))
+        entered = np.sort(np.concatenate([jun_seg * net.n_junctions + jun,
+                                          others * net.n_junctions + entry[others]]))
         count = jun_ptr[head + 1] - jun_ptr[head]
         arc_of = np.repeat(np.arange(len(tail)), count)
         pos = np.arange(count.sum()) + np.repeat(jun_ptr[head] - (np.cumsum(count) - count),
