@@ -91,6 +91,8 @@ class EdgeGraph:
         route = np.asarray(route, dtype=np.int64)
         if len(route) == 0:
             return 0.0
+        if len(route) == 1:  # no arc: the edge (+ 0.0, the empty sum, changes no bit)
+            return float(self.net.edge_length_m[route[0]])
         return float(self.net.edge_length_m[route[0]]
                      + self.arc_length_m[self.arcs(route[:-1], route[1:])].sum())
 
@@ -113,12 +115,17 @@ class EdgeGraph:
         """The reversed CSR's column of each entry: the arc's tail."""
         return self.arc_tail[self.reverse_order]
 
-    def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False) -> np.ndarray:
-        """Dijkstra over the arcs (weight ∞ = closed), forwards from or backwards to ``source``."""
+    def distances(self, arc_weight: np.ndarray, source: int, reverse: bool = False,
+                  limit: float = np.inf, target: int = -1) -> np.ndarray:
+        """Dijkstra over the arcs (weight ∞ = closed), forwards from or backwards to ``source``;
+        exact within ``limit`` and up to ``target``'s distance, ∞ beyond
+        (:func:`shortest_distances`)."""
         if reverse:
             return shortest_distances(self.reverse_indptr, self.reverse_tail,
-                                      arc_weight[self.reverse_order], source)
-        return shortest_distances(self.forward_indptr, self.arc_head, arc_weight, source)
+                                      arc_weight[self.reverse_order], source, float(limit),
+                                      int(target))
+        return shortest_distances(self.forward_indptr, self.arc_head, arc_weight, source,
+                                  float(limit), int(target))
 
     def shortest_walk(self, arc_weight: np.ndarray, dist: np.ndarray, origin: int,
                       dest: int) -> tuple[int, ...]:
@@ -241,10 +248,13 @@ class ForcedEnds:
         """The whole route around a middle route ``prefix[-1], …, suffix[0]``."""
         return (*self.prefix[:-1], *(int(e) for e in middle), *self.suffix[1:])
 
-    def fixed_length(self, eg: EdgeGraph) -> float:
-        """Length of the forced parts outside the middle route (their connections included)."""
-        return (eg.route_length_m(self.prefix) - float(eg.net.edge_length_m[self.prefix[-1]])
-                + eg.route_length_m(self.suffix) - float(eg.net.edge_length_m[self.suffix[0]]))
+    def fixed_length(self, eg: EdgeGraph, route_length_m=None) -> float:
+        """Length of the forced parts outside the middle route (their connections included);
+        ``route_length_m``: a function that measures routes as :meth:`EdgeGraph.route_length_m`
+        (default)."""
+        length = route_length_m or eg.route_length_m
+        return (length(self.prefix) - float(eg.net.edge_length_m[self.prefix[-1]])
+                + length(self.suffix) - float(eg.net.edge_length_m[self.suffix[0]]))
 
 
 def forced_ends(eg: EdgeGraph, origin: int, dest: int) -> ForcedEnds:
@@ -266,20 +276,45 @@ def forced_ends(eg: EdgeGraph, origin: int, dest: int) -> ForcedEnds:
     return ForcedEnds(tuple(prefix), tuple(suffix), False, frozenset(visited))
 
 
+def marked(indices, n: int) -> np.ndarray:
+    """A mask of length ``n``, True at ``indices``."""
+    mask = np.zeros(n, dtype=bool)
+    mask[np.asarray(indices, dtype=np.int64)] = True
+    return mask
+
+
+def distinct(values: np.ndarray, n: int) -> np.ndarray:
+    """``np.unique(values)`` of integers in 0..n−1 (the same array), by a mask of length n."""
+    return np.flatnonzero(marked(values, n)).astype(values.dtype, copy=False)
+
+
+def is_in_sorted(values: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """``np.isin(values, sorted_keys)`` for keys sorted ascending (repeats allowed), by
+    binary search."""
+    if not len(sorted_keys):
+        return np.zeros(len(values), dtype=bool)
+    at = np.minimum(np.searchsorted(sorted_keys, values), len(sorted_keys) - 1)
+    return sorted_keys[at] == values
+
+
 def forbidden_edges(net: Network, origin: int, dest: int, avoid=()) -> np.ndarray:
     """Edges no route from ``origin`` to ``dest`` may use: those entering O^A = to[origin]
     (every route starts there) or a junction of ``avoid``, except the origin and destination
     edges themselves (the destination edge's end is no visit)."""
-    bad = np.isin(net.edge_to, [int(net.edge_to[origin]), *avoid])
+    bad = marked([int(net.edge_to[origin]), *avoid], net.n_junctions)[net.edge_to]
     bad[[origin, dest]] = False
     return bad
 
 
 @njit(cache=True)
-def shortest_distances(indptr, indices, weight, source) -> np.ndarray:
+def shortest_distances(indptr, indices, weight, source, limit=np.inf, target=-1) -> np.ndarray:
     """Dijkstra from ``source`` over a CSR graph of weights ≥ 0 (∞: no arc), ∞ where
     unreachable. The same numbers as scipy's ``dijkstra``: with weights ≥ 0 any Dijkstra ends
-    with, at each node, the least floating-point sum over the walks to it."""
+    with, at each node, the least floating-point sum over the walks to it.
+
+    It may stop early: once every node within ``limit`` is settled and, given a ``target``,
+    every node as near as the target; nodes farther away are then left at ∞. The distances
+    it keeps are exact, as Dijkstra settles nodes by increasing distance."""
     n = len(indptr) - 1
     dist = np.full(n, np.inf)
     done = np.zeros(n, np.bool_)
@@ -287,13 +322,21 @@ def shortest_distances(indptr, indices, weight, source) -> np.ndarray:
     keys, nodes = np.empty(len(weight) + 1), np.empty(len(weight) + 1, np.int64)
     keys[0], nodes[0], size = 0.0, source, 1
     dist[source] = 0.0
+    bound = np.inf if target >= 0 else limit  # target: max(limit, dist[target]) once settled
     while size:
         d, u = keys[0], nodes[0]
+        if d > bound:  # every key left is as large: the nodes not settled are farther
+            for v in range(n):
+                if not done[v]:
+                    dist[v] = np.inf
+            break
         size -= 1
         _sift_down(keys, nodes, size, keys[size], nodes[size])
         if done[u]:
             continue
         done[u] = True
+        if u == target:
+            bound = max(limit, d)
         for k in range(indptr[u], indptr[u + 1]):
             v = indices[k]
             if d + weight[k] < dist[v]:
@@ -351,7 +394,8 @@ def _settled_first_walk(rev_indptr, rev_tail, rev_weight, dist, origin, dest) ->
 class TripWalks:
     """Shortest connection-valid walks of one trip (junction repeats allowed), forbidden edges
     left out: ``from_origin[e]`` is the length driven after the origin edge up to the end of e,
-    ``to_dest[e]`` after e up to the end of the destination (edges and internal lanes)."""
+    ``to_dest[e]`` after e up to the end of the destination (edges and internal lanes); both
+    exact up to ``limit_m`` (``from_origin`` also up to the destination's), ∞ beyond."""
 
     origin: int
     dest: int
@@ -360,6 +404,7 @@ class TripWalks:
     to_dest: np.ndarray
     edge_graph: EdgeGraph
     arc_weight: np.ndarray  # the arcs' lengths, ∞ where left out
+    limit_m: float = np.inf
 
     @property
     def reachable(self) -> bool:
@@ -372,19 +417,22 @@ class TripWalks:
 
 
 def walk_distances(eg: EdgeGraph, origin: int, dest: int, restricted: bool = True,
-                   avoid=(), to_dest: bool = True) -> TripWalks:
+                   avoid=(), to_dest: bool = True, limit_m: float = np.inf) -> TripWalks:
     """Dijkstra from the origin and back from the destination over the allowed arcs (all arcs
     if not ``restricted``; see :func:`forbidden_edges` for ``avoid``); without ``to_dest``
-    only the first (``TripWalks.to_dest`` is then NaN)."""
+    only the first (``TripWalks.to_dest`` is then NaN). Distances beyond ``limit_m`` (and,
+    from the origin, beyond the destination's) are left at ∞: a trip graph of a budget up to
+    ``limit_m`` reads no other."""
     net = eg.net
     bad = (forbidden_edges(net, origin, dest, avoid) if restricted
            else np.zeros(net.n_edges, bool))
     t, h = eg.arc_tail, eg.arc_head
     keep = ~bad[t] & ~bad[h] & (t != dest) & (h != origin)
     w = np.where(keep, eg.arc_length_m, np.inf)
-    a = eg.distances(w, origin)
-    b = eg.distances(w, dest, reverse=True) if to_dest else np.full(net.n_edges, np.nan)
-    return TripWalks(origin, dest, keep, a, b, eg, w)
+    a = eg.distances(w, origin, limit=limit_m, target=dest)
+    b = (eg.distances(w, dest, reverse=True, limit=limit_m) if to_dest
+         else np.full(net.n_edges, np.nan))
+    return TripWalks(origin, dest, keep, a, b, eg, w, limit_m)
 
 
 def route_junctions(net: Network, route) -> np.ndarray:
@@ -395,8 +443,8 @@ def route_junctions(net: Network, route) -> np.ndarray:
 
 def is_simple(net: Network, route) -> bool:
     """No junction in :func:`route_junctions` twice."""
-    j = route_junctions(net, route)
-    return len(np.unique(j)) == len(j)
+    j = route_junctions(net, route).tolist()
+    return len(set(j)) == len(j)
 
 
 def route_problems(net: Network, route, origin: int, dest: int, budget_m: float = np.inf,
@@ -445,6 +493,8 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
     length = net.edge_length_m
     a, b = walks.from_origin, walks.to_dest
     limit = budget_m * (1 + BUDGET_RTOL)
+    if limit > walks.limit_m:
+        raise ValueError(f"walks known up to {walks.limit_m} m, not the {limit} m of the budget")
     t, h = eg.arc_tail[walks.keep_arc], eg.arc_head[walks.keep_arc]
     arc_m = eg.arc_length_m[walks.keep_arc]
     base = length[origin]
@@ -484,7 +534,8 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
     repeat = (ss[1:] == ss[:-1]) & (sj[1:] == sj[:-1])
     unusable = np.zeros(n, dtype=bool)
     unusable[ss[1:][repeat]] = True
-    unusable[jun_seg[(jun == entry[jun_seg]) | np.isin(jun, list(fixed))]] = True
+    at_fixed = marked(list(fixed), net.n_junctions)[jun]
+    unusable[jun_seg[(jun == entry[jun_seg]) | at_fixed]] = True
     unusable[[source, sink]] = False
     keep = ~unusable[tail] & ~unusable[head] & (tail != head)
     tail, head = tail[keep], head[keep]
@@ -492,14 +543,14 @@ def build_trip_graph(eg: EdgeGraph, walks: TripWalks, budget_m: float,
         # the (segment, junction) pairs each segment enters: its visits and, but for the
         # source, the junction it starts from; arc s → q is a U-turn if q visits one of s's
         others = np.flatnonzero(np.arange(n) != source)
-        entered = np.unique(np.concatenate([jun_seg * net.n_junctions + jun,
-                                            others * net.n_junctions + entry[others]]))
+        entered = np.sort(np.concatenate([jun_seg * net.n_junctions + jun,
+                                          others * net.n_junctions + entry[others]]))
         count = jun_ptr[head + 1] - jun_ptr[head]
         arc_of = np.repeat(np.arange(len(tail)), count)
         pos = np.arange(count.sum()) + np.repeat(jun_ptr[head] - (np.cumsum(count) - count),
                                                  count)
         uturn = np.zeros(len(tail), dtype=bool)
-        uturn[arc_of[np.isin(tail[arc_of] * net.n_junctions + jun[pos], entered)]] = True
+        uturn[arc_of[is_in_sorted(tail[arc_of] * net.n_junctions + jun[pos], entered)]] = True
         tail, head = tail[~uturn], head[~uturn]
     return _finish(eg, seg_ptr, seg_edge, jun_ptr, jun, tail, head, source, sink, budget_m,
                    origin, dest)
@@ -509,7 +560,7 @@ def _contract(t: np.ndarray, h: np.ndarray, origin: int, dest: int,
               n_edges: int) -> tuple[np.ndarray, np.ndarray]:
     """Split the usable edges into maximal forced chains, by increasing first edge: chain s is
     ``edges[ptr[s]:ptr[s + 1]]``. (Edges on a closed loop of forced links are on no chain.)"""
-    nodes = np.unique(np.concatenate([t, h, [origin, dest]]))
+    nodes = distinct(np.concatenate([t, h, [origin, dest]]), n_edges)
     out_deg = np.bincount(t, minlength=n_edges)
     in_deg = np.bincount(h, minlength=n_edges)
     forced = (out_deg[t] == 1) & (in_deg[h] == 1) & (t != dest) & (h != origin)
@@ -554,9 +605,9 @@ def _finish(eg, seg_ptr, seg_edge, jun_ptr, jun, tail, head, source, sink, budge
     arc_len = eg.arc_conn_m[eg.arcs(last, first)] + seg_len[head]
     by_tail, by_head = np.argsort(tail, kind="stable"), np.argsort(head, kind="stable")
     fwd = shortest_distances(np.searchsorted(tail[by_tail], np.arange(n + 1)), head[by_tail],
-                             arc_len[by_tail], source) + seg_len[source]
+                             arc_len[by_tail], source, np.inf, -1) + seg_len[source]
     bwd = shortest_distances(np.searchsorted(head[by_head], np.arange(n + 1)), tail[by_head],
-                             arc_len[by_head], sink)
+                             arc_len[by_head], sink, np.inf, -1)
     limit = budget_m * (1 + BUDGET_RTOL)
     alive = fwd + bwd <= limit
     if not alive[sink]:

@@ -49,6 +49,7 @@ from planner.graph import (
     ForcedEnds,
     TripGraph,
     build_trip_graph,
+    distinct,
     forced_ends,
     is_simple,
     walk_distances,
@@ -94,6 +95,9 @@ def _edge_hops_away(eg: EdgeGraph, origin: int, hops: int) -> int | None:
             return None
         frontier = nxt
     return frontier[-1]
+
+#: route lengths :meth:`RoutePlanner._length` keeps (it forgets them all when full)
+ROUTE_LENGTHS_KEPT = 64
 
 #: the pip package's restricted licence: at most this many variables and this many rows
 GUROBI_PIP_LICENCE_LIMIT = 2000
@@ -234,6 +238,7 @@ class RoutePlanner:
         self._gurobi_env = None
         self._gurobi_unusable = ""
         self._gurobi_size_limited = False
+        self._lengths: dict[tuple[int, ...], float] = {}  # route → length (:meth:`_length`)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -251,6 +256,7 @@ class RoutePlanner:
         finally:
             quiet.setLevel(level)
         self.model.forget()
+        self._lengths.clear()
         self._noted.clear()
 
     def _plan_warm_up_trips(self) -> None:
@@ -387,7 +393,7 @@ class RoutePlanner:
             raise InvalidInputError(f"speed_mps must be a positive number, got {speed_mps!r}")
         if not isinstance(fleet, FleetSnapshot):
             raise InvalidInputError("fleet must be a FleetSnapshot")
-        walks, shortest, status, ends, drivable = self._shortest_route(origin, dest)
+        walks, shortest, status, ends, drivable = self._shortest_route(origin, dest, budget_m)
         if budget_m is None:
             budget = self.params.alpha * self._length(drivable)
         else:
@@ -401,7 +407,8 @@ class RoutePlanner:
         if walks is not None:
             try:
                 graph = build_trip_graph(
-                    self.edge_graph, walks, budget - ends.fixed_length(self.edge_graph),
+                    self.edge_graph, walks, budget - ends.fixed_length(self.edge_graph,
+                                                                       self._length),
                     drop_uturns=self.params.formulation is Formulation.SIMPLE_PATH)
             except NoRouteError:  # no simple route within the budget
                 status = PlanStatus.SHORTEST_DRIVABLE_NO_SIMPLE_FIT
@@ -414,8 +421,9 @@ class RoutePlanner:
         edges = np.array(trip.shortest + trip.drivable, dtype=np.int64)
         if trip.graph is not None:
             edges = np.concatenate([edges, trip.graph.edges, trip.ends.prefix, trip.ends.suffix])
-        edges = np.unique(edges)
-        junctions = np.unique(np.concatenate([net.edge_from[edges], net.edge_to[edges]]))
+        edges = distinct(edges, net.n_edges)
+        junctions = distinct(np.concatenate([net.edge_from[edges], net.edge_to[edges]]),
+                             net.n_junctions)
         nodes = self.model.node_probabilities(int(net.edge_to[trip.origin]),
                                               int(net.edge_from[trip.dest]),
                                               rates, fleet, junctions, speed, pool_slack_m,
@@ -465,22 +473,32 @@ class RoutePlanner:
         return t
 
     def _length(self, route) -> float:
-        return self.edge_graph.route_length_m(route)
+        """:meth:`EdgeGraph.route_length_m`; a plan measures the same few routes (the shortest,
+        the drivable one, the plan's) more than once, so the last few tuples' are kept."""
+        if not isinstance(route, tuple):
+            return self.edge_graph.route_length_m(route)
+        length = self._lengths.get(route)
+        if length is None:
+            if len(self._lengths) >= ROUTE_LENGTHS_KEPT:
+                self._lengths.clear()
+            length = self._lengths[route] = self.edge_graph.route_length_m(route)
+        return length
 
     # -- the shortest route -----------------------------------------------------------------------
     def _drivable(self, origin: int, dest: int) -> tuple[int, ...] | None:
         """The shortest drivable route (junctions may repeat), None if there is none."""
         anyhow = walk_distances(self.edge_graph, origin, dest, restricted=False,
-                                to_dest=False)
+                                to_dest=False, limit_m=0.0)  # only the way to dest is read
         return anyhow.shortest_walk() if anyhow.reachable else None
 
-    def _shortest_route(self, origin: int, dest: int):
+    def _shortest_route(self, origin: int, dest: int, budget_m: float | None = math.inf):
         """(walks of the free middle, the shortest valid route, status, forced ends, the
         shortest drivable route).
 
         Walks are None when there is nothing to choose: the route is forced (status OPTIMAL) or
         no route is valid (status NO_SIMPLE_ROUTE, with the shortest connection-valid route).
-        NoRouteError when the destination cannot be reached at all.
+        They hold the distances a trip graph of ``budget_m`` reads (None: the default budget,
+        :meth:`plan`; ∞: all). NoRouteError when the destination cannot be reached at all.
         """
         net, eg = self.net, self.edge_graph
         ids = net.edge_ids
@@ -492,13 +510,20 @@ class RoutePlanner:
             raise NoRouteError(f"destination edge {ids[dest]} cannot be reached from origin "
                                f"edge {ids[origin]} through the network's connections")
         start, end = ends.prefix[-1], ends.suffix[0]
-        walks = walk_distances(eg, start, end, avoid=ends.avoid)
+        budget = self.params.alpha * self._length(drivable) if budget_m is None else budget_m
+        limit = math.inf
+        if math.isfinite(budget):  # the trip graph's limit (build_trip_graph), with a margin
+            limit = (abs((budget - ends.fixed_length(eg, self._length)) * (1 + BUDGET_RTOL))
+                     * (1 + 1e-9))
+        walks = walk_distances(eg, start, end, avoid=ends.avoid, limit_m=limit)
         if not walks.reachable:  # only by entering some junction twice
             return None, drivable, PlanStatus.NO_SIMPLE_ROUTE, ends, drivable
         walk = walks.shortest_walk()
         if is_simple(net, walk):
             return walks, ends.route(walk), PlanStatus.OPTIMAL, ends, drivable
         # the shortest walk repeats a junction: search simple routes in growing ellipses
+        if math.isfinite(walks.limit_m):
+            walks = walk_distances(eg, start, end, avoid=ends.avoid)
         walk_len = self._length(walk)
         for factor in (1.1, 1.3, 1.7, 2.5, 4.0, math.inf):
             budget = walk_len * factor if factor < math.inf else float(net.edge_length_m.sum())

@@ -40,7 +40,6 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 from scipy.sparse.csgraph import dijkstra
-from scipy.spatial import cKDTree
 from scipy.special import expit
 
 from planner.errors import InvalidInputError
@@ -303,7 +302,7 @@ class MatchProbabilityModel:
         count = np.zeros(len(junctions))
         for points in (fleet.empty_xy, fleet.drop_xy):
             if len(points):
-                count += cKDTree(points).query_ball_point(xy, r=radius_m, return_length=True)
+                count += _count_within(points, xy, float(radius_m))
         if fleet.partial_routes and self.params.partial_taxi_weight > 0:
             count += self.params.partial_taxi_weight * self._routes_near(
                 fleet.partial_routes, xy, radius_m)
@@ -338,20 +337,12 @@ class MatchProbabilityModel:
         samples, piece_of_sample = _sample_polylines(seg_a, seg_b, seg_piece,
                                                      int(seg_piece[-1]) + 1, spacing)
         route_of_sample = seg_route[new_piece][piece_of_sample]
-        pairs = cKDTree(xy).sparse_distance_matrix(
-            cKDTree(samples), radius_m + spacing / 2, output_type="ndarray")
-        near, inside = _near_and_inside(pairs["i"], route_of_sample[pairs["j"]], pairs["v"],
-                                        len(xy), len(kept), radius_m)
-        pt, rt = np.nonzero(near & ~inside)
-        if len(pt):
-            n_seg = np.array([len(r) for r in kept])
-            first = np.cumsum(n_seg) - n_seg
-            reps = n_seg[rt]
-            starts = np.cumsum(reps) - reps
-            seg = np.repeat(first[rt], reps) + np.arange(reps.sum()) - np.repeat(starts, reps)
-            dist = _point_segment_distance(xy[np.repeat(pt, reps)], seg_a[seg], seg_b[seg])
-            hit = np.minimum.reduceat(dist, starts) <= radius_m
-            inside[pt[hit], rt[hit]] = True
+        near, inside = _near_and_inside(np.ascontiguousarray(xy, dtype=float), samples,
+                                        route_of_sample, len(kept), float(radius_m),
+                                        radius_m + spacing / 2)
+        n_seg = np.array([len(r) for r in kept])
+        _inside_by_segments(np.ascontiguousarray(xy, dtype=float), seg_a, seg_b,
+                            np.cumsum(n_seg) - n_seg, n_seg, near, inside, float(radius_m))
         return inside.sum(axis=1).astype(float)
 
     # -- fcfs competition ------------------------------------------------------------------------
@@ -493,47 +484,111 @@ def edge_log_no_match(p_from: np.ndarray, p_to: np.ndarray, time_s: np.ndarray) 
 
 
 @njit(cache=True)
-def _near_and_inside(point, route, dist, n_points, n_routes, radius) -> tuple[np.ndarray, np.ndarray]:
-    """(point, route) pairs with some sample of the route at ``dist`` from the point: all of
-    them, and those with one within ``radius``."""
-    near = np.zeros((n_points, n_routes), np.bool_)
-    inside = np.zeros((n_points, n_routes), np.bool_)
-    for k in range(len(point)):
-        near[point[k], route[k]] = True
-        if dist[k] <= radius:
-            inside[point[k], route[k]] = True
+def _count_within(points, xy, radius) -> np.ndarray:
+    """How many of ``points`` lie within ``radius`` of each row of ``xy``: the squared
+    distance (dx² + dy², as scipy's k-d tree sums it) ≤ radius², pair by pair."""
+    bound = radius * radius
+    count = np.zeros(len(xy))
+    for i in range(len(xy)):
+        n = 0
+        for k in range(len(points)):
+            dx, dy = xy[i, 0] - points[k, 0], xy[i, 1] - points[k, 1]
+            if dx * dx + dy * dy <= bound:
+                n += 1
+        count[i] = n
+    return count
+
+
+@njit(cache=True)
+def _near_and_inside(xy, samples, route_of_sample, n_routes, radius,
+                     reach) -> tuple[np.ndarray, np.ndarray]:
+    """(point, route) pairs with some sample of the route within ``reach`` of the point: all
+    of them, and those with one within ``radius``. Distances as scipy's k-d tree measures
+    them (the square root of dx² + dy², compared squared with reach²)."""
+    near = np.zeros((len(xy), n_routes), np.bool_)
+    inside = np.zeros((len(xy), n_routes), np.bool_)
+    bound = reach * reach
+    for i in range(len(xy)):
+        for k in range(len(samples)):
+            dx, dy = xy[i, 0] - samples[k, 0], xy[i, 1] - samples[k, 1]
+            d2 = dx * dx + dy * dy
+            if d2 <= bound:
+                near[i, route_of_sample[k]] = True
+                if np.sqrt(d2) <= radius:
+                    inside[i, route_of_sample[k]] = True
     return near, inside
 
 
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    den = np.einsum("ij,ij->i", ab, ab)
-    t = np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0)
-    t = np.clip(t, 0.0, 1.0)
-    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+@njit(cache=True)
+def _inside_by_segments(xy, seg_a, seg_b, route_first, route_segments, near, inside,
+                        radius) -> None:
+    """Mark (point, route) pairs ``near`` but not yet ``inside`` as inside when the point is
+    within ``radius`` of one of the route's segments (route r: segments ``route_first[r]``
+    on, ``route_segments[r]`` of them); the distance to a segment is rounded as numpy's
+    ``einsum`` and ``norm`` round it (projection clipped to the segment)."""
+    for i in range(near.shape[0]):
+        for r in range(near.shape[1]):
+            if not near[i, r] or inside[i, r]:
+                continue
+            for s in range(route_first[r], route_first[r] + route_segments[r]):
+                abx, aby = seg_b[s, 0] - seg_a[s, 0], seg_b[s, 1] - seg_a[s, 1]
+                den = abx * abx + aby * aby
+                t = (((xy[i, 0] - seg_a[s, 0]) * abx + (xy[i, 1] - seg_a[s, 1]) * aby)
+                     / (den if den > 0 else 1.0))
+                t = min(max(t, 0.0), 1.0)
+                dx, dy = xy[i, 0] - (seg_a[s, 0] + t * abx), xy[i, 1] - (seg_a[s, 1] + t * aby)
+                if np.sqrt(dx * dx + dy * dy) <= radius:
+                    inside[i, r] = True
+                    break
 
 
+@njit(cache=True)
 def _sample_polylines(seg_a: np.ndarray, seg_b: np.ndarray, seg_route: np.ndarray,
                       n_routes: int, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Points every ``spacing`` metres along each connected polyline (segments a → b, grouped
-    by polyline in order) and at its end, with the polyline of each point."""
-    seg_len = np.linalg.norm(seg_b - seg_a, axis=1)
-    cum = np.cumsum(seg_len)
-    counts = np.bincount(seg_route, minlength=n_routes)
-    last = np.cumsum(counts) - 1
-    base = cum[last] - np.bincount(seg_route, weights=seg_len, minlength=n_routes)
-    end = cum - base[seg_route]  # each segment's end, in metres along its route
-    total = end[last]
-    n_samples = np.ceil(total / spacing).astype(np.int64) + 1
-    route = np.repeat(np.arange(n_routes), n_samples)
-    k = np.arange(n_samples.sum()) - np.repeat(np.cumsum(n_samples) - n_samples, n_samples)
-    at = np.minimum(k * spacing, total[route])
-    at[np.cumsum(n_samples) - 1] = total  # the end of every route
+    by polyline in order) and at its end, with the polyline of each point. (Each step is
+    rounded as numpy rounds its vectorised form: lengths √(dx² + dy²), running sums from the
+    first segment on.)"""
+    m = len(seg_a)
+    seg_len, end = np.empty(m), np.empty(m)
+    last = np.zeros(n_routes, np.int64)  # each polyline's last segment
+    own = np.zeros(n_routes)  # each polyline's length, summed segment by segment
+    cum = 0.0
+    for s in range(m):
+        dx, dy = seg_b[s, 0] - seg_a[s, 0], seg_b[s, 1] - seg_a[s, 1]
+        seg_len[s] = np.sqrt(dx * dx + dy * dy)
+        cum += seg_len[s]
+        end[s] = cum  # the running sum over all polylines, made relative below
+        own[seg_route[s]] += seg_len[s]
+        last[seg_route[s]] = s
+    base = np.empty(n_routes)
+    for r in range(n_routes):
+        base[r] = end[last[r]] - own[r]
+    for s in range(m):
+        end[s] = end[s] - base[seg_route[s]]  # each segment's end, in metres along its route
+    total = np.empty(n_routes)
+    n_samples = np.empty(n_routes, np.int64)
+    for r in range(n_routes):
+        total[r] = end[last[r]]
+        n_samples[r] = np.int64(np.ceil(total[r] / spacing)) + 1
     span = total.max() + 1.0  # route r's metres live in [r·span, r·span + total_r]
-    seg = np.minimum(np.searchsorted(seg_route * span + end, route * span + at), last[route])
-    start = end[seg] - seg_len[seg]
-    frac = np.clip((at - start) / np.where(seg_len[seg] > 0, seg_len[seg], 1.0), 0.0, 1.0)
-    points = seg_a[seg] + frac[:, None] * (seg_b[seg] - seg_a[seg])
+    keys = np.empty(m)
+    for s in range(m):
+        keys[s] = seg_route[s] * span + end[s]
+    n = n_samples.sum()
+    points, route = np.empty((n, 2)), np.empty(n, np.int64)
+    q = 0
+    for r in range(n_routes):
+        for k in range(n_samples[r]):
+            at = total[r] if k == n_samples[r] - 1 else min(k * spacing, total[r])
+            seg = min(np.searchsorted(keys, r * span + at), last[r])
+            length = seg_len[seg]
+            start = end[seg] - length
+            frac = min(max((at - start) / (length if length > 0 else 1.0), 0.0), 1.0)
+            for c in range(2):
+                points[q, c] = seg_a[seg, c] + frac * (seg_b[seg, c] - seg_a[seg, c])
+            route[q] = r
+            q += 1
     return points, route
 
 
@@ -554,26 +609,26 @@ def _attraction_rows(lam, dist, to_dest, from_dest, from_origin, via_dest, whole
 
     lam, dist: λ and L_s (∞ → 0) from :meth:`MatchProbabilityModel._dense_rates` and
     ``_finite_distance``; to_dest, from_dest: L_s(·, D), L_s(D, ·) over all junctions;
-    from_origin, via_dest: L_s(O, i), L_s(i, D) at ``rows``. A few rows' terms are laid out
-    side by side so that their sums, each still in order, run in parallel."""
+    from_origin, via_dest: L_s(O, i), L_s(i, D) at ``rows``. A row's terms are computed
+    without branches (so that they vectorise), and a few rows are summed side by side (each
+    sum still in order), so that the sums run in parallel."""
     n, k = lam.shape[1], len(rows)
     out = np.empty(k)
-    terms = np.zeros((n, _ATTRACTION_ROWS))
+    terms = np.zeros((_ATTRACTION_ROWS, n))
     for r0 in range(0, k, _ATTRACTION_ROWS):
         b = min(_ATTRACTION_ROWS, k - r0)
         for r in range(b):
             i = rows[r0 + r]
+            lam_i, dist_i, terms_r = lam[i], dist[i], terms[r]
+            l_oi, l_id = from_origin[r0 + r], via_dest[r0 + r]
             for j in range(n):
-                l_p = from_origin[r0 + r] + min(dist[i, j] + to_dest[j],
-                                                via_dest[r0 + r] + from_dest[j])
-                if lam[i, j] > 0 and 0 < l_p < np.inf:
-                    terms[j, r] = lam[i, j] * ((whole + dist[i, j]) / (2.0 * l_p))
-                else:
-                    terms[j, r] = 0.0
-        total = np.zeros(_ATTRACTION_ROWS)
+                l_p = l_oi + min(dist_i[j] + to_dest[j], l_id + from_dest[j])
+                ok = (lam_i[j] > 0) & (0 < l_p) & (l_p < np.inf)
+                terms_r[j] = lam_i[j] * ((whole + dist_i[j]) / (2.0 * l_p)) if ok else 0.0
+        total = np.zeros(_ATTRACTION_ROWS)  # (rows past b, in the last block, are not read)
         for j in range(n):
             for r in range(_ATTRACTION_ROWS):
-                total[r] += terms[j, r]
+                total[r] += terms[r, j]
         out[r0:r0 + b] = total[:b]
     return out
 
