@@ -47,7 +47,7 @@ from cosim.matching import (
     match,
 )
 from cosim.planning import PlanAsk, PlanSettings, RoutePlan, plan_route
-from cosim.records import CsvLog, EdgeSpeedRow, NetworkRow, PlanRow, PositionLog, RequestRow
+from cosim.records import CsvLog, NetworkRow, PlanRow, PositionLog, RequestRow
 from cosim.routing import RoadGraph
 from cosim.scenario import Policy, Scenario
 from cosim.traveltime import TravelTimes
@@ -138,6 +138,14 @@ class _TimesTo:
     next_edge: np.ndarray
     cycle_s: float
     cycle_via: int
+    #: ``seconds`` with the target's own entry ``cycle_s``: from the end of an edge to the end
+    #: of the target, a taxi on the target going round the block
+    to_end_s: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        to_end = self.seconds.copy()
+        to_end[self.target] = self.cycle_s
+        object.__setattr__(self, "to_end_s", to_end)
 
     @classmethod
     def compute(cls, graph: RoadGraph, reverse_time_graph, target: int) -> _TimesTo:
@@ -210,6 +218,7 @@ class Controller:
         self._rev_time = graph.reverse_time_graph(self.tt.edge_time_s)
         self._rev_version = self.tt.version
         self._times_to_cache: dict[int, _TimesTo] = {}
+        self._booked_waiting: dict[int, Waiting] = {}  # matching's view of booked requests
         self._where_now: tuple[np.ndarray, np.ndarray, dict[int, list[int]]] | None = None
         self._last_odometer = np.zeros(0)
         self._km = np.zeros((0, 3))
@@ -307,8 +316,7 @@ class Controller:
         return snap
 
     def _aboard_counts(self) -> np.ndarray:
-        return np.fromiter((len(tx.aboard) for tx in self.taxis), dtype=int,
-                           count=len(self.taxis))
+        return np.array([len(tx.aboard) for tx in self.taxis], dtype=int)
 
     def _account_distance(self, snap: TaxiSnapshot, aboard: np.ndarray) -> None:
         """Distance since the last step, booked to the occupancy the taxi had during it; a taxi
@@ -422,23 +430,36 @@ class Controller:
         return match(pool, self._fleet_view(snap), _Routes(self), params)
 
     def _waiting(self, t: int) -> Waiting:
+        w = self._booked_waiting.get(t)
+        if w is not None:
+            return w
         trip = self.trips[t]
         r = trip.request
-        return Waiting(t, r.time_s, bool(trip.reservation), r.shares, r.origin_edge,
-                       trip.depart_pos_m, r.destination_edge, trip.arrival_pos_m, trip.direct_m)
+        w = Waiting(t, r.time_s, bool(trip.reservation), r.shares, r.origin_edge,
+                    trip.depart_pos_m, r.destination_edge, trip.arrival_pos_m, trip.direct_m)
+        if w.booked:  # nothing of a booked request in the pool changes any more
+            self._booked_waiting[t] = w
+        return w
 
     def _fleet_view(self, snap: TaxiSnapshot) -> Fleet:
         """Where every taxi is (:meth:`_where`), the empty ones in the network and the partial
         ones whose rider shares, with that rider."""
         edges, pos, _ = self._where(snap)
         in_network = snap.in_network.tolist()
-        empty = tuple(k for k, tx in enumerate(self.taxis) if tx.is_empty and in_network[k])
+        trips = self.trips
+        empty = []
         partial = {}
-        for k, tx in enumerate(self.taxis):
-            if tx.is_partial and (a := self.trips[tx.aboard[0]]).request.shares:
-                partial[k] = Rider(a.request.destination_edge, a.arrival_pos_m,
-                                   snap.odometer_m[k] - a.odometer_pickup_m, a.direct_m)
-        return Fleet(edges, pos, snap.brake_gap_m, empty, partial)
+        for k, tx in enumerate(self.taxis):  # TaxiState.is_empty and is_partial, inlined
+            aboard = tx.aboard
+            if not aboard:
+                if not tx.to_pick and in_network[k]:
+                    empty.append(k)
+            elif len(aboard) == 1 and not tx.to_pick and not tx.pooled:
+                a = trips[aboard[0]]
+                if a.request.shares:
+                    partial[k] = Rider(a.request.destination_edge, a.arrival_pos_m,
+                                       snap.odometer_m[k] - a.odometer_pickup_m, a.direct_m)
+        return Fleet(edges, pos, snap.brake_gap_m, tuple(empty), partial)
 
     def _apply_matching(self, decisions: list[Decision], now: float, snap: TaxiSnapshot) -> None:
         """Book and dispatch what matching decided, in its order; the rest stays in the pool."""
@@ -463,6 +484,8 @@ class Controller:
                 gone.add(d.trip)
                 self._pool_with_partial(d, now, snap)
         self.pool = deque(t for t in self.pool if t not in gone)
+        for t in gone:
+            self._booked_waiting.pop(t, None)
 
     def _times_to(self, edge: int) -> _TimesTo:
         """Fastest way from every edge to ``edge`` under the current T̂ (kept until T̂ changes,
@@ -482,13 +505,16 @@ class Controller:
         o = w.origin_edge
         tt = self._times_to(o)
         v = self.tt.edge_speed_mps
-        # a taxi past the pickup point on its edge, or too close to stop there, goes round the
-        # block: cycle time, not 0
-        ahead = (e == o) & (w.pickup_pos_m - pos >= brake_gap_m)
-        to_end = np.where(e == o, tt.cycle_s, tt.seconds[e])
-        back = (self.net.edge_length_m[o] - w.pickup_pos_m) / v[o]
-        return np.where(ahead, (w.pickup_pos_m - pos) / v[o],
-                        (self.net.edge_length_m[e] - pos) / v[e] + to_end - back)
+        length = self.net.edge_length_m
+        back = (length[o] - w.pickup_pos_m) / v[o]
+        # a taxi on the pickup edge past the pickup point, or too close to stop there, goes
+        # round the block (tt.to_end_s): cycle time, not 0
+        via_end = (length[e] - pos) / v[e] + tt.to_end_s[e] - back
+        on_pickup_edge = e == o
+        if not on_pickup_edge.any():
+            return via_end
+        ahead = on_pickup_edge & (w.pickup_pos_m - pos >= brake_gap_m)
+        return np.where(ahead, (w.pickup_pos_m - pos) / v[o], via_end)
 
     def _learn_eta(self, actual_s: float, predicted_s: float) -> None:
         """Fold in one pickup by an empty taxi: the ETA factor becomes actual / predicted time
@@ -624,27 +650,31 @@ class Controller:
     def _fleet_snapshot(self, k_self: int, snap: TaxiSnapshot):
         from planner import FleetSnapshot
 
-        xy = self.net.junction_xy
-        empty, drop, routes = [], [], []
-        empty_k: list[int] = []  # whose (edge, position) the fcfs competition's ETAs start from
-        for k, taxi in enumerate(self.taxis):
-            if k == k_self or not snap.in_network[k]:
-                continue
-            e, _ = self._position(k, snap)
-            if taxi.is_empty:
-                empty.append(xy[self.net.edge_to[e]])
-                empty_k.append(k)
-            elif taxi.is_dropping_last:
-                d = self.trips[taxi.aboard[0]].request.destination_edge
-                drop.append(xy[self.net.edge_from[d]])
-            elif taxi.is_partial and taxi.planned_route:
-                idx = int(snap.route_index[k]) - taxi.planned_route_start
-                idx = min(max(idx, 0), len(taxi.planned_route) - 1)
-                routes.append(np.asarray(taxi.planned_route[idx:], dtype=int))
         edges, pos, _ = self._where(snap)
-        return FleetSnapshot(empty_xy=np.array(empty).reshape(-1, 2),
-                             drop_xy=np.array(drop).reshape(-1, 2), partial_routes=tuple(routes),
-                             empty_edges=edges[empty_k], empty_pos_m=pos[empty_k],
+        in_network = snap.in_network.tolist()
+        route_index = snap.route_index.tolist()
+        empty_k: list[int] = []  # whose (edge, position) the fcfs competition's ETAs start from
+        drop_edges: list[int] = []
+        routes = []
+        for k, taxi in enumerate(self.taxis):  # the TaxiState properties, inlined
+            if k == k_self or not in_network[k]:
+                continue
+            aboard = taxi.aboard
+            if not aboard and not taxi.to_pick:
+                empty_k.append(k)
+            elif len(aboard) == 1 and not taxi.to_pick:
+                if taxi.pooled:  # dropping its last rider
+                    drop_edges.append(self.trips[aboard[0]].request.destination_edge)
+                elif taxi.planned_route:
+                    idx = route_index[k] - taxi.planned_route_start
+                    idx = min(max(idx, 0), len(taxi.planned_route) - 1)
+                    routes.append(np.asarray(taxi.planned_route[idx:], dtype=int))
+        xy = self.net.junction_xy
+        empty_edges = edges[empty_k]
+        return FleetSnapshot(empty_xy=xy[self.net.edge_to[empty_edges]].reshape(-1, 2),
+                             drop_xy=xy[self.net.edge_from[np.array(drop_edges, dtype=int)]]
+                             .reshape(-1, 2), partial_routes=tuple(routes),
+                             empty_edges=empty_edges, empty_pos_m=pos[empty_k],
                              eta_factor=self.eta_factor)
 
     # 5. apply ------------------------------------------------------------------------------
@@ -709,10 +739,10 @@ class Controller:
         """One row of network.csv and the interval's per-edge speeds."""
         n, nv, m = self._interval_n, self._interval_nv, max(self._interval_samples, 1)
         seen = np.flatnonzero(n > 0)
-        self.logs["edge_speeds"].write_many([
-            EdgeSpeedRow(now, e, vm, v)
+        self.logs["edge_speeds"].write_lists(  # EdgeSpeedRow's columns
+            (now, e, vm, v)
             for e, vm, v in zip(self.net.edge_ids[seen].tolist(), (n[seen] / m).tolist(),
-                                (nv[seen] / n[seen]).tolist(), strict=True)])
+                                (nv[seen] / n[seen]).tolist(), strict=True))
         total_n = n.sum()
         km = np.sum([tx.km_by_occupancy for tx in self.taxis], axis=0)
         occ = [sum(1 for tx in self.taxis if len(tx.aboard) == i) for i in (0, 1, 2)]

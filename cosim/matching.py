@@ -159,40 +159,67 @@ def pooling_check(b: Waiting, taxis: list[int], fleet: Fleet, routes: Routes,
                   alpha: float, rule: DetourRule) -> PoolingCheck:
     """For each partial taxi (rider A aboard) and the new request B: the shorter drop-off order,
     both predicted rides and the α checks under ``rule``."""
-    riders = [fleet.partial[k] for k in taxis]
-    da = np.array([r.destination_edge for r in riders], dtype=int)
-    pa = np.array([r.dropoff_pos_m for r in riders])
-    done_a = np.array([r.ridden_m for r in riders])
-    direct_a = np.array([r.direct_m for r in riders])
-    e, pos, gap = fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
-    ob, pb = b.origin_edge, b.pickup_pos_m
-    db, pdb = b.destination_edge, b.dropoff_pos_m
-    # every leg in one call (ride_lengths is element-wise): (from edge, position, to edge,
-    # position, stop gap) per partial taxi, then B's own ride once
-    n = len(taxis)
-    b_origin, b_pickup = np.full(n, ob), np.full(n, pb)
-    b_dest, b_dropoff, no_gap = np.full(n, db), np.full(n, pdb), np.zeros(n)
-    legs = [(e, pos, b_origin, b_pickup, gap),  # the taxi to B's pickup
-            (b_origin, b_pickup, da, pa, no_gap),  # B's pickup to A's drop-off
-            (da, pa, b_dest, b_dropoff, no_gap),  # A's drop-off to B's
-            (b_dest, b_dropoff, da, pa, no_gap)]  # B's drop-off to A's
-    if rule is DetourRule.REMAINING:
-        legs.append((e, pos, da, pa, gap))  # the taxi straight to A's drop-off
-    legs.append((np.array([ob]), np.array([pb]), np.array([db]), np.array([pdb]), np.zeros(1)))
-    rides = routes.ride_lengths(*(np.concatenate(column) for column in zip(*legs, strict=True)))
-    to_b, b_to_da, da_to_db, db_to_da = (rides[i * n:(i + 1) * n] for i in range(4))
-    b_to_db = rides[-1]
-    order_a = b_to_da + da_to_db <= b_to_db + db_to_da
-    rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
-    ride_a = done_a + rest_a
-    ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
-    if rule is DetourRule.REMAINING:
-        bound_a = done_a + alpha * rides[4 * n:5 * n]
-    else:
-        bound_a = alpha * direct_a
-    slack_a = bound_a - ride_a
-    return PoolingCheck(order_a, ride_a, ride_b, bound_a, slack_a, slack_a >= 0,
-                        ride_b <= alpha * b.direct_m)
+    return _PartialTaxis.of(fleet, taxis).check(b, routes, alpha, rule)
+
+
+class _PartialTaxis(NamedTuple):
+    """Partial taxis (in the order given) and their riders A as arrays, built once per
+    matching pass and shrunk as taxis take a second rider."""
+
+    edge: np.ndarray
+    pos_m: np.ndarray
+    brake_gap_m: np.ndarray
+    dest_a: np.ndarray
+    dropoff_a: np.ndarray
+    ridden_a: np.ndarray
+    direct_a: np.ndarray
+
+    @classmethod
+    def of(cls, fleet: Fleet, taxis: list[int]) -> _PartialTaxis:
+        riders = [fleet.partial[k] for k in taxis]
+        return cls(fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis],
+                   np.array([r.destination_edge for r in riders], dtype=int),
+                   np.array([r.dropoff_pos_m for r in riders]),
+                   np.array([r.ridden_m for r in riders]),
+                   np.array([r.direct_m for r in riders]))
+
+    def without(self, i: int) -> _PartialTaxis:
+        return _PartialTaxis(*(np.delete(a, i) for a in self))
+
+    def check(self, b: Waiting, routes: Routes, alpha: float, rule: DetourRule) -> PoolingCheck:
+        """:func:`pooling_check` of request B against these taxis."""
+        da, pa, done_a = self.dest_a, self.dropoff_a, self.ridden_a
+        e, pos, gap = self.edge, self.pos_m, self.brake_gap_m
+        ob, pb = b.origin_edge, b.pickup_pos_m
+        db, pdb = b.destination_edge, b.dropoff_pos_m
+        # every leg in one call (ride_lengths is element-wise): (from edge, position, to edge,
+        # position, stop gap) per partial taxi, then B's own ride once
+        n = len(e)
+        b_origin, b_pickup = np.full(n, ob), np.full(n, pb)
+        b_dest, b_dropoff, no_gap = np.full(n, db), np.full(n, pdb), np.zeros(n)
+        legs = [(e, pos, b_origin, b_pickup, gap),  # the taxi to B's pickup
+                (b_origin, b_pickup, da, pa, no_gap),  # B's pickup to A's drop-off
+                (da, pa, b_dest, b_dropoff, no_gap),  # A's drop-off to B's
+                (b_dest, b_dropoff, da, pa, no_gap)]  # B's drop-off to A's
+        if rule is DetourRule.REMAINING:
+            legs.append((e, pos, da, pa, gap))  # the taxi straight to A's drop-off
+        legs.append((np.array([ob]), np.array([pb]), np.array([db]), np.array([pdb]),
+                     np.zeros(1)))
+        rides = routes.ride_lengths(*(np.concatenate(column)
+                                      for column in zip(*legs, strict=True)))
+        to_b, b_to_da, da_to_db, db_to_da = (rides[i * n:(i + 1) * n] for i in range(4))
+        b_to_db = rides[-1]
+        order_a = b_to_da + da_to_db <= b_to_db + db_to_da
+        rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
+        ride_a = done_a + rest_a
+        ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
+        if rule is DetourRule.REMAINING:
+            bound_a = done_a + alpha * rides[4 * n:5 * n]
+        else:
+            bound_a = alpha * self.direct_a
+        slack_a = bound_a - ride_a
+        return PoolingCheck(order_a, ride_a, ride_b, bound_a, slack_a, slack_a >= 0,
+                            ride_b <= alpha * b.direct_m)
 
 
 def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
@@ -202,6 +229,7 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
     decisions: list[Decision] = []
     empty = list(fleet.empty)
     partial = list(fleet.partial)
+    partial_taxis: _PartialTaxis | None = None  # built when a request first needs it
     for w in pool:
         if params.now_s - w.request_time_s >= params.max_pool_s:
             decisions.append(Cancel(w.trip))
@@ -219,9 +247,10 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
         if not partial:
             decisions.append(PartialChecked(w.trip, None))
             continue
-        etas = routes.etas(w, fleet.edge[partial], fleet.pos_m[partial],
-                           fleet.brake_gap_m[partial])
-        check = pooling_check(w, partial, fleet, routes, params.alpha, params.detour_rule)
+        if partial_taxis is None:
+            partial_taxis = _PartialTaxis.of(fleet, partial)
+        etas = routes.etas(w, partial_taxis.edge, partial_taxis.pos_m, partial_taxis.brake_gap_m)
+        check = partial_taxis.check(w, routes, params.alpha, params.detour_rule)
         decisions.append(PartialChecked(w.trip, PartialStage(
             len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
             float(check.slack_a.max()))))
@@ -232,4 +261,5 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
                                   float(check.ride_a[i]), float(check.ride_b[i]),
                                   float(check.bound_a[i])))
+            partial_taxis = partial_taxis.without(i)
     return decisions

@@ -203,6 +203,7 @@ class PaperWorld:
         self._accumulation = float(scenario.paper_world.background_accumulation)
         self._rng = rng
         self._length = net.edge_length_m.astype(float)
+        self._edge_length = self._length.tolist()  # for the event-by-event moves
         s = net.successors
         self._succ = [s.indices[s.indptr[e]:s.indptr[e + 1]] for e in range(net.n_edges)]
         self._arcs = {(int(a), int(b)) for a, b in zip(net.conn_from, net.conn_to, strict=True)}
@@ -378,47 +379,50 @@ class PaperWorld:
                           else self._length[self._edge[k]])
 
     def _advance(self, k: int, t0: float, t1: float) -> None:
-        """Move taxi k from t0 to t1 event by event (junctions, stops)."""
+        """Move taxi k from t0 to t1 event by event (junctions, stops); on Python floats, the
+        taxi's array entries read once and written back at the end."""
         taxi = self._taxis[k]
         v = self.speed_mps
+        ri = int(self._ri[k])
+        pos, odo = float(self._pos[k]), float(self._odo[k])
         t = max(t0, float(self._busy_until[k]))
         while t <= t1 + _EPS and not taxi.standing:  # events at t1 itself are made in this step
-            edge = taxi.route[self._ri[k]]
-            stop = taxi.stops[0] if taxi.stops and taxi.stops[0].route_index == self._ri[k] \
-                else None
-            target = stop.pos_m if stop is not None else self._length[edge]
+            edge = taxi.route[ri]
+            stops = taxi.stops
+            stop = stops[0] if stops and stops[0].route_index == ri else None
+            target = stop.pos_m if stop is not None else self._edge_length[edge]
             reach = v * (t1 - t)
-            if self._pos[k] + reach < target - _EPS:
-                self._pos[k] += reach
-                self._odo[k] += reach
+            if pos + reach < target - _EPS:
+                pos += reach
+                odo += reach
                 break
-            d = max(target - self._pos[k], 0.0)
-            self._pos[k] = target
-            self._odo[k] += d
+            d = max(target - pos, 0.0)
+            pos = target
+            odo += d
             t += d / v
             if stop is not None:
                 self._serve(k, stop)
-                taxi.stops.pop(0)
+                stops.pop(0)
                 self._busy_until[k] = t + (self._pickup_s if stop.pickup else self._dropoff_s)
-                if not taxi.stops and not self._idle_walk:
+                if not stops and not self._idle_walk:
                     taxi.standing = True
                     self._moving[k] = False
                 break  # a taxi that made a stop stands there for the rest of the step
-            if self._ri[k] + 1 < len(taxi.route):
-                self._ri[k] += 1
-            elif taxi.stops:
+            if ri + 1 < len(taxi.route):
+                ri += 1
+            elif stops:
                 raise PaperWorldError(f"{taxi.id} reached the end of its route with stops ahead")
             elif self._idle_walk:
                 succ = self._succ[edge]
                 taxi.route = [edge, int(succ[self._rng.integers(len(succ))])]
-                self._ri[k] = 1
+                ri = 1
             else:
                 taxi.standing = True
                 self._moving[k] = False
                 break
-            self._edge[k] = taxi.route[self._ri[k]]
-            self._pos[k] = 0.0
-        self._edge[k] = taxi.route[self._ri[k]]
+            pos = 0.0
+        self._pos[k], self._odo[k], self._ri[k] = pos, odo, ri
+        self._edge[k] = taxi.route[ri]
         self._set_limit(k)
 
     def _serve(self, k: int, stop: _Stop) -> None:

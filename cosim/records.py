@@ -6,7 +6,9 @@ Each writer flushes after every row so an interrupted run leaves complete rows o
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from dataclasses import dataclass, fields, is_dataclass
+from operator import attrgetter
 from pathlib import Path
 
 
@@ -125,33 +127,46 @@ class CsvLog:
     def __init__(self, path: Path, columns: list[str]):
         self.path = path
         self.columns = columns
+        self._column_set = frozenset(columns)
         self._file = path.open("w", newline="", encoding="utf-8")
-        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="raise")
-        self._rows = csv.writer(self._file)  # the dialect DictWriter writes with
-        self._fields: tuple[str, ...] | None = None  # of the row dataclass, once seen
-        self._writer.writeheader()
+        self._rows = csv.writer(self._file)  # the dialect csv.DictWriter writes with
+        self._fields: dict[type, Callable] = {}  # a row dataclass's values getter, once checked
+        self._rows.writerow(columns)
         self._file.flush()
 
     def write(self, row) -> None:
         """One row: a dict by column, or a row dataclass (its fields are the columns)."""
-        self._write_rows([row])
+        self._rows.writerow(self._values(row))
         self._file.flush()
 
     def write_many(self, rows) -> None:
-        self._write_rows(rows)
+        self._rows.writerows([self._values(row) for row in rows])
         self._file.flush()
 
-    def _write_rows(self, rows) -> None:
-        for row in rows:
-            if is_dataclass(row):  # its fields are the columns, in order (columns())
-                if self._fields is None:
-                    self._fields = tuple(f.name for f in fields(row))
-                    if list(self._fields) != self.columns:
-                        raise ValueError(f"{type(row).__name__} fields are not the columns "
-                                         f"of {self.path.name}")
-                self._rows.writerow([_fmt(getattr(row, n)) for n in self._fields])
-            else:
-                self._writer.writerow({k: _fmt(v) for k, v in row.items()})
+    def write_lists(self, rows) -> None:
+        """Rows given as values in column order."""
+        fmt = _fmt
+        self._rows.writerows([[fmt(v) for v in row] for row in rows])
+        self._file.flush()
+
+    def _values(self, row) -> list:
+        fmt = _fmt
+        if isinstance(row, dict):
+            extra = row.keys() - self._column_set
+            if extra:  # as csv.DictWriter(extrasaction="raise") refuses them
+                raise ValueError("dict contains fields not in fieldnames: "
+                                 + ", ".join(repr(x) for x in extra))
+            return [fmt(row.get(k, "")) for k in self.columns]
+        getter = self._fields.get(type(row))
+        if getter is None:
+            if not is_dataclass(row):
+                raise TypeError(f"a row is a dict or a row dataclass, not {type(row).__name__}")
+            names = [f.name for f in fields(row)]  # its fields are the columns, in order
+            if names != self.columns:
+                raise ValueError(f"{type(row).__name__} fields are not the columns "
+                                 f"of {self.path.name}")
+            getter = self._fields[type(row)] = attrgetter(*names)
+        return [fmt(v) for v in getter(row)]
 
     def close(self) -> None:
         if not self._file.closed:
@@ -175,11 +190,10 @@ class PositionLog(CsvLog):
         """One row per taxi of ``snap`` (a TaxiSnapshot) with ``taxis`` (the controller's
         TaxiStates, same order)."""
         self._next_s += self.interval_s
-        self.write_many([
-            {"time_s": now, "taxi": tx.id, "x_m": round(float(x), 2), "y_m": round(float(y), 2),
-             "edge": road, "aboard": len(tx.aboard),
-             "state": TAXI_STATES[bool(tx.to_pick) + 2 * bool(tx.aboard)]}
-            for tx, (x, y), road in zip(taxis, snap.xy, snap.road, strict=True)])
+        self.write_lists([
+            (now, tx.id, round(x, 2), round(y, 2), road, len(tx.aboard),
+             TAXI_STATES[bool(tx.to_pick) + 2 * bool(tx.aboard)])
+            for tx, (x, y), road in zip(taxis, snap.xy.tolist(), snap.road, strict=True)])
 
 
 def _fmt(v):
