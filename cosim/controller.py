@@ -26,7 +26,7 @@ One call of :meth:`Controller.step` does, in this order:
 from __future__ import annotations
 
 import logging
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -56,7 +56,8 @@ from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
 
-#: targets whose fastest routes are kept (64 kB each on Shenzhen), the oldest dropped first
+#: targets whose fastest routes are kept (48 kB each on Shenzhen), the least recently used
+#: dropped first
 TIMES_TO_CACHE_SIZE = 512
 
 
@@ -130,33 +131,30 @@ class TaxiState:
 
 @dataclass(frozen=True)
 class _TimesTo:
-    """Fastest routes to one edge: seconds from the end of every edge to the end of the target,
-    the next edge on the way, and the time round the block from the target back to itself."""
+    """Fastest routes to one edge: seconds from the end of every edge to the end of the target
+    (the target's own entry: round the block from its end back to it, ``cycle_s``), the next
+    edge on the way, and the first edge of that way round the block."""
 
     target: int
-    seconds: np.ndarray
+    to_end_s: np.ndarray
     next_edge: np.ndarray
     cycle_s: float
     cycle_via: int
-    #: ``seconds`` with the target's own entry ``cycle_s``: from the end of an edge to the end
-    #: of the target, a taxi on the target going round the block
-    to_end_s: np.ndarray = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        to_end = self.seconds.copy()
-        to_end[self.target] = self.cycle_s
-        object.__setattr__(self, "to_end_s", to_end)
 
     @classmethod
     def compute(cls, graph: RoadGraph, reverse_time_graph, target: int) -> _TimesTo:
         seconds, nxt = graph.times_to(target, reverse_time_graph, with_next=True)
+        nxt = nxt.astype(np.int32)
         succ = graph.net.successors_of(target)
         if len(succ) == 0:
-            return cls(target, seconds, nxt, float("inf"), -1)
-        # the arc target -> s sits at [s, target] of the transposed graph
-        loop = np.array([reverse_time_graph[s, target] for s in succ]) + seconds[succ]
-        i = int(np.argmin(loop))
-        return cls(target, seconds, nxt, float(loop[i]), int(succ[i]))
+            cycle_s, via = float("inf"), -1
+        else:
+            # the arc target -> s sits at [s, target] of the transposed graph
+            loop = np.array([reverse_time_graph[s, target] for s in succ]) + seconds[succ]
+            i = int(np.argmin(loop))
+            cycle_s, via = float(loop[i]), int(succ[i])
+        seconds[target] = cycle_s  # a taxi on the target goes round the block to reach it
+        return cls(target, seconds, nxt, cycle_s, via)
 
     def path_from(self, edge: int, behind: bool = False) -> list[int]:
         """Edges from ``edge`` to the target, both included; ``behind``: the taxi is on the
@@ -217,7 +215,7 @@ class Controller:
         self.tt = TravelTimes(scenario.travel_time, net.edge_length_m, net.edge_speed_mps)
         self._rev_time = graph.reverse_time_graph(self.tt.edge_time_s)
         self._rev_version = self.tt.version
-        self._times_to_cache: dict[int, _TimesTo] = {}
+        self._times_to_cache: OrderedDict[int, _TimesTo] = OrderedDict()
         self._booked_waiting: dict[int, Waiting] = {}  # matching's view of booked requests
         self._where_now: tuple[np.ndarray, np.ndarray, dict[int, list[int]]] | None = None
         self._last_odometer = np.zeros(0)
@@ -492,11 +490,14 @@ class Controller:
         so a request waiting in the pool costs one Dijkstra per travel-time update, not per
         step)."""
         cache = self._times_to_cache
-        if edge not in cache:
-            if len(cache) >= TIMES_TO_CACHE_SIZE:  # T̂ may hold for a whole run (paper world)
-                del cache[next(iter(cache))]
-            cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
-        return cache[edge]
+        found = cache.get(edge)
+        if found is not None:
+            cache.move_to_end(edge)
+            return found
+        if len(cache) >= TIMES_TO_CACHE_SIZE:  # T̂ may hold for a whole run (paper world)
+            cache.popitem(last=False)
+        found = cache[edge] = _TimesTo.compute(self.graph, self._rev_time, edge)
+        return found
 
     def pickup_etas(self, w: Waiting, e: np.ndarray, pos: np.ndarray,
                     brake_gap_m: np.ndarray) -> np.ndarray:
