@@ -254,11 +254,25 @@ class DemandModel:
         return self._table(scenario, rates, "background", vehicles_per_hour=vehicles_per_hour)
 
 
+def _unique_cells(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(ends, axis=0, return_inverse=True)`` of (column, row) pairs; for whole
+    numbers ≥ 0 as a 1-D unique of one key per pair (col · (max row + 1) + row sorts as the
+    pairs do), which is many times faster than unique over rows."""
+    if len(ends) and np.issubdtype(ends.dtype, np.integer) and ends.min() >= 0:
+        span = int(ends[:, 1].max()) + 1
+        if int(ends[:, 0].max()) < np.iinfo(np.int64).max // span:
+            keys, inverse = np.unique(ends[:, 0].astype(np.int64) * span + ends[:, 1],
+                                      return_inverse=True)
+            cells = np.column_stack([keys // span, keys % span]).astype(ends.dtype)
+            return cells, inverse
+    return np.unique(ends, axis=0, return_inverse=True)
+
+
 def od_share(od: pd.DataFrame, snapper: JunctionSnapper,
              grid: GridSpec) -> tuple[sp.csr_matrix, dict]:
     """Junction-pair share of the OD grid's trips inside the network, and a report."""
     ends = np.vstack([od[["SLONCOL", "SLATCOL"]].to_numpy(), od[["ELONCOL", "ELATCOL"]].to_numpy()])
-    cells, inverse = np.unique(ends, axis=0, return_inverse=True)
+    cells, inverse = _unique_cells(ends)
     o_cell, d_cell = np.split(inverse.ravel(), 2)
     weights = cell_weights(cells, snapper, grid)
     on = weights.on_network
