@@ -40,9 +40,10 @@ class RoadGraph:
         probe = self._graph(np.arange(1.0, len(net.conn_from) + 1.0)).T.tocsr()
         self._reverse_layout = ((probe.indices, probe.indptr, probe.data.astype(np.int64) - 1)
                                 if probe.nnz == len(net.conn_from) else None)
-        # all-pairs lengths once per run: 4k edges -> 65 MB as float32, ~2 s
+        # all-pairs lengths once per run: 4k edges -> 65 MB as float32, ~2 s, and as many
+        # for the predecessors that shortest_path() walks
         self.table = DistanceTable(self._length_graph, paths.on_demand(self.n), paths.cache_mb,
-                                   np.float32)
+                                   np.float32, paths=True)
         self.dist_m = self.table if self.table.matrix is None else self.table.matrix
         # shortest way from the end of each edge round the block back to its end
         self.cycle_m = _Cycles(self)

@@ -44,10 +44,11 @@ class DistanceTable:
 
     Indexed like the all-pairs matrix it replaces: ``t[a, b]``, ``t[a]``, ``t[a, cols]``,
     ``t[:, b]``, ``t[rows, b]`` and, element-wise, ``t[rows, cols]``; values in ``dtype``
-    (the matrix is computed in float64 and cast, as are the rows)."""
+    (the matrix is computed in float64 and cast, as are the rows). ``paths``: a matrix also
+    keeps every source's predecessors, for :meth:`path` without a Dijkstra each."""
 
     def __init__(self, graph: sp.csr_matrix, on_demand: bool, cache_mb: float = 256.0,
-                 dtype=np.float64):
+                 dtype=np.float64, paths: bool = False):
         self.graph = graph
         self.n = self.graph.shape[0]
         self.on_demand = on_demand
@@ -57,8 +58,18 @@ class DistanceTable:
         self._cached_bytes = 0
         self._reverse: sp.csr_matrix | None = None
         self._arc_keys: tuple[np.ndarray, np.ndarray] | None = None
-        self.matrix: np.ndarray | None = (
-            None if on_demand else dijkstra(self.graph, directed=True).astype(self.dtype))
+        self.matrix: np.ndarray | None = None
+        # with ``paths``, the all-pairs predecessors too (n² int32): the one Dijkstra per source
+        # that path() would run, made at once (its rows are those calls' predecessors)
+        self._pred_matrix: np.ndarray | None = None
+        if not on_demand:
+            if paths:
+                matrix, pred = dijkstra(self.graph, directed=True, return_predecessors=True)
+                self._pred_matrix = pred.astype(np.int32, copy=False)
+                self._pred_matrix.flags.writeable = False
+            else:
+                matrix = dijkstra(self.graph, directed=True)
+            self.matrix = matrix.astype(self.dtype)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -93,6 +104,8 @@ class DistanceTable:
         """The shortest-path tree from ``a``: each node's predecessor (-9999 at ``a`` and where
         unreachable), as ``dijkstra(..., return_predecessors=True)`` gives it."""
         a = int(a)
+        if self._pred_matrix is not None:
+            return self._pred_matrix[a]
         return self._cached(("pred", a), lambda: (dijkstra(
             self.graph, directed=True, indices=a, return_predecessors=True)[1].astype(np.int32),))[0]
 
