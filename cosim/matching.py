@@ -159,12 +159,12 @@ def pooling_check(b: Waiting, taxis: list[int], fleet: Fleet, routes: Routes,
                   alpha: float, rule: DetourRule) -> PoolingCheck:
     """For each partial taxi (rider A aboard) and the new request B: the shorter drop-off order,
     both predicted rides and the α checks under ``rule``."""
-    return _PartialTaxis.of(fleet, taxis).check(b, routes, alpha, rule)
+    return PoolingCheck(*(a[0] for a in _PartialTaxis.of(fleet, taxis).check_many(
+        [b], routes, alpha, rule)))
 
 
 class _PartialTaxis(NamedTuple):
-    """Partial taxis (in the order given) and their riders A as arrays, built once per
-    matching pass and shrunk as taxis take a second rider."""
+    """Partial taxis (in the order given) and their riders A as arrays."""
 
     edge: np.ndarray
     pos_m: np.ndarray
@@ -183,43 +183,47 @@ class _PartialTaxis(NamedTuple):
                    np.array([r.ridden_m for r in riders]),
                    np.array([r.direct_m for r in riders]))
 
-    def without(self, i: int) -> _PartialTaxis:
-        return _PartialTaxis(*(np.delete(a, i) for a in self))
-
-    def check(self, b: Waiting, routes: Routes, alpha: float, rule: DetourRule) -> PoolingCheck:
-        """:func:`pooling_check` of request B against these taxis."""
-        da, pa, done_a = self.dest_a, self.dropoff_a, self.ridden_a
-        e, pos, gap = self.edge, self.pos_m, self.brake_gap_m
-        ob, pb = b.origin_edge, b.pickup_pos_m
-        db, pdb = b.destination_edge, b.dropoff_pos_m
+    def check_many(self, bs: Sequence[Waiting], routes: Routes, alpha: float,
+                   rule: DetourRule) -> PoolingCheck:
+        """:func:`pooling_check` of each request B of ``bs`` against these taxis: arrays of
+        shape (len(bs), taxis), each element computed as for B alone."""
+        m, n = len(bs), len(self.edge)
+        ob = np.array([b.origin_edge for b in bs], dtype=int)
+        pb = np.array([b.pickup_pos_m for b in bs], dtype=float)
+        db = np.array([b.destination_edge for b in bs], dtype=int)
+        pdb = np.array([b.dropoff_pos_m for b in bs], dtype=float)
+        direct_b = np.array([b.direct_m for b in bs], dtype=float)
         # every leg in one call (ride_lengths is element-wise): (from edge, position, to edge,
-        # position, stop gap) per partial taxi, then B's own ride once
-        n = len(e)
-        b_origin, b_pickup = np.full(n, ob), np.full(n, pb)
-        b_dest, b_dropoff, no_gap = np.full(n, db), np.full(n, pdb), np.zeros(n)
+        # position, stop gap) for each (B, taxi) pair, row by row, then each B's own ride
+        b_origin, b_pickup = np.repeat(ob, n), np.repeat(pb, n)
+        b_dest, b_dropoff = np.repeat(db, n), np.repeat(pdb, n)
+        e, pos, gap = np.tile(self.edge, m), np.tile(self.pos_m, m), np.tile(self.brake_gap_m, m)
+        da, pa, no_gap = np.tile(self.dest_a, m), np.tile(self.dropoff_a, m), np.zeros(m * n)
         legs = [(e, pos, b_origin, b_pickup, gap),  # the taxi to B's pickup
                 (b_origin, b_pickup, da, pa, no_gap),  # B's pickup to A's drop-off
                 (da, pa, b_dest, b_dropoff, no_gap),  # A's drop-off to B's
                 (b_dest, b_dropoff, da, pa, no_gap)]  # B's drop-off to A's
-        if rule is DetourRule.REMAINING:
-            legs.append((e, pos, da, pa, gap))  # the taxi straight to A's drop-off
-        legs.append((np.array([ob]), np.array([pb]), np.array([db]), np.array([pdb]),
-                     np.zeros(1)))
+        if rule is DetourRule.REMAINING:  # the taxi straight to A's drop-off
+            legs.append((self.edge, self.pos_m, self.dest_a, self.dropoff_a, self.brake_gap_m))
+        legs.append((ob, pb, db, pdb, np.zeros(m)))
         rides = routes.ride_lengths(*(np.concatenate(column)
                                       for column in zip(*legs, strict=True)))
-        to_b, b_to_da, da_to_db, db_to_da = (rides[i * n:(i + 1) * n] for i in range(4))
-        b_to_db = rides[-1]
+        k = m * n
+        to_b, b_to_da, da_to_db, db_to_da = (rides[i * k:(i + 1) * k].reshape(m, n)
+                                             for i in range(4))
+        b_to_db = rides[len(rides) - m:, None]
+        done_a = self.ridden_a
         order_a = b_to_da + da_to_db <= b_to_db + db_to_da
         rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
         ride_a = done_a + rest_a
         ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
         if rule is DetourRule.REMAINING:
-            bound_a = done_a + alpha * rides[4 * n:5 * n]
+            bound_a = np.broadcast_to(done_a + alpha * rides[4 * k:4 * k + n], (m, n))
         else:
-            bound_a = alpha * self.direct_a
+            bound_a = np.broadcast_to(alpha * self.direct_a, (m, n))
         slack_a = bound_a - ride_a
         return PoolingCheck(order_a, ride_a, ride_b, bound_a, slack_a, slack_a >= 0,
-                            ride_b <= alpha * b.direct_m)
+                            ride_b <= (alpha * direct_b)[:, None])
 
 
 def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
@@ -229,8 +233,13 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
     decisions: list[Decision] = []
     empty = list(fleet.empty)
     partial = list(fleet.partial)
-    partial_taxis: _PartialTaxis | None = None  # built when a request first needs it
-    for w in pool:
+    # the pooling checks of the requests that may reach the partial-taxi stage, made in one
+    # batch when the first one does: row by pool position, a column per partial taxi of the
+    # pass (``columns``: those not yet taken, in the order of ``partial``)
+    checks: PoolingCheck | None = None
+    row_of: dict[int, int] = {}
+    columns = list(range(len(partial)))
+    for at, w in enumerate(pool):
         if params.now_s - w.request_time_s >= params.max_pool_s:
             decisions.append(Cancel(w.trip))
             continue
@@ -247,10 +256,15 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
         if not partial:
             decisions.append(PartialChecked(w.trip, None))
             continue
-        if partial_taxis is None:
-            partial_taxis = _PartialTaxis.of(fleet, partial)
-        etas = routes.etas(w, partial_taxis.edge, partial_taxis.pos_m, partial_taxis.brake_gap_m)
-        check = partial_taxis.check(w, routes, params.alpha, params.detour_rule)
+        if checks is None:
+            later = [j for j in range(at, len(pool)) if pool[j].booked and pool[j].shares
+                     and params.now_s - pool[j].request_time_s < params.max_pool_s]
+            row_of = {j: r for r, j in enumerate(later)}
+            checks = _PartialTaxis.of(fleet, partial).check_many(
+                [pool[j] for j in later], routes, params.alpha, params.detour_rule)
+        check = PoolingCheck(*(a[row_of[at], columns] for a in checks))
+        etas = routes.etas(w, fleet.edge[partial], fleet.pos_m[partial],
+                           fleet.brake_gap_m[partial])
         decisions.append(PartialChecked(w.trip, PartialStage(
             len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
             float(check.slack_a.max()))))
@@ -261,5 +275,5 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
                                   float(check.ride_a[i]), float(check.ride_b[i]),
                                   float(check.bound_a[i])))
-            partial_taxis = partial_taxis.without(i)
+            columns.pop(i)
     return decisions
