@@ -239,6 +239,9 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
     checks: PoolingCheck | None = None
     row_of: dict[int, int] = {}
     columns = list(range(len(partial)))
+    # where the empty and the partial taxis are, kept aligned with ``empty`` and ``partial``
+    at_empty = _places(fleet, empty)
+    at_partial = _places(fleet, partial)
     for at, w in enumerate(pool):
         if params.now_s - w.request_time_s >= params.max_pool_s:
             decisions.append(Cancel(w.trip))
@@ -246,10 +249,11 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
         if not w.booked:
             continue
         if empty:
-            etas = routes.etas(w, fleet.edge[empty], fleet.pos_m[empty], fleet.brake_gap_m[empty])
+            etas = routes.etas(w, *at_empty)
             i = int(np.argmin(etas))
             if etas[i] * params.eta_factor <= params.max_wait_s:
                 decisions.append(AssignEmpty(w.trip, empty.pop(i), float(etas[i])))
+                at_empty = tuple(np.delete(a, i) for a in at_empty)
                 continue
         if not (w.shares and params.pooling):
             continue
@@ -263,8 +267,7 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             checks = _PartialTaxis.of(fleet, partial).check_many(
                 [pool[j] for j in later], routes, params.alpha, params.detour_rule)
         check = PoolingCheck(*(a[row_of[at], columns] for a in checks))
-        etas = routes.etas(w, fleet.edge[partial], fleet.pos_m[partial],
-                           fleet.brake_gap_m[partial])
+        etas = routes.etas(w, *at_partial)
         decisions.append(PartialChecked(w.trip, PartialStage(
             len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
             float(check.slack_a.max()))))
@@ -276,4 +279,10 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
                                   float(check.ride_a[i]), float(check.ride_b[i]),
                                   float(check.bound_a[i])))
             columns.pop(i)
+            at_partial = tuple(np.delete(a, i) for a in at_partial)
     return decisions
+
+
+def _places(fleet: Fleet, taxis: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge, position and braking gap of ``taxis``."""
+    return fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
