@@ -253,7 +253,7 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             i = int(np.argmin(etas))
             if etas[i] * params.eta_factor <= params.max_wait_s:
                 decisions.append(AssignEmpty(w.trip, empty.pop(i), float(etas[i])))
-                at_empty = tuple(np.delete(a, i) for a in at_empty)
+                at_empty = _without(at_empty, i)
                 continue
         if not (w.shares and params.pooling):
             continue
@@ -279,10 +279,17 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
                                   float(check.ride_a[i]), float(check.ride_b[i]),
                                   float(check.bound_a[i])))
             columns.pop(i)
-            at_partial = tuple(np.delete(a, i) for a in at_partial)
+            at_partial = _without(at_partial, i)
     return decisions
 
 
 def _places(fleet: Fleet, taxis: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Edge, position and braking gap of ``taxis``."""
     return fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
+
+
+def _without(places: tuple[np.ndarray, np.ndarray, np.ndarray],
+             i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``places`` without the i-th taxi."""
+    edge, pos, gap = places
+    return np.delete(edge, i), np.delete(pos, i), np.delete(gap, i)
