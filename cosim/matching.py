@@ -159,40 +159,71 @@ def pooling_check(b: Waiting, taxis: list[int], fleet: Fleet, routes: Routes,
                   alpha: float, rule: DetourRule) -> PoolingCheck:
     """For each partial taxi (rider A aboard) and the new request B: the shorter drop-off order,
     both predicted rides and the α checks under ``rule``."""
-    riders = [fleet.partial[k] for k in taxis]
-    da = np.array([r.destination_edge for r in riders], dtype=int)
-    pa = np.array([r.dropoff_pos_m for r in riders])
-    done_a = np.array([r.ridden_m for r in riders])
-    direct_a = np.array([r.direct_m for r in riders])
-    e, pos, gap = fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
-    ob, pb = b.origin_edge, b.pickup_pos_m
-    db, pdb = b.destination_edge, b.dropoff_pos_m
-    # every leg in one call (ride_lengths is element-wise): (from edge, position, to edge,
-    # position, stop gap) per partial taxi, then B's own ride once
-    n = len(taxis)
-    b_origin, b_pickup = np.full(n, ob), np.full(n, pb)
-    b_dest, b_dropoff, no_gap = np.full(n, db), np.full(n, pdb), np.zeros(n)
-    legs = [(e, pos, b_origin, b_pickup, gap),  # the taxi to B's pickup
-            (b_origin, b_pickup, da, pa, no_gap),  # B's pickup to A's drop-off
-            (da, pa, b_dest, b_dropoff, no_gap),  # A's drop-off to B's
-            (b_dest, b_dropoff, da, pa, no_gap)]  # B's drop-off to A's
-    if rule is DetourRule.REMAINING:
-        legs.append((e, pos, da, pa, gap))  # the taxi straight to A's drop-off
-    legs.append((np.array([ob]), np.array([pb]), np.array([db]), np.array([pdb]), np.zeros(1)))
-    rides = routes.ride_lengths(*(np.concatenate(column) for column in zip(*legs, strict=True)))
-    to_b, b_to_da, da_to_db, db_to_da = (rides[i * n:(i + 1) * n] for i in range(4))
-    b_to_db = rides[-1]
-    order_a = b_to_da + da_to_db <= b_to_db + db_to_da
-    rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
-    ride_a = done_a + rest_a
-    ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
-    if rule is DetourRule.REMAINING:
-        bound_a = done_a + alpha * rides[4 * n:5 * n]
-    else:
-        bound_a = alpha * direct_a
-    slack_a = bound_a - ride_a
-    return PoolingCheck(order_a, ride_a, ride_b, bound_a, slack_a, slack_a >= 0,
-                        ride_b <= alpha * b.direct_m)
+    return PoolingCheck(*(a[0] for a in _PartialTaxis.of(fleet, taxis).check_many(
+        [b], routes, alpha, rule)))
+
+
+class _PartialTaxis(NamedTuple):
+    """Partial taxis (in the order given) and their riders A as arrays."""
+
+    edge: np.ndarray
+    pos_m: np.ndarray
+    brake_gap_m: np.ndarray
+    dest_a: np.ndarray
+    dropoff_a: np.ndarray
+    ridden_a: np.ndarray
+    direct_a: np.ndarray
+
+    @classmethod
+    def of(cls, fleet: Fleet, taxis: list[int]) -> _PartialTaxis:
+        riders = [fleet.partial[k] for k in taxis]
+        return cls(fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis],
+                   np.array([r.destination_edge for r in riders], dtype=int),
+                   np.array([r.dropoff_pos_m for r in riders]),
+                   np.array([r.ridden_m for r in riders]),
+                   np.array([r.direct_m for r in riders]))
+
+    def check_many(self, bs: Sequence[Waiting], routes: Routes, alpha: float,
+                   rule: DetourRule) -> PoolingCheck:
+        """:func:`pooling_check` of each request B of ``bs`` against these taxis: arrays of
+        shape (len(bs), taxis), each element computed as for B alone."""
+        m, n = len(bs), len(self.edge)
+        ob = np.array([b.origin_edge for b in bs], dtype=int)
+        pb = np.array([b.pickup_pos_m for b in bs], dtype=float)
+        db = np.array([b.destination_edge for b in bs], dtype=int)
+        pdb = np.array([b.dropoff_pos_m for b in bs], dtype=float)
+        direct_b = np.array([b.direct_m for b in bs], dtype=float)
+        # every leg in one call (ride_lengths is element-wise): (from edge, position, to edge,
+        # position, stop gap) for each (B, taxi) pair, row by row, then each B's own ride
+        b_origin, b_pickup = np.repeat(ob, n), np.repeat(pb, n)
+        b_dest, b_dropoff = np.repeat(db, n), np.repeat(pdb, n)
+        e, pos, gap = np.tile(self.edge, m), np.tile(self.pos_m, m), np.tile(self.brake_gap_m, m)
+        da, pa, no_gap = np.tile(self.dest_a, m), np.tile(self.dropoff_a, m), np.zeros(m * n)
+        legs = [(e, pos, b_origin, b_pickup, gap),  # the taxi to B's pickup
+                (b_origin, b_pickup, da, pa, no_gap),  # B's pickup to A's drop-off
+                (da, pa, b_dest, b_dropoff, no_gap),  # A's drop-off to B's
+                (b_dest, b_dropoff, da, pa, no_gap)]  # B's drop-off to A's
+        if rule is DetourRule.REMAINING:  # the taxi straight to A's drop-off
+            legs.append((self.edge, self.pos_m, self.dest_a, self.dropoff_a, self.brake_gap_m))
+        legs.append((ob, pb, db, pdb, np.zeros(m)))
+        rides = routes.ride_lengths(*(np.concatenate(column)
+                                      for column in zip(*legs, strict=True)))
+        k = m * n
+        to_b, b_to_da, da_to_db, db_to_da = (rides[i * k:(i + 1) * k].reshape(m, n)
+                                             for i in range(4))
+        b_to_db = rides[len(rides) - m:, None]
+        done_a = self.ridden_a
+        order_a = b_to_da + da_to_db <= b_to_db + db_to_da
+        rest_a = np.where(order_a, to_b + b_to_da, to_b + b_to_db + db_to_da)
+        ride_a = done_a + rest_a
+        ride_b = np.where(order_a, b_to_da + da_to_db, b_to_db)
+        if rule is DetourRule.REMAINING:
+            bound_a = np.broadcast_to(done_a + alpha * rides[4 * k:4 * k + n], (m, n))
+        else:
+            bound_a = np.broadcast_to(alpha * self.direct_a, (m, n))
+        slack_a = bound_a - ride_a
+        return PoolingCheck(order_a, ride_a, ride_b, bound_a, slack_a, slack_a >= 0,
+                            ride_b <= (alpha * direct_b)[:, None])
 
 
 def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
@@ -202,26 +233,41 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
     decisions: list[Decision] = []
     empty = list(fleet.empty)
     partial = list(fleet.partial)
-    for w in pool:
+    # the pooling checks of the requests that may reach the partial-taxi stage, made in one
+    # batch when the first one does: row by pool position, a column per partial taxi of the
+    # pass (``columns``: those not yet taken, in the order of ``partial``)
+    checks: PoolingCheck | None = None
+    row_of: dict[int, int] = {}
+    columns = list(range(len(partial)))
+    # where the empty and the partial taxis are, kept aligned with ``empty`` and ``partial``
+    at_empty = _places(fleet, empty)
+    at_partial = _places(fleet, partial)
+    for at, w in enumerate(pool):
         if params.now_s - w.request_time_s >= params.max_pool_s:
             decisions.append(Cancel(w.trip))
             continue
         if not w.booked:
             continue
         if empty:
-            etas = routes.etas(w, fleet.edge[empty], fleet.pos_m[empty], fleet.brake_gap_m[empty])
+            etas = routes.etas(w, *at_empty)
             i = int(np.argmin(etas))
             if etas[i] * params.eta_factor <= params.max_wait_s:
                 decisions.append(AssignEmpty(w.trip, empty.pop(i), float(etas[i])))
+                at_empty = _without(at_empty, i)
                 continue
         if not (w.shares and params.pooling):
             continue
         if not partial:
             decisions.append(PartialChecked(w.trip, None))
             continue
-        etas = routes.etas(w, fleet.edge[partial], fleet.pos_m[partial],
-                           fleet.brake_gap_m[partial])
-        check = pooling_check(w, partial, fleet, routes, params.alpha, params.detour_rule)
+        if checks is None:
+            later = [j for j in range(at, len(pool)) if pool[j].booked and pool[j].shares
+                     and params.now_s - pool[j].request_time_s < params.max_pool_s]
+            row_of = {j: r for r, j in enumerate(later)}
+            checks = _PartialTaxis.of(fleet, partial).check_many(
+                [pool[j] for j in later], routes, params.alpha, params.detour_rule)
+        check = PoolingCheck(*(a[row_of[at], columns] for a in checks))
+        etas = routes.etas(w, *at_partial)
         decisions.append(PartialChecked(w.trip, PartialStage(
             len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
             float(check.slack_a.max()))))
@@ -232,4 +278,18 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
                                   float(check.ride_a[i]), float(check.ride_b[i]),
                                   float(check.bound_a[i])))
+            columns.pop(i)
+            at_partial = _without(at_partial, i)
     return decisions
+
+
+def _places(fleet: Fleet, taxis: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge, position and braking gap of ``taxis``."""
+    return fleet.edge[taxis], fleet.pos_m[taxis], fleet.brake_gap_m[taxis]
+
+
+def _without(places: tuple[np.ndarray, np.ndarray, np.ndarray],
+             i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``places`` without the i-th taxi."""
+    edge, pos, gap = places
+    return np.delete(edge, i), np.delete(pos, i), np.delete(gap, i)
