@@ -49,7 +49,7 @@ from cosim.matching import (
 from cosim.planning import PlanAsk, PlanSettings, RoutePlan, plan_route
 from cosim.records import CsvLog, NetworkRow, PlanRow, PositionLog, RequestRow
 from cosim.routing import RoadGraph
-from cosim.scenario import Policy, Scenario
+from cosim.scenario import MatchOrder, Policy, Scenario
 from cosim.traveltime import TravelTimes
 from cosim.world import TaxiSnapshot, World
 from sumo_net.network import Network
@@ -423,7 +423,7 @@ class Controller:
         m = self.s.matching
         params = MatchParams(now, m.max_wait_s, m.max_pool_s, m.alpha, m.detour_rule,
                              self.s.policy is not Policy.NOSHARE and self.s.fleet.capacity >= 2,
-                             self.eta_factor)
+                             self.eta_factor, m.order is MatchOrder.POOL_FIRST)
         pool = [self._waiting(t) for t in self.pool]
         return match(pool, self._fleet_view(snap), _Routes(self), params)
 

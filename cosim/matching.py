@@ -6,12 +6,15 @@ taxi (by ETA on T̂, scaled by the learnt ETA factor) takes it if within T_w; el
 request shares and the policy pools, the nearest partially occupied taxi for which both riders
 stay within α in the shorter drop-off order (``matching.detour_rule``: rider A's whole ride ≤ α ×
 A's direct distance, or A's ride from here ≤ α × A's shortest distance from here; B's ride ≤ α ×
-B's direct distance); else it waits. It reads no world: the controller builds the snapshot and
-applies the decisions (:meth:`cosim.controller.Controller.step`).
+B's direct distance); else it waits. With ``matching.order = "pool-first"`` (beyond the paper)
+a sharing request tries that partial-taxi stage first, taking the nearest feasible partial taxi
+if it is within T_w, and only then the empty taxis. It reads no world: the controller builds the
+snapshot and applies the decisions (:meth:`cosim.controller.Controller.step`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
@@ -67,6 +70,9 @@ class MatchParams:
     detour_rule: DetourRule
     pooling: bool  #: the policy pools and taxis seat two
     eta_factor: float = 1.0  #: scales the ETAs on T̂ (learnt from the fleet's pickups)
+    #: ``matching.order = "pool-first"``: a sharing request tries the partial taxis (within
+    #: T_w) before the empty ones
+    pool_first: bool = False
 
 
 class Routes(Protocol):
@@ -242,24 +248,14 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
     # where the empty and the partial taxis are, kept aligned with ``empty`` and ``partial``
     at_empty = _places(fleet, empty)
     at_partial = _places(fleet, partial)
-    for at, w in enumerate(pool):
-        if params.now_s - w.request_time_s >= params.max_pool_s:
-            decisions.append(Cancel(w.trip))
-            continue
-        if not w.booked:
-            continue
-        if empty:
-            etas = routes.etas(w, *at_empty)
-            i = int(np.argmin(etas))
-            if etas[i] * params.eta_factor <= params.max_wait_s:
-                decisions.append(AssignEmpty(w.trip, empty.pop(i), float(etas[i])))
-                at_empty = _without(at_empty, i)
-                continue
-        if not (w.shares and params.pooling):
-            continue
+
+    def pool_with_partial(at: int, w: Waiting, max_eta_s: float) -> bool:
+        """The partial-taxi stage: the nearest partial taxi (ETA on T̂ × the ETA factor ≤
+        ``max_eta_s``) for which both riders stay within α takes ``w``."""
+        nonlocal checks, row_of, at_partial
         if not partial:
             decisions.append(PartialChecked(w.trip, None))
-            continue
+            return False
         if checks is None:
             later = [j for j in range(at, len(pool)) if pool[j].booked and pool[j].shares
                      and params.now_s - pool[j].request_time_s < params.max_pool_s]
@@ -273,13 +269,36 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             float(check.slack_a.max()))))
         by_eta = np.argsort(etas)
         feasible = by_eta[check.ok[by_eta]]
-        if len(feasible):
-            i = int(feasible[0])
-            decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
-                                  float(check.ride_a[i]), float(check.ride_b[i]),
-                                  float(check.bound_a[i])))
-            columns.pop(i)
-            at_partial = _without(at_partial, i)
+        if not len(feasible):
+            return False
+        i = int(feasible[0])
+        if etas[i] * params.eta_factor > max_eta_s:
+            return False
+        decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
+                              float(check.ride_a[i]), float(check.ride_b[i]),
+                              float(check.bound_a[i])))
+        columns.pop(i)
+        at_partial = _without(at_partial, i)
+        return True
+
+    for at, w in enumerate(pool):
+        if params.now_s - w.request_time_s >= params.max_pool_s:
+            decisions.append(Cancel(w.trip))
+            continue
+        if not w.booked:
+            continue
+        pools = w.shares and params.pooling
+        if pools and params.pool_first and pool_with_partial(at, w, params.max_wait_s):
+            continue
+        if empty:
+            etas = routes.etas(w, *at_empty)
+            i = int(np.argmin(etas))
+            if etas[i] * params.eta_factor <= params.max_wait_s:
+                decisions.append(AssignEmpty(w.trip, empty.pop(i), float(etas[i])))
+                at_empty = _without(at_empty, i)
+                continue
+        if pools and not params.pool_first:
+            pool_with_partial(at, w, math.inf)  # the paper's stage: no bound on the ETA
     return decisions
 
 

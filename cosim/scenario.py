@@ -77,6 +77,13 @@ class DetourRule(StrEnum):
     REMAINING = "remaining"  #: A's ride from here ≤ α × A's shortest distance from here
 
 
+class MatchOrder(StrEnum):
+    """Which taxis a sharing request tries first (``matching.order``)."""
+
+    EMPTY_FIRST = "empty-first"  #: the paper's FCFS: an empty taxi within T_w, else a partial one
+    POOL_FIRST = "pool-first"  #: beyond the paper: a partial taxi within T_w, else an empty one
+
+
 class WorldKind(StrEnum):
     """What moves the taxis (see :mod:`cosim.world` and :mod:`cosim.paper_world`)."""
 
@@ -153,6 +160,7 @@ class MatchingSettings:
     max_pool_s: float = 60.0  #: T_m: a request unmatched for this long cancels
     ride_tolerance_m: float = 100.0  #: slack in the end-of-run check ride ≤ α × direct
     detour_rule: DetourRule = DetourRule.CUMULATIVE  #: see :class:`DetourRule`
+    order: MatchOrder = MatchOrder.EMPTY_FIRST  #: see :class:`MatchOrder`
     #: ETAs scaled by actual / predicted time of the last N pickups by empty taxis (0: off)
     eta_learning_pickups: int = 50
 
@@ -272,7 +280,8 @@ class Scenario:
         Settings a policy never reads are left out too, so that grid points differing only in
         them are one run: ``planner.*`` for ``shortest`` and ``noshare``, the
         ``proposed-aware`` fields (:data:`AWARE_FIELDS`) for ``proposed``, and
-        ``matching.detour_rule`` for ``noshare`` (which never pools). ``outputs`` (which SUMO
+        ``matching.detour_rule`` and ``matching.order`` for ``noshare`` (which never pools;
+        ``order`` is left out at its default, empty-first, too). ``outputs`` (which SUMO
         files are written) and ``routing`` (how distances are stored, not what they are) are
         left out; ``trips_columns`` unless a trip CSV is replayed,
         ``demand.persons_file`` and ``demand.min_ride_m`` when unset, and ``sumo_dispatch``
@@ -298,6 +307,8 @@ class Scenario:
             d["matching"].pop("detour_rule", None)
         if self.matching.detour_rule is DetourRule.CUMULATIVE:
             d["matching"].pop("detour_rule", None)
+        if self.matching.order is MatchOrder.EMPTY_FIRST or self.policy is Policy.NOSHARE:
+            del d["matching"]["order"]
         if "planner" in d and self.planner.budget_factor == self.matching.alpha:
             del d["planner"]["budget_factor"]
         if "planner" in d and self.planner.competition_radius_factor == 1.0:

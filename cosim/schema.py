@@ -9,7 +9,8 @@ from enum import StrEnum
 #: Scenario fields added after published runs were made, with the value those runs ran at (the
 #: field's default, tested equal to cosim.scenario's): the analysis fills them in, so an older run
 #: groups with newer runs at the default and apart from runs that set the field.
-ADDED_FIELD_DEFAULTS: dict[str, float] = {"demand.min_ride_m": 0.0}
+ADDED_FIELD_DEFAULTS: dict[str, float | str] = {"demand.min_ride_m": 0.0,
+                                                "matching.order": "empty-first"}
 
 #: Columns each record must have (a subset of what cosim writes; extra columns are fine).
 COLUMNS = {

@@ -159,3 +159,42 @@ def test_noshare_and_non_sharing_requests_never_pool():
     assert match([b], f, Street(), params(pooling=False)) == []
     assert match([request(1, 100.0, 500.0, shares=False)], f, Street(), params()) == []
     assert any(isinstance(d, Pool) for d in match([b], f, Street(), params()))
+
+
+def test_pool_first_tries_the_partial_taxis_within_max_wait_before_the_empty_ones():
+    # taxi 0 at x = 0 carries A to 1000 (direct 1000 m); empty taxi 1 waits at the pickup x = 100
+    f = fleet([0.0, 100.0], empty=[1], partial={0: rider(1000.0, 1000.0)})
+    b = request(1, 100.0, 500.0)  # feasible for taxi 0 (B first: A rides 1000 m), 10 s away
+    assert match([b], f, Street(), params()) == [AssignEmpty(1, 1, pytest.approx(0.0))]
+    [checked, pooled] = match([b], f, Street(), params(pool_first=True))
+    assert checked == PartialChecked(1, PartialStage(1, 0, 0, pytest.approx(200.0)))
+    assert (pooled.trip, pooled.taxi, pooled.eta_s) == (1, 0, pytest.approx(10.0))
+    # the partial taxi 10 s away is beyond T_w = 9 s: the empty taxi takes the request
+    got = match([b], f, Street(), params(pool_first=True, max_wait_s=9.0))
+    assert got == [checked, AssignEmpty(1, 1, pytest.approx(0.0))]
+    # an infeasible pooling falls back to the empty taxi; with none, the request waits
+    far = request(1, 100.0, -400.0)  # A would ride 2000 m > 1.2 · 1000
+    assert isinstance(match([far], f, Street(), params(pool_first=True))[-1], AssignEmpty)
+    alone = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0)})
+    got = match([far], alone, Street(), params(pool_first=True))
+    assert got == [PartialChecked(1, PartialStage(1, 1, 0, pytest.approx(-800.0)))]
+    # requests that do not share, and noshare, never see the partial stage first
+    assert match([request(1, 100.0, 500.0, shares=False)], f, Street(),
+                 params(pool_first=True)) == [AssignEmpty(1, 1, pytest.approx(0.0))]
+    assert match([b], f, Street(), params(pool_first=True, pooling=False)) == \
+        [AssignEmpty(1, 1, pytest.approx(0.0))]
+
+
+def test_the_match_order_names_its_runs_only_where_it_can_matter():
+    from cosim.scenario import ScenarioError, load_scenario
+
+    def run_id(*sets):
+        return load_scenario(None, list(sets)).run_id()
+
+    assert run_id("policy=proposed") == "shenzhen-proposed-s1-28ab137d6a"  # default ids kept
+    assert run_id("policy=proposed", "matching.order=empty-first") == run_id("policy=proposed")
+    assert run_id("policy=proposed", "matching.order=pool-first") != run_id("policy=proposed")
+    assert run_id("policy=noshare", "matching.order=pool-first") == run_id("policy=noshare")
+    with pytest.raises(ScenarioError, match="matching.order = 'first': expected one of "
+                                            "empty-first, pool-first"):
+        load_scenario(None, ["matching.order=first"])
