@@ -269,6 +269,14 @@ class Scenario:
                     key == "competition_spread_s" and self.planner.competition == "paper"):
                 del planner[key]
 
+    def _drop_default_matching(self, matching: dict) -> None:
+        """The pooling rules at their defaults keep the ids as they were; noshare never pools."""
+        noshare = self.policy is Policy.NOSHARE
+        if noshare or self.matching.detour_rule is DetourRule.CUMULATIVE:
+            del matching["detour_rule"]
+        if noshare or self.matching.order is MatchOrder.EMPTY_FIRST:
+            del matching["order"]
+
     def run_id(self) -> str:
         """Short stable hash of the resolved scenario. The settings of a world the run does not
         use are left out of it, and so is ``world`` itself when it is ``sumo``: runs of the SUMO
@@ -303,12 +311,7 @@ class Scenario:
         elif self.policy is Policy.PROPOSED:  # proposed ids stay what they were
             for key in AWARE_FIELDS:
                 del d["planner"][key]
-        if self.policy is Policy.NOSHARE:
-            d["matching"].pop("detour_rule", None)
-        if self.matching.detour_rule is DetourRule.CUMULATIVE:
-            d["matching"].pop("detour_rule", None)
-        if self.matching.order is MatchOrder.EMPTY_FIRST or self.policy is Policy.NOSHARE:
-            del d["matching"]["order"]
+        self._drop_default_matching(d["matching"])
         if "planner" in d and self.planner.budget_factor == self.matching.alpha:
             del d["planner"]["budget_factor"]
         if "planner" in d and self.planner.competition_radius_factor == 1.0:
