@@ -447,16 +447,13 @@ class Controller:
         trips = self.trips
         empty = []
         partial = {}
-        for k, tx in enumerate(self.taxis):  # TaxiState.is_empty and is_partial, inlined
-            aboard = tx.aboard
-            if not aboard:
-                if not tx.to_pick and in_network[k]:
+        for k, tx in enumerate(self.taxis):
+            if tx.is_empty:
+                if in_network[k]:
                     empty.append(k)
-            elif len(aboard) == 1 and not tx.to_pick and not tx.pooled:
-                a = trips[aboard[0]]
-                if a.request.shares:
-                    partial[k] = Rider(a.request.destination_edge, a.arrival_pos_m,
-                                       snap.odometer_m[k] - a.odometer_pickup_m, a.direct_m)
+            elif tx.is_partial and (a := trips[tx.aboard[0]]).request.shares:
+                partial[k] = Rider(a.request.destination_edge, a.arrival_pos_m,
+                                   snap.odometer_m[k] - a.odometer_pickup_m, a.direct_m)
         return Fleet(edges, pos, snap.brake_gap_m, tuple(empty), partial)
 
     def _apply_matching(self, decisions: list[Decision], now: float, snap: TaxiSnapshot) -> None:
@@ -657,19 +654,17 @@ class Controller:
         empty_k: list[int] = []  # whose (edge, position) the fcfs competition's ETAs start from
         drop_edges: list[int] = []
         routes = []
-        for k, taxi in enumerate(self.taxis):  # the TaxiState properties, inlined
+        for k, taxi in enumerate(self.taxis):
             if k == k_self or not in_network[k]:
                 continue
-            aboard = taxi.aboard
-            if not aboard and not taxi.to_pick:
+            if taxi.is_empty:
                 empty_k.append(k)
-            elif len(aboard) == 1 and not taxi.to_pick:
-                if taxi.pooled:  # dropping its last rider
-                    drop_edges.append(self.trips[aboard[0]].request.destination_edge)
-                elif taxi.planned_route:
-                    idx = route_index[k] - taxi.planned_route_start
-                    idx = min(max(idx, 0), len(taxi.planned_route) - 1)
-                    routes.append(np.asarray(taxi.planned_route[idx:], dtype=int))
+            elif taxi.is_dropping_last:
+                drop_edges.append(self.trips[taxi.aboard[0]].request.destination_edge)
+            elif taxi.is_partial and taxi.planned_route:
+                idx = route_index[k] - taxi.planned_route_start
+                idx = min(max(idx, 0), len(taxi.planned_route) - 1)
+                routes.append(np.asarray(taxi.planned_route[idx:], dtype=int))
         xy = self.net.junction_xy
         empty_edges = edges[empty_k]
         return FleetSnapshot(empty_xy=xy[self.net.edge_to[empty_edges]].reshape(-1, 2),
