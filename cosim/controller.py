@@ -212,7 +212,8 @@ class Controller:
         self.pool: deque[int] = deque()
         self.taxis: list[TaxiState] = []
         self.counters = StepCounters()
-        self.tt = TravelTimes(scenario.travel_time, net.edge_length_m, net.edge_speed_mps)
+        self.tt = TravelTimes(scenario.travel_time, net.edge_length_m, net.edge_speed_mps,
+                              world.uniform_speed_mps)
         self._rev_time = graph.reverse_time_graph(self.tt.edge_time_s)
         self._rev_version = self.tt.version
         self._times_to_cache: OrderedDict[int, _TimesTo] = OrderedDict()

@@ -262,7 +262,8 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             row_of = {j: r for r, j in enumerate(later)}
             checks = _PartialTaxis.of(fleet, partial).check_many(
                 [pool[j] for j in later], routes, params.alpha, params.detour_rule)
-        check = PoolingCheck(*(a[row_of[at], columns] for a in checks))
+        row, cols = row_of[at], np.array(columns, dtype=np.intp)
+        check = PoolingCheck(*(a[row][cols] for a in checks))
         etas = routes.etas(w, *at_partial)
         decisions.append(PartialChecked(w.trip, PartialStage(
             len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),

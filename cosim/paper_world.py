@@ -12,7 +12,8 @@
   background_accumulation`` (``paper_world.speed = "mfd"``), or ``paper_world.fixed_speed_mps``
   (``"fixed"``). No background vehicle is simulated; the taxis never leave the network, so the
   accumulation and ``v`` are constant over a run. Every edge's speed in the network is ``v``, so
-  the controller's T̂ = ω / v in both travel-time modes and its ETAs are exact (to the step:
+  the controller's T̂ = ω / v in both travel-time modes (to the bit: the world tells the
+  controller its speed, ``uniform_speed_mps``) and its ETAs are exact (to the step:
   a taxi that reaches a stop stands there for the rest of that step; reservations show one
   step after the request, as in SUMO).
 - **Stops at junctions**: a rider waits at the start of the pick-up edge (its origin junction)
@@ -195,6 +196,7 @@ class PaperWorld:
         self.net = net
         self.graph = graph
         self.speed_mps = paper_speed_mps(scenario)
+        self.uniform_speed_mps: float | None = self.speed_mps
         self._dt = float(scenario.step_length_s)
         self._idle_walk = scenario.fleet.idle == "randomCircling"
         self._capacity = scenario.fleet.capacity

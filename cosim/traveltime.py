@@ -9,6 +9,10 @@ weighted over the same window), so a congested network makes unobserved edges sl
 ``mfd``: one network speed v^t = v_free · max(v_min / v_free, 1 − n / n_jam) of the current
 accumulation n (vehicles in the network), T̂ = ω / v^t, as the paper does. Its parameters are
 fitted from SUMO's own output (:func:`analysis.mfd.fit_mfd`, ``python -m cosim fit-mfd``).
+
+A world in which every vehicle moves at one speed v (the paper world, ``uniform_speed_mps``)
+measures v on every edge; ``measured`` then gives T̂ = ω / v exactly, not the same up to the
+rounding of the running means, so T̂ and what the controller computes from it hold for the run.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ class TravelTimes:
     """Current T̂ per edge (s) and network speed v^t (m/s) under the scenario's mode."""
 
     def __init__(self, settings: TravelTimeSettings, length_m: np.ndarray,
-                 speed_limit_mps: np.ndarray):
+                 speed_limit_mps: np.ndarray, uniform_speed_mps: float | None = None):
         self.settings = settings
+        self.uniform_speed_mps = uniform_speed_mps
         self.length_m = length_m
         self.limit = speed_limit_mps
         self._speed_sum = np.zeros(len(length_m))  # Σ decayed n·v
@@ -61,6 +66,9 @@ class TravelTimes:
             v = self.mfd_speed(accumulation)
             self.network_speed_mps = v
             speed = np.full(len(self.length_m), v)
+        elif self.uniform_speed_mps is not None:
+            self.network_speed_mps = self.uniform_speed_mps
+            speed = np.full(len(self.length_m), self.uniform_speed_mps)
         else:
             self.network_speed_mps = space_mean
             speed = np.maximum(np.where(seen, measured, self.limit * ratio), 0.5)

@@ -127,12 +127,15 @@ class World(Protocol):
       whether a stop was lost. After its last stop a taxi is idle again.
     - **Traffic.** ``sample_edges()``: vehicles on each edge (in network order) and their mean
       speed in the last step; ``vehicles_in_network()`` the accumulation the MFD reads;
-      ``teleports`` the vehicles SUMO teleported so far (0 where nothing teleports).
+      ``teleports`` the vehicles SUMO teleported so far (0 where nothing teleports);
+      ``uniform_speed_mps``: the one speed every vehicle moves at, where there is one (the
+      paper world; None in SUMO).
     - **Stop positions.** ``pickup_fraction`` / ``dropoff_fraction``: where on its pick-up
       (drop-off) edge a rider waits (alights), as a fraction of the edge's length.
     """
 
     teleports: int
+    uniform_speed_mps: float | None
     pickup_fraction: float
     dropoff_fraction: float
 
@@ -233,6 +236,7 @@ class SumoWorld:
     module and the binary differ)."""
 
     pickup_fraction = 0.5  # mid-edge kerbside stops
+    uniform_speed_mps: float | None = None  # traffic sets each vehicle's speed
     dropoff_fraction = 0.5
 
     def __init__(self, command: list[str], edge_ids: list[str], gui: bool = False):

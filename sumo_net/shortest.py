@@ -15,18 +15,26 @@ what is asked for instead:
   path is unique (checked on every pair of Shenzhen's edge and junction graphs,
   tests/test_bignet.py); where two paths tie, either sum is a shortest distance.
 
-Both are cached together (least recently used out first) up to ``cache_mb``.
+Both are cached together (least recently used out first) up to ``cache_mb``. An all-pairs
+matrix of a graph of more than ``CACHED_ABOVE_NODES`` nodes is kept on disk
+(:mod:`sumo_net.cache`, keyed by the graph's arcs and weights) and mapped by later runs.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+import scipy
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
+from sumo_net import cache
+
+#: all-pairs matrices of larger graphs are kept on disk (Shenzhen's 4,026 edges: 2 s to compute)
+CACHED_ABOVE_NODES = 1000
 
 @dataclass(frozen=True)
 class PathSettings:
@@ -63,13 +71,33 @@ class DistanceTable:
         # that path() would run, made at once (its rows are those calls' predecessors)
         self._pred_matrix: np.ndarray | None = None
         if not on_demand:
+            self._all_pairs(paths)
+
+    def _all_pairs(self, paths: bool) -> None:
+        kept = self.n > CACHED_ABOVE_NODES
+        names = ("matrix", "pred") if paths else ("matrix",)
+        if kept:
+            g = self.graph
+            entry = cache.key(g.shape, g.indptr, g.indices, g.data, self.dtype.str, paths,
+                              Path(__file__), scipy.__version__)
+            found = cache.load("all-pairs", entry, names, mmap=True)
+            if found is not None:
+                self.matrix = found["matrix"]
+                self._pred_matrix = found.get("pred")
+                return
+        if paths:
+            matrix, pred = dijkstra(self.graph, directed=True, return_predecessors=True)
+            self._pred_matrix = pred.astype(np.int32, copy=False)
+            self._pred_matrix.flags.writeable = False
+        else:
+            matrix = dijkstra(self.graph, directed=True)
+        self.matrix = matrix.astype(self.dtype)
+        self.matrix.flags.writeable = False
+        if kept:
+            arrays = {"matrix": self.matrix}
             if paths:
-                matrix, pred = dijkstra(self.graph, directed=True, return_predecessors=True)
-                self._pred_matrix = pred.astype(np.int32, copy=False)
-                self._pred_matrix.flags.writeable = False
-            else:
-                matrix = dijkstra(self.graph, directed=True)
-            self.matrix = matrix.astype(self.dtype)
+                arrays["pred"] = self._pred_matrix
+            cache.save("all-pairs", entry, arrays)
 
     @property
     def shape(self) -> tuple[int, int]:

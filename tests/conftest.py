@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 from pathlib import Path
 
@@ -11,6 +12,21 @@ import pytest
 import scipy.io
 
 from sumo_net.data import data_dir
+
+
+@pytest.fixture(scope="session", autouse=True)
+def session_cache(tmp_path_factory):
+    """Products kept between runs (sumo_net/cache.py) go to a folder of this session's: tests
+    never read what an earlier session or a user's runs kept."""
+    from sumo_net.cache import CACHE_DIR_ENV
+
+    before = os.environ.get(CACHE_DIR_ENV)
+    os.environ[CACHE_DIR_ENV] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if before is None:
+        os.environ.pop(CACHE_DIR_ENV, None)
+    else:
+        os.environ[CACHE_DIR_ENV] = before
 
 
 def write_provenance(directory: Path, names: list[str]) -> None:

@@ -34,6 +34,7 @@ from cosim.demand.records import (
     read_trip_records,
 )
 from cosim.demand.spatial import JunctionSnapper, cell_weights
+from sumo_net import cache
 from sumo_net.data import data_dir, read_provenance, verified_file
 from sumo_net.network import Network
 from sumo_net.shortest import DistanceTable, PathSettings
@@ -47,6 +48,13 @@ DEFAULT_CONFIG = DemandConfig()
 SPREADING = ("a grid cell's trips are spread evenly over the junctions inside it; a cell with "
              "no junction goes to the junction nearest its centre if within max_snap_m, "
              "else it is off the network")
+
+
+# what a kept demand model is computed by: a change to any of them is a new cache key
+_MODEL_SOURCES = tuple(Path(__file__).resolve().parent / name
+                       for name in ("rates.py", "records.py", "spatial.py", "config.py"))
+_MODEL_ARRAYS = ("junction_ids", "share_data", "share_indices", "share_indptr", "pickup_s",
+                 "provenance")
 
 
 def _canonical(share) -> sp.csr_matrix:
@@ -315,10 +323,35 @@ def _file_provenance(directory: Path, names: tuple[str, ...]) -> list[dict]:
 
 def estimate_demand(net: Network, data: Path | None = None,
                     config: DemandConfig = DEFAULT_CONFIG) -> DemandModel:
-    """The demand model from ``taxi-price.csv`` and ``taxi_od_grid.csv`` (checked by sha256)."""
+    """The demand model from ``taxi-price.csv`` and ``taxi_od_grid.csv`` (checked by sha256),
+    kept on disk (:mod:`sumo_net.cache`) for the next run on the same data, network and
+    configuration."""
     directory = data_dir(data)
     trips_path = verified_file(TRIPS_FILE, directory)
     od_path = verified_file(OD_GRID_FILE, directory)
+    entry = cache.key(trips_path, od_path, net.junction_ids, net.junction_xy, net.proj_params,
+                      tuple(net.offset_m), repr(config.filters), repr(config.grid),
+                      *_MODEL_SOURCES, str(directory), net.source)
+    found = cache.load("demand-model", entry, _MODEL_ARRAYS)
+    if found is not None and np.array_equal(found["junction_ids"], net.junction_ids.astype(str)):
+        provenance = json.loads(str(found["provenance"]))
+        share = sp.csr_matrix((np.array(found["share_data"]), np.array(found["share_indices"]),
+                               np.array(found["share_indptr"])),
+                              shape=(net.n_junctions, net.n_junctions))
+        report = provenance["trip_records"]
+        log.info("demand: %d of %d trip records kept, %d OD pairs (kept from an earlier run)",
+                 report["trips_kept"], report["trips_read"], provenance["od_grid"]["od_pairs"])
+        return DemandModel(net.junction_ids, share, np.array(found["pickup_s"]), provenance)
+    model = _estimate(net, directory, trips_path, od_path, config)
+    cache.save("demand-model", entry, {
+        "junction_ids": net.junction_ids.astype(str), "share_data": model.share.data,
+        "share_indices": model.share.indices, "share_indptr": model.share.indptr,
+        "pickup_s": model.profile_pickup_s, "provenance": np.array(json.dumps(model.provenance))})
+    return model
+
+
+def _estimate(net: Network, directory: Path, trips_path: Path, od_path: Path,
+              config: DemandConfig) -> DemandModel:
     snapper = JunctionSnapper(net, config.filters.max_snap_m)
     profile, _kept, trip_report = clean_trips(read_trip_records(trips_path), config.filters,
                                               snapper)
@@ -337,6 +370,8 @@ def estimate_demand(net: Network, data: Path | None = None,
         "trip_records": trip_report.to_dict(),
         "od_grid": grid_report,
     }
+    # as JSON reads it back from the cache (lists, not tuples), so both ways give the same model
+    provenance = json.loads(json.dumps(provenance))
     return DemandModel(net.junction_ids, share, profile.pickup_s.to_numpy(), provenance)
 
 
