@@ -72,6 +72,8 @@ lint: $(STAMP)
 	$(PY) -m ruff check sumo_net cosim planner analysis tests
 	$(PY) -m mypy
 
+# Build products and caches only: runs/ holds results (hours of simulation) and is never deleted
+# here; remove a study's folder yourself when you mean to.
 clean:
-	rm -rf build runs .pytest_cache .ruff_cache
+	rm -rf build .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -not -path './$(VENV)/*' -exec rm -rf {} +

@@ -504,6 +504,20 @@ def test_network_build_never_empties_a_foreign_folder(world, capsys):
     assert snapshot(world) == before
 
 
+def test_make_clean_keeps_the_runs(tmp_path):
+    """`make clean` used to delete runs/ with the build: hours of studies in one command."""
+    import shutil
+
+    root = Path(__file__).resolve().parent.parent
+    shutil.copy(root / "Makefile", tmp_path / "Makefile")
+    for path in ("runs/study/run1/summary.json", "build/cache/x.npy", "cosim/__pycache__/a.pyc"):
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text("x")
+    subprocess.run(["make", "clean"], cwd=tmp_path, check=True, capture_output=True)
+    assert (tmp_path / "runs/study/run1/summary.json").read_text() == "x"
+    assert not (tmp_path / "build").exists() and not (tmp_path / "cosim/__pycache__").exists()
+
+
 def test_rebuild_replaces_only_the_builds_own_files(tiny_data, tmp_path, capsys):
     out = tmp_path / "net"
     assert call(sumo_net_main, ["build", "--data-dir", tiny_data, "--out", out], capsys)[0] == 0
