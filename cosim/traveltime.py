@@ -68,7 +68,7 @@ class TravelTimes:
             speed = np.full(len(self.length_m), v)
         elif self.uniform_speed_mps is not None:
             self.network_speed_mps = self.uniform_speed_mps
-            speed = np.full(len(self.length_m), self.uniform_speed_mps)
+            speed = np.full(len(self.length_m), max(self.uniform_speed_mps, 0.5))
         else:
             self.network_speed_mps = space_mean
             speed = np.maximum(np.where(seen, measured, self.limit * ratio), 0.5)

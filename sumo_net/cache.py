@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +78,7 @@ def load(kind: str, entry: str, names: tuple[str, ...], mmap: bool = False
     try:
         arrays = {n: np.load(p, mmap_mode="r" if mmap else None, allow_pickle=False)
                   for n, p in zip(names, paths, strict=True)}
-    except (OSError, ValueError) as exc:  # truncated by a full disk, say: compute it again
+    except Exception as exc:  # empty or truncated (a full disk, a crash): compute it again
         log.warning("cache entry %s-%s unreadable (%s); computing it again", kind, entry, exc)
         return None
     for a in arrays.values():
@@ -94,10 +95,16 @@ def save(kind: str, entry: str, arrays: dict[str, np.ndarray]) -> None:
     try:
         paths[0].parent.mkdir(parents=True, exist_ok=True)
         for a, path in zip(arrays.values(), paths, strict=True):
-            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-            with open(tmp, "wb") as fh:
-                np.save(fh, np.asarray(a), allow_pickle=False)
-            os.replace(tmp, path)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+            try:
+                with os.fdopen(fd, "wb") as fh:
+                    np.save(fh, np.asarray(a), allow_pickle=False)
+                    fh.flush()
+                    os.fsync(fh.fileno())  # whole on disk before it takes the name
+                os.replace(tmp, path)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
     except OSError as exc:
         log.warning("could not keep %s-%s in %s (%s); it is computed again next time",
                     kind, entry, paths[0].parent, exc)

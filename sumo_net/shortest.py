@@ -78,7 +78,7 @@ class DistanceTable:
         names = ("matrix", "pred") if paths else ("matrix",)
         if kept:
             g = self.graph
-            entry = cache.key(g.shape, g.indptr, g.indices, g.data, self.dtype.str, paths,
+            entry = cache.key(g.format, g.shape, g.indptr, g.indices, g.data, self.dtype.str, paths,
                               Path(__file__), scipy.__version__)
             found = cache.load("all-pairs", entry, names, mmap=True)
             if found is not None:

@@ -78,10 +78,12 @@ def test_off_keeps_nothing_and_a_damaged_entry_is_computed_again(cache_dir, monk
     monkeypatch.setenv(cache.CACHE_DIR_ENV, str(cache_dir))
     DistanceTable(g, on_demand=False)
     (entry,) = cache_dir.glob("all-pairs-*.matrix.npy")
-    entry.write_bytes(entry.read_bytes()[:100])  # a disk that filled up mid-write
-    again = DistanceTable(g, on_demand=False)
-    assert np.array_equal(again.matrix, expect)
-    assert np.array_equal(np.load(entry), expect)  # and kept whole again
+    for damage in (entry.read_bytes()[:100], b""):  # a disk that filled up, a crash mid-write
+        entry.write_bytes(damage)
+        again = DistanceTable(g, on_demand=False)
+        assert np.array_equal(again.matrix, expect)
+        assert np.array_equal(np.load(entry), expect)  # and kept whole again
+    assert [p.name for p in cache_dir.iterdir()] == [entry.name]  # no temporary file left
 
 
 def test_small_graphs_are_not_kept(cache_dir):
@@ -90,13 +92,20 @@ def test_small_graphs_are_not_kept(cache_dir):
 
 
 @pytest.mark.shenzhen
-def test_a_kept_demand_model_is_the_estimated_one(shenzhen_build, shenzhen_data, cache_dir):
-    from cosim.demand import estimate_demand
+def test_a_kept_demand_model_is_the_estimated_one(shenzhen_build, shenzhen_data, cache_dir,
+                                                  monkeypatch):
+    from cosim.demand import estimate_demand, rates
     from sumo_net.network import load_network
 
     net = load_network(shenzhen_build)
     fresh = estimate_demand(net, shenzhen_data)
     assert list(cache_dir.glob("demand-model-*"))
+    estimate = rates._estimate
+
+    def not_again(*args):
+        raise AssertionError("estimated again: the kept model was not used")
+
+    monkeypatch.setattr(rates, "_estimate", not_again)
     kept = estimate_demand(net, shenzhen_data)
     assert kept.share is not fresh.share
     assert np.array_equal(kept.junction_ids, fresh.junction_ids)
@@ -111,6 +120,15 @@ def test_a_kept_demand_model_is_the_estimated_one(shenzhen_build, shenzhen_data,
     a, b = kept.rates(scen), fresh.rates(scen)
     assert np.array_equal(a.slot_rate_per_s, b.slot_rate_per_s)
     assert np.array_equal(a.share.data, b.share.data)
+    # a damaged entry is estimated again, and another data folder is another entry
+    (prov,) = cache_dir.glob("demand-model-*.provenance.npy")
+    np.save(prov, np.array("{not json"))
+    calls = []
+    monkeypatch.setattr(rates, "_estimate", lambda *a: calls.append(a) or estimate(*a))
+    again = estimate_demand(net, shenzhen_data)
+    assert len(calls) == 1 and again.provenance == fresh.provenance
+    estimate_demand(net, shenzhen_data)
+    assert len(calls) == 1  # kept whole again
 
 
 def test_uniform_speed_gives_exactly_length_over_v_and_no_new_version():
@@ -125,5 +143,7 @@ def test_uniform_speed_gives_exactly_length_over_v_and_no_new_version():
             t.update(10.0 * k, n, np.where(n > 0, v, 0.0), accumulation=2000.0)
     assert np.array_equal(tt.edge_time_s, length / v)
     assert tt.network_speed_mps == v and tt.version == 0
-    # measured as running means, the same speeds come out as v only up to rounding
+    # measured as running means, the same speeds come out as v only up to rounding, and T̂
+    # changes in its last bits sample after sample (what the paper world used to do)
     assert np.allclose(noisy.edge_time_s, length / v, rtol=1e-12)
+    assert noisy.version > 10

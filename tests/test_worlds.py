@@ -206,6 +206,13 @@ def test_contract_same_requests_same_decisions(grid_net, tmp_path, world):
         < t["A"].dropoff_time_s
     assert t["A"].shared and t["B"].shared
     assert ctl.counters.refused_routes == 0
+    # T̂: the paper world's one speed to the bit, for the whole run; SUMO's measured
+    if world == "paper":
+        assert ctl.tt.uniform_speed_mps == paper_speed_mps(sc)
+        assert np.array_equal(ctl.tt.edge_time_s, net.edge_length_m / paper_speed_mps(sc))
+        assert ctl.tt.version == 0
+    else:
+        assert ctl.tt.uniform_speed_mps is None and ctl.tt.version > 0
     ctl.finish()
     assert run_checks(ctl, sc) == {}
     close_run(ctl, tmp_path / "run", "complete", {})

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import scipy
 import scipy.sparse as sp
 
 from cosim.demand.config import (
@@ -51,8 +52,10 @@ SPREADING = ("a grid cell's trips are spread evenly over the junctions inside it
 
 
 # what a kept demand model is computed by: a change to any of them is a new cache key
-_MODEL_SOURCES = tuple(Path(__file__).resolve().parent / name
-                       for name in ("rates.py", "records.py", "spatial.py", "config.py"))
+_MODEL_SOURCES = (*(Path(__file__).resolve().parent / name
+                    for name in ("rates.py", "records.py", "spatial.py", "config.py")),
+                  *(Path(__file__).resolve().parents[2] / "sumo_net" / name
+                    for name in ("network.py", "data.py")))
 _MODEL_ARRAYS = ("junction_ids", "share_data", "share_indices", "share_indptr", "pickup_s",
                  "provenance")
 
@@ -329,25 +332,43 @@ def estimate_demand(net: Network, data: Path | None = None,
     directory = data_dir(data)
     trips_path = verified_file(TRIPS_FILE, directory)
     od_path = verified_file(OD_GRID_FILE, directory)
-    entry = cache.key(trips_path, od_path, net.junction_ids, net.junction_xy, net.proj_params,
-                      tuple(net.offset_m), repr(config.filters), repr(config.grid),
-                      *_MODEL_SOURCES, str(directory), net.source)
+    entry = cache.key(trips_path, od_path, directory / "PROVENANCE.md", net.junction_ids,
+                      net.junction_xy, net.proj_params, tuple(net.offset_m),
+                      repr(config.filters), repr(config.grid), *_MODEL_SOURCES, _library_versions(),
+                      str(directory), net.source)
     found = cache.load("demand-model", entry, _MODEL_ARRAYS)
-    if found is not None and np.array_equal(found["junction_ids"], net.junction_ids.astype(str)):
-        provenance = json.loads(str(found["provenance"]))
-        share = sp.csr_matrix((np.array(found["share_data"]), np.array(found["share_indices"]),
-                               np.array(found["share_indptr"])),
-                              shape=(net.n_junctions, net.n_junctions))
-        report = provenance["trip_records"]
-        log.info("demand: %d of %d trip records kept, %d OD pairs (kept from an earlier run)",
-                 report["trips_kept"], report["trips_read"], provenance["od_grid"]["od_pairs"])
-        return DemandModel(net.junction_ids, share, np.array(found["pickup_s"]), provenance)
+    if found is not None:
+        try:
+            return _kept_model(net, found)
+        except Exception as exc:  # a damaged entry: estimate again (and keep it whole)
+            log.warning("kept demand model %s unreadable (%s); estimating it again", entry, exc)
     model = _estimate(net, directory, trips_path, od_path, config)
     cache.save("demand-model", entry, {
         "junction_ids": net.junction_ids.astype(str), "share_data": model.share.data,
         "share_indices": model.share.indices, "share_indptr": model.share.indptr,
         "pickup_s": model.profile_pickup_s, "provenance": np.array(json.dumps(model.provenance))})
     return model
+
+
+def _kept_model(net: Network, found: dict[str, np.ndarray]) -> DemandModel:
+    if not np.array_equal(found["junction_ids"], net.junction_ids.astype(str)):
+        raise ValueError("its junctions are not the network's")
+    provenance = json.loads(str(found["provenance"]))
+    share = sp.csr_matrix((np.array(found["share_data"]), np.array(found["share_indices"]),
+                           np.array(found["share_indptr"])),
+                          shape=(net.n_junctions, net.n_junctions))
+    report = provenance["trip_records"]
+    log.info("demand: %d of %d trip records kept, %d OD pairs (kept from an earlier run)",
+             report["trips_kept"], report["trips_read"], provenance["od_grid"]["od_pairs"])
+    return DemandModel(net.junction_ids, share, np.array(found["pickup_s"]), provenance)
+
+
+def _library_versions() -> tuple[str, ...]:
+    """The libraries the estimate runs on (projection included)."""
+    import pyproj
+
+    return (np.__version__, pd.__version__, scipy.__version__, pyproj.__version__,
+            pyproj.proj_version_str)
 
 
 def _estimate(net: Network, directory: Path, trips_path: Path, od_path: Path,
