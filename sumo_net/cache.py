@@ -5,8 +5,9 @@ Each product is a few ``.npy`` arrays named by a key: the sha256 of everything i
 from (the arrays and settings it is a function of, and the source of the code that computes it),
 so a changed input or a changed function is a different key, never a stale hit. The folder is
 ``build/cache/`` (or ``$RIDEPOOL_CACHE_DIR``; ``off`` keeps nothing); it may be deleted at any
-time. Writes are atomic (a temporary file renamed), so two runs filling the same entry at once
-leave one complete copy; a cache that cannot be written is skipped with a warning.
+time, and keeps the last ``KEEP_PER_KIND`` entries of each kind. Writes are atomic (a temporary
+file renamed), so two runs filling the same entry at once leave one complete copy; a cache that
+cannot be written is skipped with a warning.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 CACHE_DIR_ENV = "RIDEPOOL_CACHE_DIR"
+KEEP_PER_KIND = 6  #: entries of one kind kept (the oldest go first)
 DEFAULT_CACHE_DIR = Path(__file__).resolve().parent.parent / "build" / "cache"
 
 
@@ -108,3 +110,25 @@ def save(kind: str, entry: str, arrays: dict[str, np.ndarray]) -> None:
     except OSError as exc:
         log.warning("could not keep %s-%s in %s (%s); it is computed again next time",
                     kind, entry, paths[0].parent, exc)
+        return
+    _prune(paths[0].parent, kind)
+
+
+def _prune(folder: Path, kind: str) -> None:
+    """Keep the ``KEEP_PER_KIND`` entries of ``kind`` written last (an edited function or input
+    leaves its old entries behind; a run that maps one keeps its pages until it ends)."""
+    entries: dict[str, list[Path]] = {}
+    for path in folder.glob(f"{kind}-*.npy"):
+        entries.setdefault(path.name[len(kind) + 1:].split(".")[0], []).append(path)
+    if len(entries) <= KEEP_PER_KIND:
+        return
+
+    def written(files: list[Path]) -> float:
+        try:
+            return max(f.stat().st_mtime for f in files)
+        except OSError:
+            return 0.0
+
+    for files in sorted(entries.values(), key=written)[:len(entries) - KEEP_PER_KIND]:
+        for f in files:
+            f.unlink(missing_ok=True)

@@ -86,6 +86,22 @@ def test_off_keeps_nothing_and_a_damaged_entry_is_computed_again(cache_dir, monk
     assert [p.name for p in cache_dir.iterdir()] == [entry.name]  # no temporary file left
 
 
+def test_only_the_last_entries_of_a_kind_are_kept(cache_dir, monkeypatch):
+    import os
+
+    monkeypatch.setattr(cache, "KEEP_PER_KIND", 3)
+    cache.save("other", "x", {"a": np.zeros(1)})
+    for k in range(5):
+        cache.save("table", f"e{k}", {"a": np.full(2, k), "b": np.ones(1)})
+        for f in cache_dir.glob(f"table-e{k}.*"):  # written k seconds apart
+            os.utime(f, (1000.0 + k, 1000.0 + k))
+    assert cache.load("table", "e0", ("a", "b")) is None
+    assert cache.load("table", "e1", ("a", "b")) is None
+    for k in (2, 3, 4):
+        assert np.array_equal(cache.load("table", f"e{k}", ("a", "b"))["a"], np.full(2, k))
+    assert cache.load("other", "x", ("a",)) is not None  # another kind is not counted
+
+
 def test_small_graphs_are_not_kept(cache_dir):
     DistanceTable(random_graph(3), on_demand=False)
     assert not cache_dir.exists()
