@@ -36,6 +36,7 @@ from sumo_net import cache
 #: all-pairs matrices of larger graphs are kept on disk (Shenzhen's 4,026 edges: 2 s to compute)
 CACHED_ABOVE_NODES = 1000
 
+
 @dataclass(frozen=True)
 class PathSettings:
     """When distance tables switch to on-demand rows, and how much they may cache."""

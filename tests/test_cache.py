@@ -136,7 +136,7 @@ def test_a_kept_demand_model_is_the_estimated_one(shenzhen_build, shenzhen_data,
     a, b = kept.rates(scen), fresh.rates(scen)
     assert np.array_equal(a.slot_rate_per_s, b.slot_rate_per_s)
     assert np.array_equal(a.share.data, b.share.data)
-    # a damaged entry is estimated again, and another data folder is another entry
+    # a damaged entry is estimated again, then kept whole
     (prov,) = cache_dir.glob("demand-model-*.provenance.npy")
     np.save(prov, np.array("{not json"))
     calls = []

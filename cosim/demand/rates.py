@@ -332,7 +332,8 @@ def estimate_demand(net: Network, data: Path | None = None,
     directory = data_dir(data)
     trips_path = verified_file(TRIPS_FILE, directory)
     od_path = verified_file(OD_GRID_FILE, directory)
-    entry = cache.key(trips_path, od_path, directory / "PROVENANCE.md", net.junction_ids,
+    # PROVENANCE.md names the sha256 that verified_file has just checked both files against
+    entry = cache.key(directory / "PROVENANCE.md", net.junction_ids,
                       net.junction_xy, net.proj_params, tuple(net.offset_m),
                       repr(config.filters), repr(config.grid), *_MODEL_SOURCES, _library_versions(),
                       str(directory), net.source)
