@@ -15,7 +15,9 @@ Tables: ``table.csv`` (the paper's Table I per policy and fleet, :func:`analysis
 ``paired.csv`` (every row minus ``proposed``, then minus ``shortest``, paired by seed: the
 ``minus`` column names the reference, with its variant where that differs from the row's),
 and for an ablation study
-``ablation.csv`` and ``ablation_pairs.csv`` (:mod:`analysis.ablation`).
+``ablation.csv`` and ``ablation_pairs.csv`` (:mod:`analysis.ablation`). A ladder swept as several
+studies (the paper-world rungs in one, the SUMO rungs in another) is put together as one table
+from ``docs/studies/ladder.csv``: its ``study,rung`` rows, in the ladder's order.
 
 ``runs.jsonl`` keeps each used run's ``summary.json`` and ``timing.json`` (one JSON line a run,
 a few kB), so a study outlives the machine that ran it: on a new machine
@@ -274,6 +276,44 @@ def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
 #: what the studies say together, written by hand above the generated tables; every figure in it
 #: names the study (and so the table and command) it comes from
 FINDINGS = "findings.md"
+#: the whole ladder as one table across studies: ``study,rung`` rows in the ladder's order, written
+#: by hand; each row's figures are that study's published ablation tables
+LADDER = "ladder.csv"
+
+
+def _render_whole_ladder(studies: Path) -> list[str]:
+    """The rungs ``docs/studies/ladder.csv`` names, from their studies' ablation tables, with the
+    sign change found again over this order."""
+    path = studies / LADDER
+    groups: list[dict] = []
+    pairs: list[dict] = []
+    sources: list[str] = []
+    previous = ""
+    for line, row in enumerate(_read(path), start=2):
+        study, rung = row.get("study") or "", row.get("rung") or ""
+        tables = studies / study / "ablation_pairs.csv"
+        if not study or not tables.is_file():
+            raise RunError(f"{path} line {line}: study {study!r} has no published ablation "
+                           f"tables (expected {tables})")
+        published = _read(tables)
+        pair = next((p for p in published if p["rung"] == rung), None)
+        if pair is None:
+            raise RunError(f"{path} line {line}: rung {rung!r} is not a rung of study {study!r} "
+                           f"(its rungs: {', '.join(repr(p['rung']) for p in published)})")
+        sign = pair["sign_proposed_minus_shortest"]
+        change = f"{previous} → {sign}" if previous and sign not in ("?", previous) else ""
+        previous = sign if sign != "?" else previous
+        label = f"{rung} (`{study}`)"
+        pairs.append({**pair, "rung": label, "sign_change": change})
+        groups += [{**g, "rung": label} for g in _read(studies / study / "ablation.csv")
+                   if g["rung"] == rung]
+        if study not in sources:
+            sources.append(study)
+    intro = ("Every rung from the paper's own kind of world to SUMO as we run it, each row from "
+             "the ablation tables of the study named beside it (" +
+             ", ".join(f"`{s}`" for s in sources) + f"; the order is `docs/studies/{LADDER}`'s), "
+             "the sign change read down this order. Points of answer rate, paired by seed, 95 %.")
+    return [intro, "", *_render_ladder(groups, pairs)]
 
 
 def render(docs: Path = DOCS) -> str:
@@ -287,6 +327,8 @@ def render(docs: Path = DOCS) -> str:
     findings = docs / "studies" / FINDINGS
     if findings.is_file():  # the studies read together, by hand, each figure naming its study
         out += [findings.read_text(encoding="utf-8").strip(), ""]
+    if (docs / "studies" / LADDER).is_file():
+        out += ["## The ablation ladder, all rungs", "", *_render_whole_ladder(docs / "studies")]
     if not studies:
         out += ["No study has been published yet.", ""]
     for d in studies:

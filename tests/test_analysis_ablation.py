@@ -192,6 +192,36 @@ def test_a_published_study_restored_on_a_new_machine_tables_the_same_and_resumes
     assert not (tmp_path / "escape").exists()
 
 
+def test_a_ladder_swept_as_two_studies_renders_as_one_table_in_the_ladder_order(tmp_path):
+    """docs/studies/ladder.csv takes rungs from two published studies, in its own order: the
+    figures are the studies', the sign change is read again down the new order."""
+    from analysis import results
+
+    docs = tmp_path / "docs"
+    study = _study(tmp_path)
+    for name in ("paper_rungs", "sumo_rungs"):
+        assert cli(["publish", str(study), "--name", name, "--docs", str(docs)]) == 0
+    ladder = docs / "studies" / "ladder.csv"
+    ladder.write_text("study,rung\nsumo_rungs,sumo\npaper_rungs,paper world\n")
+    md = results.render(docs)
+    section = md[md.index("## The ablation ladder, all rungs"):md.index("## paper_rungs")]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and "`" in line]
+    assert [r.split(" | ")[0] for r in rows] == ["| sumo (`sumo_rungs`)",
+                                                 "| paper world (`paper_rungs`)"]
+    # sumo first (−4.83, sign −, nothing before it), then the paper world (+1.50): − → +
+    assert "-4.83 ±" in rows[0] and "changes here" not in rows[0]
+    assert "+1.50 ±" in rows[1] and "120 (+20 %)" in rows[1]
+    assert "+, changes here (− → +)" in rows[1]
+
+    ladder.write_text("study,rung\nsumo_rungs,sumo\nsumo_rungs,meso\n")
+    with pytest.raises(RunError, match=r"line 3: rung 'meso' is not a rung of study "
+                                       r"'sumo_rungs' \(its rungs: 'paper world', 'sumo'\)"):
+        results.render(docs)
+    ladder.write_text("study,rung\nnone,sumo\n")
+    with pytest.raises(RunError, match="line 2: study 'none' has no published ablation tables"):
+        results.render(docs)
+
+
 def test_committed_results_md_is_what_the_committed_tables_render_to():
     from pathlib import Path
 
