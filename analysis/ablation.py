@@ -148,6 +148,32 @@ def _one_run_share(runs: Sequence[Run], fleet: int) -> float | None:
     return sum(g >= PAPER_GAIN_PTS - 1e-9 for g in gaps) / len(gaps) if gaps else None
 
 
+def _fleet_match(runs: Sequence[Run], fleet: int) -> tuple[float | None, float | None, str]:
+    """The fleet at which noshare's mean answer rate reaches proposed's (at ``fleet``), over the
+    seeds proposed and every noshare fleet have (a fleet swept on fewer seeds so far does not
+    mix seeds); its increase over ``fleet`` in %; and "bound" / "beyond" (see RungResult)."""
+    answer = next(m for m in PAPER_METRICS if m.key == "answer_rate_pct")
+    by: dict[tuple[str, int], dict[int, float]] = {}
+    for r in runs:
+        if r.policy in ("proposed", "noshare"):
+            by.setdefault((r.policy, r.fleet), {})[r.seed] = metric_value(r, answer)
+    fleets = sorted(f for p, f in by if p == "noshare")
+    if ("proposed", fleet) not in by or len(fleets) < 2:
+        return None, None, ""
+    seeds = set(by["proposed", fleet]).intersection(*(by["noshare", f] for f in fleets))
+    if not seeds:
+        return None, None, ""
+
+    def mean(policy: str, f: int) -> float:
+        return sum(by[policy, f][s] for s in seeds) / len(seeds)
+    target = mean("proposed", fleet)
+    ys = [mean("noshare", f) for f in fleets]
+    match = crossing(fleets, ys, target)
+    if match is None:
+        return None, None, "beyond"
+    return match, 100.0 * (match / fleet - 1), "bound" if ys[0] >= target else ""
+
+
 def _sign(d: MeanCI | None) -> str:
     if d is None or d.n < 2 or not math.isfinite(d.half_width):
         return "?"
@@ -170,20 +196,7 @@ def analyse(rungs: Sequence[Rung]) -> list[RungResult]:
         vs_n = _paired(rung.runs, ("proposed", fleet), ("noshare", fleet)) if prop else {}
         aware = _row(rows, "proposed-aware", fleet)
         vs_a = _paired(rung.runs, ("proposed-aware", fleet), ("shortest", fleet)) if aware else {}
-        match = pct = None
-        note = ""
-        noshare = sorted((r for r in rows if r.policy == "noshare"), key=lambda r: r.fleet)
-        if prop and len(noshare) > 1:
-            target = prop.values["answer_rate_pct"].mean
-            xs = [r.fleet for r in noshare]
-            ys = [r.values["answer_rate_pct"].mean for r in noshare]
-            match = crossing(xs, ys, target)
-            if match is None:
-                note = "beyond"
-            elif ys[0] >= target:
-                note = "bound"
-            if match is not None:
-                pct = 100.0 * (match / fleet - 1)
+        match, pct, note = _fleet_match(rung.runs, fleet) if prop else (None, None, "")
         sign = _sign(vs_s.get("answer_rate_pct"))
         change = ""
         if previous and sign != "?" and previous != "?" and sign != previous:

@@ -63,6 +63,21 @@ def test_ladder_pairs_by_seed_finds_the_fleet_match_and_the_sign_change(tmp_path
     assert paper.aware_vs_shortest == {}
 
 
+def test_the_fleet_match_uses_only_the_seeds_every_fleet_has(tmp_path):
+    """A noshare fleet swept on seed 2 only so far (110 taxis: 75 %): the match is read on seed 2
+    alone, proposed 80 against noshare 65, 71, 75, 81 at 90, 100, 110, 120 taxis, so at
+    110 + 10 · (80 − 75) / (81 − 75) = 118.33, not from means over different seeds."""
+    study = _study(tmp_path)
+    run = write_fake_run(study, write_fake_world(tmp_path / "world"), policy="noshare", seed=2,
+                         fleet=110, metrics={"answer_rate_pct": 75.0}, name="paper-world")
+    doc = json.loads((study / "study.json").read_text())
+    doc["points"].append({"run_id": run.name, "rungs": ["paper world"]})
+    (study / "study.json").write_text(json.dumps(doc))
+    paper = ablation.analyse(ablation.load_ladder(study))[0]
+    assert paper.noshare_match_fleet == pytest.approx(110 + 10 * 5 / 6)
+    assert paper.noshare_match_pct == pytest.approx(10 + 50 / 6)
+
+
 def test_a_check_failed_run_counts_only_when_asked(tmp_path):
     """sumo's shortest seed 3 fails an end-of-run check: left out, the rung pairs seeds 1–2
     (−5, −5); included, all three (−14.5 / 3)."""
