@@ -312,7 +312,9 @@ def _render_whole_ladder(studies: Path) -> list[str]:
     intro = ("Every rung from the paper's own kind of world to SUMO as we run it, each row from "
              "the ablation tables of the study named beside it (" +
              ", ".join(f"`{s}`" for s in sources) + f"; the order is `docs/studies/{LADDER}`'s), "
-             "the sign change read down this order. Points of answer rate, paired by seed, 95 %.")
+             "the sign change read down this order. Points of answer rate, paired by seed, 95 %; "
+             "\"seeds\" are the seeds `proposed` and `shortest` share, \"runs to go\" the "
+             "rung's grid points (any policy) with no complete run: not run yet, or failed.")
     return [intro, "", *_render_ladder(groups, pairs)]
 
 
