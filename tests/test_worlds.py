@@ -330,3 +330,37 @@ def test_meso_positions_move_with_the_taxi_and_a_stop_on_its_segment_is_behind(g
         assert arrived == "D0E0" and world.stop_count("t") == 0
     finally:
         world.close()
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known bug (docs/design.md, Worlds): SUMO merges a pick-up and a "
+                          "drop-off at one point into one stop where the rider never alights")
+@pytest.mark.parametrize("meso", [False, True], ids=["sumo", "sumo-meso"])
+def test_a_ride_from_a_point_to_itself_ends_with_the_rider_out_and_the_taxi_kept(grid_net,
+                                                                                tmp_path, meso):
+    """A request whose two ends are the same point (meso seed 10's r1352: both on one edge,
+    mid-edge stops): the rider should be dropped and the taxi stay in the simulation. Today the
+    rider boards, stays aboard, and the taxi leaves the network at the end of its route."""
+    from cosim.world import SumoError, SumoWorld
+
+    add = tmp_path / "taxi.add.xml"
+    add.write_text(taxi_additional_xml(2, 10.0, 10.0))
+    cmd = sumo_command(grid_net, [add], [], 1, 1.0, "randomCircling") + (MESO_OPTIONS if meso
+                                                                          else [])
+    world = (SumoMesoWorld if meso else SumoWorld)(cmd, list(load_network(grid_net).edge_ids))
+    arrived, reservations = False, {}
+    try:
+        world.add_taxi("t", "A1A0", depart_pos="50")
+        world.add_passenger("p", "B0C0", 150.0, "B0C0", 150.0)
+        while world.time_s < 300 and not arrived:
+            world.step()
+            world.taxis()  # raises SumoError once the taxi has left the simulation
+            reservations.update(world.new_reservations())
+            if "p" in reservations and world.stop_count("t") == 0 and not world.riders("t"):
+                world.dispatch("t", [reservations["p"], reservations["p"]])
+            arrived = "p" in world.arrived_passengers()
+    except SumoError as exc:
+        raise AssertionError(f"the taxi left the simulation: {exc}") from exc
+    finally:
+        world.close()
+    assert arrived
