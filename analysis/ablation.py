@@ -26,6 +26,7 @@ fleet match, the sign and where it changes). Reads only run outputs.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from collections.abc import Sequence
@@ -136,14 +137,18 @@ def _paired(runs: Sequence[Run], a: tuple[str, int], b: tuple[str, int]) -> dict
     return out
 
 
+_ANSWER = next(m for m in PAPER_METRICS if m.key == "answer_rate_pct")
+
+
+def _answer_by_seed(runs: Sequence[Run], policy: str, fleet: int) -> dict[int, float]:
+    """seed → answer rate of ``policy``'s runs at ``fleet``."""
+    return {r.seed: metric_value(r, _ANSWER) for r in runs
+            if r.policy == policy and r.fleet == fleet}
+
+
 def _one_run_share(runs: Sequence[Run], fleet: int) -> float | None:
     """How often proposed on one seed answers ≥ PAPER_GAIN_PTS more than shortest on another."""
-    answer = next(m for m in PAPER_METRICS if m.key == "answer_rate_pct")
-
-    def rates(policy: str) -> dict[int, float]:
-        return {r.seed: metric_value(r, answer) for r in runs
-                if r.policy == policy and r.fleet == fleet}
-    p, s = rates("proposed"), rates("shortest")
+    p, s = _answer_by_seed(runs, "proposed", fleet), _answer_by_seed(runs, "shortest", fleet)
     gaps = [p[i] - s[j] for i in p for j in s if i != j]
     return sum(g >= PAPER_GAIN_PTS - 1e-9 for g in gaps) / len(gaps) if gaps else None
 
@@ -152,26 +157,28 @@ def _fleet_match(runs: Sequence[Run], fleet: int) -> tuple[float | None, float |
     """The fleet at which noshare's mean answer rate reaches proposed's (at ``fleet``), over the
     seeds proposed and every noshare fleet have (a fleet swept on fewer seeds so far does not
     mix seeds); its increase over ``fleet`` in %; and "bound" / "beyond" (see RungResult)."""
-    answer = next(m for m in PAPER_METRICS if m.key == "answer_rate_pct")
-    by: dict[tuple[str, int], dict[int, float]] = {}
-    for r in runs:
-        if r.policy in ("proposed", "noshare"):
-            by.setdefault((r.policy, r.fleet), {})[r.seed] = metric_value(r, answer)
-    fleets = sorted(f for p, f in by if p == "noshare")
-    if ("proposed", fleet) not in by or len(fleets) < 2:
+    proposed = _answer_by_seed(runs, "proposed", fleet)
+    fleets = sorted({r.fleet for r in runs if r.policy == "noshare"})
+    noshare = [_answer_by_seed(runs, "noshare", f) for f in fleets]
+    seeds = set(proposed).intersection(*noshare)
+    if len(fleets) < 2 or not seeds:
         return None, None, ""
-    seeds = set(by["proposed", fleet]).intersection(*(by["noshare", f] for f in fleets))
-    if not seeds:
-        return None, None, ""
-
-    def mean(policy: str, f: int) -> float:
-        return sum(by[policy, f][s] for s in seeds) / len(seeds)
-    target = mean("proposed", fleet)
-    ys = [mean("noshare", f) for f in fleets]
+    target = sum(proposed[s] for s in seeds) / len(seeds)
+    ys = [sum(by[s] for s in seeds) / len(seeds) for by in noshare]
     match = crossing(fleets, ys, target)
     if match is None:
         return None, None, "beyond"
     return match, 100.0 * (match / fleet - 1), "bound" if ys[0] >= target else ""
+
+
+def sign_changes(signs: Sequence[str]) -> list[str]:
+    """For each rung in order, "" or "a → b" where its sign differs from the last known one
+    ("?": too few seeds to say, neither a change nor a reference)."""
+    out, previous = [], ""
+    for sign in signs:
+        out.append(f"{previous} → {sign}" if previous and sign not in ("?", previous) else "")
+        previous = sign if sign != "?" else previous
+    return out
 
 
 def _sign(d: MeanCI | None) -> str:
@@ -187,7 +194,6 @@ def _sign(d: MeanCI | None) -> str:
 def analyse(rungs: Sequence[Rung]) -> list[RungResult]:
     """The ladder table: every rung's rows, paired differences, fleet match and sign."""
     out: list[RungResult] = []
-    previous = ""
     for rung in rungs:
         rows = tuple(build_table(rung.runs, by_variant=False)) if rung.runs else ()
         prop = _row(rows, "proposed")
@@ -198,14 +204,10 @@ def analyse(rungs: Sequence[Rung]) -> list[RungResult]:
         vs_a = _paired(rung.runs, ("proposed-aware", fleet), ("shortest", fleet)) if aware else {}
         match, pct, note = _fleet_match(rung.runs, fleet) if prop else (None, None, "")
         sign = _sign(vs_s.get("answer_rate_pct"))
-        change = ""
-        if previous and sign != "?" and previous != "?" and sign != previous:
-            change = f"{previous} → {sign}"
-        if sign != "?":
-            previous = sign
         one = _one_run_share(rung.runs, fleet) if prop else None
-        out.append(RungResult(rung, rows, vs_s, vs_n, vs_a, match, pct, note, sign, change, one))
-    return out
+        out.append(RungResult(rung, rows, vs_s, vs_n, vs_a, match, pct, note, sign, "", one))
+    return [dataclasses.replace(r, sign_change=c)
+            for r, c in zip(out, sign_changes([r.sign for r in out]), strict=True)]
 
 
 def _fmt(v: MeanCI | None, digits: int = 1, signed: bool = False) -> str:

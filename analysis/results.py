@@ -287,28 +287,26 @@ def _render_whole_ladder(studies: Path) -> list[str]:
     path = studies / LADDER
     groups: list[dict] = []
     pairs: list[dict] = []
-    sources: list[str] = []
-    previous = ""
+    tables: dict[str, tuple[list[dict], list[dict]]] = {}  # study → (pairs, groups), read once
     for line, row in enumerate(_read(path), start=2):
         study, rung = row.get("study") or "", row.get("rung") or ""
-        tables = studies / study / "ablation_pairs.csv"
-        if not study or not tables.is_file():
-            raise RunError(f"{path} line {line}: study {study!r} has no published ablation "
-                           f"tables (expected {tables})")
-        published = _read(tables)
+        if study not in tables:
+            folder = studies / study
+            if not study or not (folder / "ablation_pairs.csv").is_file():
+                raise RunError(f"{path} line {line}: study {study!r} has no published ablation "
+                               f"tables (expected {folder / 'ablation_pairs.csv'})")
+            tables[study] = (_read(folder / "ablation_pairs.csv"), _read(folder / "ablation.csv"))
+        published, study_groups = tables[study]
         pair = next((p for p in published if p["rung"] == rung), None)
         if pair is None:
             raise RunError(f"{path} line {line}: rung {rung!r} is not a rung of study {study!r} "
                            f"(its rungs: {', '.join(repr(p['rung']) for p in published)})")
-        sign = pair["sign_proposed_minus_shortest"]
-        change = f"{previous} → {sign}" if previous and sign not in ("?", previous) else ""
-        previous = sign if sign != "?" else previous
         label = f"{rung} (`{study}`)"
-        pairs.append({**pair, "rung": label, "sign_change": change})
-        groups += [{**g, "rung": label} for g in _read(studies / study / "ablation.csv")
-                   if g["rung"] == rung]
-        if study not in sources:
-            sources.append(study)
+        pairs.append({**pair, "rung": label})
+        groups += [{**g, "rung": label} for g in study_groups if g["rung"] == rung]
+    changes = ablation.sign_changes([p["sign_proposed_minus_shortest"] for p in pairs])
+    pairs = [{**p, "sign_change": c} for p, c in zip(pairs, changes, strict=True)]
+    sources = list(tables)
     intro = ("Every rung from the paper's own kind of world to SUMO as we run it, each row from "
              "the ablation tables of the study named beside it (" +
              ", ".join(f"`{s}`" for s in sources) + f"; the order is `docs/studies/{LADDER}`'s), "

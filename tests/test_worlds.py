@@ -257,11 +257,16 @@ def test_sumo_run_ids_unchanged_by_the_world_fields():
         "shenzhen-proposed-s1-d9f137b213"
 
 
-def meso_world(grid_net, tmp_path):
+def grid_world(grid_net, tmp_path, meso: bool = True, dwell_s: float = 0.0):
+    """A SUMO world on the 5×5 grid (meso unless ``meso`` is False), two-seat taxis that dwell
+    ``dwell_s`` at a pick-up or drop-off."""
+    from cosim.world import SumoWorld
+
     add = tmp_path / "taxi.add.xml"
-    add.write_text(taxi_additional_xml(2, 0.0, 0.0))
-    cmd = sumo_command(grid_net, [add], [], 1, 1.0, "randomCircling") + MESO_OPTIONS
-    return SumoMesoWorld(cmd, list(load_network(grid_net).edge_ids))
+    add.write_text(taxi_additional_xml(2, dwell_s, dwell_s))
+    cmd = sumo_command(grid_net, [add], [], 1, 1.0, "randomCircling")
+    world = SumoMesoWorld if meso else SumoWorld
+    return world(cmd + MESO_OPTIONS if meso else cmd, list(load_network(grid_net).edge_ids))
 
 
 def test_the_meso_odometer_counts_the_pass_of_an_edge_the_route_is_on():
@@ -288,7 +293,7 @@ def test_meso_positions_move_with_the_taxi_and_a_stop_on_its_segment_is_behind(g
     on the second, a pick-up at 150 m is behind the taxi (meso would pass it). Round the
     block, the stops SUMO would bind to this pass are held and the rider is fetched next time
     by: she rides to D0E0 and the taxi stays in the simulation."""
-    world = meso_world(grid_net, tmp_path)
+    world = grid_world(grid_net, tmp_path)
     try:
         world.add_taxi("t", "A1A0", depart_pos="50")
         world.add_passenger("p", "B0C0", 150.0, "D0E0", 100.0)
@@ -341,13 +346,9 @@ def test_a_ride_from_a_point_to_itself_ends_with_the_rider_out_and_the_taxi_kept
     """A request whose two ends are the same point (meso seed 10's r1352: both on one edge,
     mid-edge stops): the rider should be dropped and the taxi stay in the simulation. Today the
     rider boards, stays aboard, and the taxi leaves the network at the end of its route."""
-    from cosim.world import SumoError, SumoWorld
+    from cosim.world import SumoError
 
-    add = tmp_path / "taxi.add.xml"
-    add.write_text(taxi_additional_xml(2, 10.0, 10.0))
-    cmd = sumo_command(grid_net, [add], [], 1, 1.0, "randomCircling") + (MESO_OPTIONS if meso
-                                                                          else [])
-    world = (SumoMesoWorld if meso else SumoWorld)(cmd, list(load_network(grid_net).edge_ids))
+    world = grid_world(grid_net, tmp_path, meso=meso, dwell_s=10.0)
     arrived, reservations = False, {}
     try:
         world.add_taxi("t", "A1A0", depart_pos="50")
