@@ -272,8 +272,8 @@ def find_runs(paths: Iterable[str | Path], include_interrupted: bool = False,
     for p, why in skipped:
         log.warning("left out %s: %s", p, why)
     versions = sorted({r.model_version for r in runs})
-    stale = [r for r in runs if not is_current(r.model_version, str(r.scenario.get("world",
-                                                                                 "sumo")))]
+    stale = [r for r in runs
+             if not is_current(r.model_version, str(r.scenario.get("world", "sumo")), r.path)]
     if len(versions) > 1 and stale:
         log.warning("these runs come from %d model versions (%s; summary.json model_version), "
                     "and %d of them (e.g. %s) from a version that simulated their world otherwise "

@@ -133,7 +133,10 @@ def requests_data(run: Run, net: Network) -> dict:
             pairs.append((int(origin[k]), int(dest[k])))
     shortest = _shortest_routes(net, pairs)
     max_pool = float(run.scenario.get("matching", {}).get("max_pool_s", float("nan")))
-    cancelled = req.status.astype(str) == "cancelled"
+    status = req.status.astype(str)
+    # a cancelled request leaves the pool after T_m; a zero_length one was never in it
+    cancel_s = np.where(status == "cancelled", req.request_time_s + max_pool,
+                        np.where(status == "zero_length", req.request_time_s, np.nan))
 
     def plan_col(col: str) -> list:
         return _nums([plans[col].get(r, np.nan) if col in plans.columns else np.nan
@@ -145,7 +148,7 @@ def requests_data(run: Run, net: Network) -> dict:
         "taxi": req.taxi.fillna("").astype(str).tolist(),
         "match": _nums(req.match_time_s, 1), "pickup": _nums(req.pickup_time_s, 1),
         "dropoff": _nums(req.dropoff_time_s, 1),
-        "cancel": _nums(np.where(cancelled, req.request_time_s + max_pool, np.nan), 1),
+        "cancel": _nums(cancel_s, 1),
         "shared": req.shared.astype(str).str.lower().eq("true").tolist(),
         "planned": planned, "shortest": shortest,
         "planned_m": plan_col("length_m"), "shortest_plan_m": plan_col("shortest_length_m"),

@@ -1,5 +1,9 @@
 """The co-simulation: SUMO (through :mod:`cosim.world`) driven by the taxi controller."""
 
+import csv
+from collections.abc import Callable
+from pathlib import Path
+
 #: What a run simulates for a given scenario, as a number kept in every summary.json. Bump it
 #: when a change alters the outcome of a run (the same scenario and seed giving other requests,
 #: routes or metrics): the sweep then redoes complete runs of an older version instead of
@@ -11,22 +15,49 @@
 #: taxi's edge on (SUMO keeps driven edges in front of a replaced route; the paper world is as in 3).
 #: 5: sumo-meso only: the odometer follows the pass of an edge the taxi's route is on (a route
 #: round the block holds edges twice; before, a second pass could add the loop once more).
-MODEL_VERSION = 5
+#: 6: sumo and sumo-meso: a request whose pick-up and drop-off are one point (a ride within one
+#: edge, mid-edge to mid-edge) is recorded as zero_length and never offered to a taxi (SUMO's
+#: taxi device merged the two stops into one where the rider never alighted).
+MODEL_VERSION = 6
 
 WORLDS = ("sumo", "sumo-meso", "paper")
 #: the worlds a version changed, where it left the others as they were (any other version
 #: changed them all): a run is outdated only when a later version changed its world
-CHANGED_WORLDS: dict[int, tuple[str, ...]] = {5: ("sumo-meso",)}
+CHANGED_WORLDS: dict[int, tuple[str, ...]] = {5: ("sumo-meso",), 6: ("sumo", "sumo-meso")}
+
+
+def _has_a_ride_within_one_edge(run_dir: Path) -> bool:
+    """Whether the run's requests.csv holds a request whose two ends are on one edge (in the
+    SUMO worlds, one point); a run folder without a readable requests.csv counts as holding one."""
+    try:
+        with open(run_dir / "requests.csv", newline="", encoding="utf-8") as f:
+            return any(r["origin_edge"] == r["destination_edge"] for r in csv.DictReader(f))
+    except (OSError, KeyError, csv.Error):
+        return True
+
+
+#: the versions that changed only the runs holding what they are about, with the test on a run
+#: folder that says whether they changed it (the runs without it came out byte for byte the same)
+CHANGED_RUNS: dict[int, Callable[[Path], bool]] = {6: _has_a_ride_within_one_edge}
 
 
 def current_version(world: str) -> int:
-    """The oldest model version whose runs of ``world`` are what the code simulates today."""
+    """The oldest model version whose runs of ``world`` are all what the code simulates today."""
     for version in range(MODEL_VERSION, 1, -1):
         if world in CHANGED_WORLDS.get(version, WORLDS):
             return version
     return 1
 
 
-def is_current(model_version: int, world: str) -> bool:
-    """Whether a run of ``world`` made by ``model_version`` is what the code simulates today."""
-    return current_version(world) <= model_version <= MODEL_VERSION
+def is_current(model_version: int, world: str, run_dir: Path | None = None) -> bool:
+    """Whether a run of ``world`` made by ``model_version`` is what the code simulates today;
+    with its ``run_dir``, a version that changed only some runs (:data:`CHANGED_RUNS`) asks
+    the run's files whether it is one of them."""
+    if not 1 <= model_version <= MODEL_VERSION:
+        return False
+    for version in range(model_version + 1, MODEL_VERSION + 1):
+        if world in CHANGED_WORLDS.get(version, WORLDS):
+            changed = CHANGED_RUNS.get(version)
+            if changed is None or run_dir is None or changed(Path(run_dir)):
+                return False
+    return True

@@ -62,7 +62,7 @@ TIMES_TO_CACHE_SIZE = 512
 
 
 class TripStatus(StrEnum):
-    """Where a request is in its life; the last four are final states."""
+    """Where a request is in its life; the last five are final states."""
 
     PENDING = "pending"  #: not yet issued
     WAITING = "waiting"  #: in the matching pool
@@ -73,6 +73,9 @@ class TripStatus(StrEnum):
     WAITING_AT_END = "waiting_at_end"  #: still in the pool when the run ended
     ASSIGNED_AT_END = "assigned_at_end"  #: matched, not yet picked up at the end
     RIDING_AT_END = "riding_at_end"  #: aboard when the run ended
+    #: its pick-up and drop-off are one point (in SUMO: a ride within one edge, mid-edge to
+    #: mid-edge), which SUMO's taxi device cannot serve: never offered to a taxi, not answered
+    ZERO_LENGTH = "zero_length"
 
 
 @dataclass
@@ -368,6 +371,10 @@ class Controller:
             trip.direct_m = self.graph.direct_distance_m(o, trip.depart_pos_m, d,
                                                          trip.arrival_pos_m)
             trip.ride_bound_m = self.s.matching.alpha * trip.direct_m
+            if o == d and trip.arrival_pos_m == trip.depart_pos_m:
+                trip.status = TripStatus.ZERO_LENGTH
+                self._write_request(trip)
+                continue
             self.world.add_passenger(r.id, str(self.net.edge_ids[o]), trip.depart_pos_m,
                                      str(self.net.edge_ids[d]), trip.arrival_pos_m)
             self._by_person[r.id] = t

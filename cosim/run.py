@@ -218,7 +218,7 @@ def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
     """End-of-run invariants; returns the failed ones (name → what went wrong)."""
     failed: dict[str, str] = {}
     final = {TripStatus.COMPLETED, TripStatus.CANCELLED, TripStatus.WAITING_AT_END,
-             TripStatus.ASSIGNED_AT_END, TripStatus.RIDING_AT_END}
+             TripStatus.ASSIGNED_AT_END, TripStatus.RIDING_AT_END, TripStatus.ZERO_LENGTH}
     issued = controller.trips[:controller._next_trip]
     open_ = [t.request.id for t in issued if t.status not in final]
     if open_:

@@ -377,7 +377,13 @@ class SumoWorld:
     # -- passengers ------------------------------------------------------------------------
     def add_passenger(self, person_id: str, from_edge: str, from_pos_m: float,
                       to_edge: str, to_pos_m: float) -> None:
-        """Insert a person now, waiting at ``from_pos_m`` for a taxi ride to ``to_pos_m``."""
+        """Insert a person now, waiting at ``from_pos_m`` for a taxi ride to ``to_pos_m``.
+        A ride from a point to itself is refused: SUMO's taxi device would merge its pick-up
+        and drop-off into one stop where the rider boards and never alights."""
+        if from_edge == to_edge and from_pos_m == to_pos_m:
+            raise SumoError(f"could not add passenger {person_id}: pick-up and drop-off are one "
+                            f"point ({from_edge} at {from_pos_m:.2f} m); expected a ride "
+                            "between two points")
         ts = self._ts
         try:
             ts.person.add(person_id, from_edge, from_pos_m, depart=-3)  # -3: now

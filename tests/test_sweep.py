@@ -116,21 +116,35 @@ def test_study_runs_every_point_then_a_rerun_skips_them(grid_net, tmp_path, caps
     assert all(run_id in printed for run_id in table)
 
 
-def test_a_model_version_outdates_only_the_runs_of_the_worlds_it_changed(tmp_path):
-    """Version 5 changed sumo-meso alone: a version-4 meso run is outdated, version-4 runs of
-    sumo and the paper world are not; nothing is current from before version 4 or after today."""
+def test_a_model_version_outdates_only_the_runs_it_changed(tmp_path):
+    """Version 5 changed sumo-meso alone; version 6 both SUMO worlds, but only their runs with a
+    request within one edge (a ride from a point to itself). A version-4 meso run is outdated,
+    a version-4 paper run is not; a version-5 SUMO run is outdated when its requests.csv holds
+    such a request or cannot be read, current otherwise; nothing is current from before
+    version 4 or after today."""
     from cosim.experiments.sweep_child import read_status
 
-    assert MODEL_VERSION == 5 and current_version("sumo-meso") == 5
-    assert current_version("sumo") == current_version("paper") == 4
-    assert not is_current(3, "sumo") and not is_current(MODEL_VERSION + 1, "paper")
-    for world, status in (("sumo-meso", "outdated"), ("sumo", "complete"),
-                          ("paper", "complete")):
-        run = tmp_path / world
+    assert MODEL_VERSION == 6 and current_version("sumo-meso") == current_version("sumo") == 6
+    assert current_version("paper") == 4
+    assert not is_current(3, "paper") and not is_current(MODEL_VERSION + 1, "paper")
+    header = "request_id,origin_edge,destination_edge,status\n"
+    cases = (("sumo-meso", 4, "r1,a,b,completed\n", "outdated"),
+             ("paper", 4, "r1,a,a,completed\n", "complete"),
+             ("sumo", 5, "r1,a,b,completed\nr2,b,c,cancelled\n", "complete"),
+             ("sumo-meso", 5, "r1,a,b,completed\n", "complete"),
+             ("sumo", 5, "r1,a,b,completed\nr2,c,c,completed\n", "outdated"),
+             ("sumo-meso", 5, "r1,a,b,completed\nr2,c,c,riding_at_end\n", "outdated"),
+             ("sumo", 5, None, "outdated"),
+             ("sumo", 6, "r1,c,c,zero_length\n", "complete"))
+    for k, (world, version, rows, status) in enumerate(cases):
+        run = tmp_path / f"run{k}"
         run.mkdir()
         (run / "summary.json").write_text(json.dumps(
-            {"status": "complete", "model_version": 4, "scenario": {"world": world}}))
-        assert read_status(run) == status
+            {"status": "complete", "model_version": version, "scenario": {"world": world}}))
+        if rows is not None:
+            (run / "requests.csv").write_text(header + rows)
+        assert read_status(run) == status, (world, version, rows)
+        assert is_current(version, world) == (status == "complete" and version != 5)
 
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parent.parent / "studies")
@@ -200,7 +214,7 @@ def test_runs_killed_or_interrupted_are_redone_on_rerun(grid_net, tmp_path, monk
     done = sorted(r["run_id"] for r in first.records.values() if r["status"] == "complete")
     assert len(done) == 3
     changes = ({"status": "running"}, {"status": "interrupted"},
-               {"model_version": current_version("sumo") - 1})
+               {"model_version": 3})  # version 4 changed every world
     for run_id, change in zip(done, changes, strict=True):
         p = out / run_id / "summary.json"
         summary = json.loads(p.read_text())

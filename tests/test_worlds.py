@@ -3,6 +3,7 @@ and one contract run on the 5×5 SUMO grid in every world (same requests, same d
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -337,31 +338,83 @@ def test_meso_positions_move_with_the_taxi_and_a_stop_on_its_segment_is_behind(g
         world.close()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known bug (docs/design.md, Worlds): SUMO merges a pick-up and a "
-                          "drop-off at one point into one stop where the rider never alights")
 @pytest.mark.parametrize("meso", [False, True], ids=["sumo", "sumo-meso"])
-def test_a_ride_from_a_point_to_itself_ends_with_the_rider_out_and_the_taxi_kept(grid_net,
-                                                                                tmp_path, meso):
-    """A request whose two ends are the same point (meso seed 10's r1352: both on one edge,
-    mid-edge stops): the rider should be dropped and the taxi stay in the simulation. Today the
-    rider boards, stays aboard, and the taxi leaves the network at the end of its route."""
+def test_the_sumo_worlds_refuse_a_ride_from_a_point_to_itself(grid_net, tmp_path, meso):
+    """SUMO's taxi device merges a pick-up and a drop-off at one point into one stop where the
+    rider boards and never alights (the taxi then leaves the network at its route's end, meso
+    seed 10's r1352 up to model version 5): the world refuses such a person, naming the point;
+    a ride along the same edge to a point further on is taken."""
     from cosim.world import SumoError
 
+    world = grid_world(grid_net, tmp_path, meso=meso)
+    try:
+        with pytest.raises(SumoError, match=r"passenger p: pick-up and drop-off are one point "
+                                            r"\(B0C0 at 150.00 m\)"):
+            world.add_passenger("p", "B0C0", 150.0, "B0C0", 150.0)
+        world.add_passenger("q", "B0C0", 100.0, "B0C0", 150.0)
+        world.step()
+        assert "q" in world.new_reservations() and "p" not in world.new_reservations()
+    finally:
+        world.close()
+
+
+@pytest.mark.parametrize("meso", [False, True], ids=["sumo", "sumo-meso"])
+def test_a_drop_off_and_a_pick_up_at_one_point_are_one_stop_that_serves_both(grid_net,
+                                                                              tmp_path, meso):
+    """With mid-edge stops, a pooled taxi's drop-off of A and pick-up of B on one edge are one
+    point: SUMO makes them one stop ("dropOff a, pickup b"), where A alights and B boards (the
+    case that, for one rider, loses the taxi); then B rides on and alights."""
     world = grid_world(grid_net, tmp_path, meso=meso, dwell_s=10.0)
-    arrived, reservations = False, {}
+    arrived, reservations, dispatched = [], {}, False
     try:
         world.add_taxi("t", "A1A0", depart_pos="50")
-        world.add_passenger("p", "B0C0", 150.0, "B0C0", 150.0)
-        while world.time_s < 300 and not arrived:
+        world.add_passenger("a", "A0B0", 100.0, "B0C0", 100.0)
+        world.add_passenger("b", "B0C0", 100.0, "D0E0", 100.0)
+        while world.time_s < 600 and len(arrived) < 2:
             world.step()
             world.taxis()  # raises SumoError once the taxi has left the simulation
             reservations.update(world.new_reservations())
-            if "p" in reservations and world.stop_count("t") == 0 and not world.riders("t"):
-                world.dispatch("t", [reservations["p"], reservations["p"]])
-            arrived = "p" in world.arrived_passengers()
-    except SumoError as exc:
-        raise AssertionError(f"the taxi left the simulation: {exc}") from exc
+            if not dispatched and {"a", "b"} <= set(reservations):
+                ra, rb = reservations["a"], reservations["b"]
+                world.dispatch("t", [ra, ra, rb, rb])
+                dispatched = True
+                assert world.stop_count("t") == 3  # A's drop-off and B's pick-up: one stop
+            for p in world.arrived_passengers():
+                if p not in arrived:
+                    arrived.append(p)
+                    assert p not in world.riders("t")
     finally:
         world.close()
-    assert arrived
+    assert arrived == ["a", "b"]
+
+
+@pytest.mark.parametrize("world", ["sumo", "sumo-meso", "paper"])
+def test_a_request_from_a_point_to_itself_is_never_offered_to_a_taxi(grid_net, tmp_path, world):
+    """Z rides within B0C0. In SUMO its stops are one point (mid-edge to mid-edge): Z is
+    recorded as zero_length, unanswered, and the one taxi serves A as if Z were not there. In
+    the paper world Z rides from B0 to C0, the whole edge, and is served."""
+    sc = load_scenario(None, [f"world={world}", "demand.synthetic_uniform=true", "fleet.size=1",
+                              "background.vehicles_per_hour=0", "record_interval_s=30",
+                              "policy=shortest"])
+    net = load_network(grid_net)
+    if world == "paper":
+        net = as_paper_network(net, paper_speed_mps(sc))
+    reqs = [request(net, "Z", 1, "B0C0", "B0C0"), request(net, "A", 2, "A0B0", "D0E0")]
+    ctl = start(net, tmp_path, sc, reqs, ["A1A0"], net_path=grid_net)
+    step_until(ctl, 400)
+    t = trips(ctl)
+    assert t["A"].status is TripStatus.COMPLETED and t["A"].taxi == 0
+    if world == "paper":
+        assert t["Z"].status is TripStatus.COMPLETED
+        assert t["Z"].direct_m == pytest.approx(net.edge_length_m[net.edge("B0C0")])
+    else:
+        assert t["Z"].status is TripStatus.ZERO_LENGTH and t["Z"].taxi == -1
+        assert t["Z"].direct_m == 0.0 and "Z" not in ctl._by_person
+    ctl.finish()
+    assert run_checks(ctl, sc) == {}
+    close_run(ctl, tmp_path / "run", "complete", {})
+    rows = (tmp_path / "run" / "requests.csv").read_text().splitlines()
+    status = {row.split(",")[0]: row.split(",")[7] for row in rows[1:]}
+    assert status == {"Z": "completed" if world == "paper" else "zero_length", "A": "completed"}
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["answer_rate_pct"] == (100.0 if world == "paper" else 50.0)

@@ -9,7 +9,8 @@
   const PHASE_COLOURS = {waiting: "#D55E00", assigned: "#E69F00", riding: "#0072B2",
                          completed: "#009E73", cancelled: "#000000"};
   const FINAL_PHASE = {completed: "completed", cancelled: "cancelled", waiting_at_end: "waiting",
-                       assigned_at_end: "assigned", riding_at_end: "riding"};
+                       assigned_at_end: "assigned", riding_at_end: "riding",
+                       zero_length: "cancelled"};
   const ROUTE_COLOURS = {planned: "#E69F00", shortest: "#0072B2"};
   const CURVE_COLOURS = {taxis_empty: OCC_COLOURS[0], taxis_one_aboard: OCC_COLOURS[1],
                          taxis_two_aboard: OCC_COLOURS[2], space_mean_speed_mps: "#000000",

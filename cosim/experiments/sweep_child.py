@@ -67,7 +67,8 @@ def read_status(run_dir: Path) -> str:
         return "unreadable"
     status = str(summary.get("status", "unreadable"))
     world = (summary.get("scenario") or {}).get("world", "sumo")
-    if status == RunStatus.COMPLETE and not is_current(summary.get("model_version", 1), world):
+    if status == RunStatus.COMPLETE and not is_current(summary.get("model_version", 1), world,
+                                                  run_dir):
         return RunStatus.OUTDATED
     return status
 
