@@ -585,6 +585,29 @@ def test_sweep_installs_a_redo_without_losing_a_complete_run(old, new, kept, tmp
     assert not work.exists() and not (out / ".sweep" / "old" / run_dir.name).exists()
 
 
+def test_a_redo_of_a_run_linked_in_from_another_study_replaces_the_link_only(tmp_path):
+    """A study may link a run of another study into its folder (same run id, as the ladder's
+    "sumo as today" rung does): redoing it there replaces the link with the new run and leaves
+    the other study's folder as it was (it used to fail the install: rmtree on a link)."""
+    from cosim.experiments.sweep_child import _install
+
+    other = _fake_run_folder(tmp_path / "other" / "t-shortest-s1-0123456789", "complete",
+                             current_version("sumo") - 1)
+    before = snapshot(other)
+    out = tmp_path / "out"
+    out.mkdir()
+    run_dir = out / other.name
+    run_dir.symlink_to(Path("..") / "other" / other.name)
+    work = _fake_run_folder(out / ".sweep" / "new" / run_dir.name, "complete")
+    assert _install(run_dir, work, "complete", None) == ("complete", "", "")
+    assert not run_dir.is_symlink() and summary_of(run_dir)["model_version"] == MODEL_VERSION
+    after = snapshot(other)
+    after.pop("run.lock")  # the install holds the old run's lock while it replaces the link
+    assert after == before and not work.exists()
+    assert not (out / ".sweep" / "old" / run_dir.name).exists() \
+        and not (out / ".sweep" / "old" / run_dir.name).is_symlink()
+
+
 def test_sweep_does_not_take_a_folder_a_live_run_holds(tmp_path):
     import fcntl
 

@@ -166,17 +166,24 @@ def _try_lock(path: Path) -> int | None:
     return fd
 
 
+def _remove(path: Path) -> None:
+    """Delete a folder, or only the link where ``path`` is a link to one (a run linked in from
+    another study stays whole there)."""
+    if path.is_symlink():
+        path.unlink()
+    elif path.exists():
+        shutil.rmtree(path)
+
+
 def _replace_dir(target: Path, new: Path, trash: Path) -> None:
     """Move ``new`` to ``target``; an existing ``target`` goes to ``trash`` first, then away."""
-    if trash.exists():
-        shutil.rmtree(trash)
+    _remove(trash)
     trash.parent.mkdir(parents=True, exist_ok=True)
     target.parent.mkdir(parents=True, exist_ok=True)
-    if target.exists():
+    if target.exists() or target.is_symlink():
         target.rename(trash)
     new.rename(target)
-    if trash.exists():
-        shutil.rmtree(trash)
+    _remove(trash)
 
 
 def _install(run_dir: Path, work: Path, status: str,
