@@ -38,6 +38,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from cosim.controller import TripStatus
 from cosim.scenario import Policy, Scenario
 from cosim.world import TAXI_TYPE
 from sumo_net.binaries import sumo_env
@@ -121,7 +122,8 @@ def _absolute_outside(cfg: Path, run_dir: Path) -> None:
 
 def write_replay_routes(controller, run_dir: Path) -> None:
     """``taxis.rou.xml`` (every taxi where the run inserted it, at t = 0) and
-    ``requests.rou.xml`` (the issued requests as persons with one taxi ride)."""
+    ``requests.rou.xml`` (the requests offered to taxis as persons with one taxi ride; a
+    ``zero_length`` one, from a point to itself, is left out: SUMO's taxi device cannot serve it)."""
     net = controller.net
     lines = ["<routes>"]
     for k, taxi in enumerate(controller.taxis):
@@ -136,6 +138,8 @@ def write_replay_routes(controller, run_dir: Path) -> None:
     (run_dir / TAXI_ROUTES).write_text("\n".join(lines) + "\n")
     lines = ["<routes>"]
     for trip in controller.trips[:controller._next_trip]:
+        if trip.status is TripStatus.ZERO_LENGTH:
+            continue
         r = trip.request
         lines.append(
             f'    <person id={quoteattr(r.id)} depart="{r.time_s:.2f}" '

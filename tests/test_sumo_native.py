@@ -225,7 +225,8 @@ def test_sumocfg_replays_the_background_and_the_fleet(output_run, tmp_path):
     taxis = [t.get("id") for t in ET.parse(out).getroot().iter("tripinfo")]
     assert sorted(taxis) == [f"taxi{k}" for k in range(4)]
     persons = ET.parse(replay / "requests.rou.xml").getroot().findall("person")
-    assert len(persons) == output_run.summary["requests"]
+    assert len(persons) == output_run.summary["requests"] \
+        - output_run.summary["status_counts"]["zero_length"]
 
 
 # -- 3. sumo-gui --------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
@@ -418,3 +419,8 @@ def test_a_request_from_a_point_to_itself_is_never_offered_to_a_taxi(grid_net, t
     assert status == {"Z": "completed" if world == "paper" else "zero_length", "A": "completed"}
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["answer_rate_pct"] == (100.0 if world == "paper" else 50.0)
+    assert summary["status_counts"]["zero_length"] == (0 if world == "paper" else 1)
+    replay = tmp_path / "run" / "requests.rou.xml"  # SUMO's replay gets only what it can serve
+    if world != "paper":
+        persons = [p.get("id") for p in ET.parse(replay).getroot().iter("person")]
+        assert persons == ["A"]
