@@ -45,6 +45,7 @@ from analysis.table import (
     format_csv,
     paired_differences,
 )
+from cosim import unchanged_by
 
 DOCS = Path("docs")
 #: the policies every row is paired against in paired.csv, in this order
@@ -121,7 +122,8 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
 
 def write_runs_file(runs: tuple[Run, ...] | list[Run], path: Path) -> None:
     """Each run's summary and timing, one JSON line a run, sorted by run id."""
-    lines = [json.dumps({"run_id": r.run_id, "summary": r.summary, "timing": r.timing},
+    lines = [json.dumps({"run_id": r.run_id, "summary": r.summary, "timing": r.timing,
+                         "unchanged_by": unchanged_by(r.model_version, r.world, r.path)},
                         sort_keys=True, separators=(",", ":"), allow_nan=False)
              for r in sorted(runs, key=lambda r: r.run_id)]
     tmp = path.with_suffix(".tmp")
@@ -131,8 +133,9 @@ def write_runs_file(runs: tuple[Run, ...] | list[Run], path: Path) -> None:
 
 def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
     """Write the runs of a published study (its ``runs.jsonl``) into ``into`` as run folders
-    holding summary.json, timing.json and ``restored.json``; a folder already there is kept.
-    Returns (restored, kept)."""
+    holding summary.json, timing.json and ``restored.json`` (with the run's ``unchanged_by``:
+    the model versions that publish found had left it as it was, so that the sweep sees it
+    current); a folder already there is kept. Returns (restored, kept)."""
     published = Path(published)
     path = published / RUNS_FILE if published.is_dir() else published
     if not path.is_file():
@@ -159,7 +162,11 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
         if not isinstance(timing, dict):
             raise RunError(f"{where}: field timing = {type(timing).__name__}, expected an "
                            "object (timing.json)")
-        entries.append((run_id, summary, timing))
+        unchanged = entry.get("unchanged_by", [])
+        if not isinstance(unchanged, list) or not all(isinstance(v, int) for v in unchanged):
+            raise RunError(f"{where}: field unchanged_by = {unchanged!r}, expected a list of "
+                           "model versions (integers)")
+        entries.append((run_id, summary, timing, unchanged))
     into = Path(into)
     if into.exists() and not into.is_dir():
         raise RunError(f"{into} is a file: expected a folder (--into)")
@@ -168,7 +175,7 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
     if source_json.is_file():  # how the published tables were made
         source["source"] = json.loads(source_json.read_text(encoding="utf-8"))
     restored = kept = 0
-    for run_id, summary, timing in entries:
+    for run_id, summary, timing, unchanged in entries:
         run_dir = into / run_id
         if run_dir.exists():
             kept += 1
@@ -177,7 +184,8 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
         if tmp.exists():  # left by an interrupted restore
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
-        for name, obj in (("timing.json", timing), (RESTORED_MARKER, source),
+        marker = {**source, "unchanged_by": unchanged}
+        for name, obj in (("timing.json", timing), (RESTORED_MARKER, marker),
                           ("summary.json", summary)):
             (tmp / name).write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
         tmp.replace(run_dir)  # a run folder appears whole or not at all

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from cosim import is_current
+from cosim import RESTORED_FILE, is_current
 from cosim.schema import ADDED_FIELD_DEFAULTS, COLUMNS, NUMERIC_COLUMNS, RunStatus
 
 log = logging.getLogger(__name__)
@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_RUNS = PROJECT_ROOT / "runs"
 #: a run folder written back from a published study (``analysis restore``): no CSV records
-RESTORED_MARKER = "restored.json"
+RESTORED_MARKER = RESTORED_FILE
 #: what summary.json may say
 STATUSES = (RunStatus.RUNNING, RunStatus.COMPLETE, RunStatus.INTERRUPTED, RunStatus.FAILED,
             RunStatus.CHECK_FAILED)
@@ -102,6 +102,11 @@ class Run:
     def model_version(self) -> int:
         """The simulator's model version (cosim.MODEL_VERSION) that made the run; 1 if unset."""
         return int(self.summary.get("model_version", 1))
+
+    @property
+    def world(self) -> str:
+        """What moved the taxis (scenario ``world``; runs from before the field: sumo)."""
+        return str(self.scenario.get("world", "sumo"))
 
     @property
     def policy(self) -> str:
@@ -272,8 +277,7 @@ def find_runs(paths: Iterable[str | Path], include_interrupted: bool = False,
     for p, why in skipped:
         log.warning("left out %s: %s", p, why)
     versions = sorted({r.model_version for r in runs})
-    stale = [r for r in runs
-             if not is_current(r.model_version, str(r.scenario.get("world", "sumo")), r.path)]
+    stale = [r for r in runs if not is_current(r.model_version, r.world, r.path)]
     if len(versions) > 1 and stale:
         log.warning("these runs come from %d model versions (%s; summary.json model_version), "
                     "and %d of them (e.g. %s) from a version that simulated their world otherwise "

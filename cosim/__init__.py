@@ -1,6 +1,7 @@
 """The co-simulation: SUMO (through :mod:`cosim.world`) driven by the taxi controller."""
 
 import csv
+import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,13 +33,37 @@ def _has_a_ride_within_one_edge(run_dir: Path) -> bool:
     try:
         with open(run_dir / "requests.csv", newline="", encoding="utf-8") as f:
             return any(r["origin_edge"] == r["destination_edge"] for r in csv.DictReader(f))
-    except (OSError, KeyError, csv.Error):
+    except (OSError, KeyError, ValueError, csv.Error):  # ValueError: not UTF-8
         return True
 
 
 #: the versions that changed only the runs holding what they are about, with the test on a run
 #: folder that says whether they changed it (the runs without it came out byte for byte the same)
 CHANGED_RUNS: dict[int, Callable[[Path], bool]] = {6: _has_a_ride_within_one_edge}
+#: a run folder written back from a published study (``analysis restore``): no CSV records,
+#: but, under ``unchanged_by``, the versions of CHANGED_RUNS that the publish found had left
+#: the run as it was (read while the run's files were there)
+RESTORED_FILE = "restored.json"
+
+
+def _unchanged_when_published(run_dir: Path) -> set[int]:
+    try:
+        doc = json.loads((run_dir / RESTORED_FILE).read_text(encoding="utf-8"))
+        return {int(v) for v in doc.get("unchanged_by", [])}
+    except (OSError, ValueError, TypeError, AttributeError):
+        return set()
+
+
+def _changed(version: int, run_dir: Path) -> bool:
+    return version not in _unchanged_when_published(run_dir) and CHANGED_RUNS[version](run_dir)
+
+
+def unchanged_by(model_version: int, world: str, run_dir: Path) -> list[int]:
+    """The later versions of :data:`CHANGED_RUNS` that changed some runs of ``world`` and left
+    the run in ``run_dir`` (made by ``model_version``) as it was: what a published study keeps
+    so that its restored runs, which lack the files the tests read, stay current."""
+    return [v for v in sorted(CHANGED_RUNS) if v > model_version
+            and world in CHANGED_WORLDS.get(v, WORLDS) and not _changed(v, run_dir)]
 
 
 def current_version(world: str) -> int:
@@ -53,11 +78,15 @@ def is_current(model_version: int, world: str, run_dir: Path | None = None) -> b
     """Whether a run of ``world`` made by ``model_version`` is what the code simulates today;
     with its ``run_dir``, a version that changed only some runs (:data:`CHANGED_RUNS`) asks
     the run's files whether it is one of them."""
+    try:
+        model_version = int(model_version)
+    except (TypeError, ValueError):
+        return False
     if not 1 <= model_version <= MODEL_VERSION:
         return False
     for version in range(model_version + 1, MODEL_VERSION + 1):
         if world in CHANGED_WORLDS.get(version, WORLDS):
-            changed = CHANGED_RUNS.get(version)
-            if changed is None or run_dir is None or changed(Path(run_dir)):
+            if version not in CHANGED_RUNS or run_dir is None \
+                    or _changed(version, Path(run_dir)):
                 return False
     return True

@@ -169,6 +169,25 @@ def test_a_published_study_restored_on_a_new_machine_tables_the_same_and_resumes
     from cosim.experiments.sweep_child import read_status
 
     study = _study(tmp_path)
+    # two runs of version 5, which version 6 changed only where a request stays within one
+    # edge: one holds such a request (outdated), one does not (current); restored, they must
+    # say the same without their requests.csv
+    older = sorted(p for p in study.iterdir() if (p / "summary.json").is_file())[:2]
+    for k, run in enumerate(older):
+        summary = json.loads((run / "summary.json").read_text())
+        (run / "summary.json").write_text(json.dumps({**summary, "model_version": 5}))
+        with open(run / "requests.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        for row in rows:  # the fake runs' random ends may meet: part them
+            if row["origin_edge"] == row["destination_edge"]:
+                row["destination_edge"] += "x"
+        if k == 0:
+            rows[0]["destination_edge"] = rows[0]["origin_edge"]
+        with open(run / "requests.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    assert [read_status(r) for r in older] == ["outdated", "complete"]
     docs = tmp_path / "docs"
     assert cli(["publish", str(study), "--name", "ablation", "--docs", str(docs)]) == 0
     published = docs / "studies" / "ablation"
@@ -185,6 +204,7 @@ def test_a_published_study_restored_on_a_new_machine_tables_the_same_and_resumes
     run_dirs = sorted(p for p in new.iterdir() if p.is_dir())
     assert len(run_dirs) == 27
     assert all(read_status(d) == read_status(study / d.name) for d in run_dirs)
+    assert [read_status(new / r.name) for r in older] == ["outdated", "complete"]
     again = tmp_path / "docs2"
     assert cli(["publish", str(new), "--name", "ablation", "--docs", str(again)]) == 0
     republished = again / "studies" / "ablation"

@@ -23,7 +23,7 @@ import psutil
 import pytest
 
 from analysis.__main__ import main as analysis_main
-from cosim import MODEL_VERSION, current_version
+from cosim import MODEL_VERSION
 from cosim.__main__ import main as cosim_main
 from cosim.scenario import DEFAULT_SCENARIO, Scenario, load_scenario
 from planner.bench import main as bench_main
@@ -552,6 +552,11 @@ def test_sweep_leaves_a_foreign_folder_at_a_runs_place_alone(tmp_path):
 
 # ------------------------------------------------------------- the sweep's redo of a run
 
+#: a version older than 4, the last that changed every world: its runs are outdated whatever
+#: they hold
+OUTDATED_VERSION = 3
+
+
 def _fake_run_folder(path: Path, status: str, version: int = MODEL_VERSION) -> Path:
     path.mkdir(parents=True)
     (path / "scenario.toml").write_text('name = "t"\n')
@@ -570,7 +575,7 @@ def test_sweep_installs_a_redo_without_losing_a_complete_run(old, new, kept, tmp
     out = tmp_path / "out"
     run_dir = out / "t-shortest-s1-0123456789"
     if old == "outdated":
-        _fake_run_folder(run_dir, "complete", current_version("sumo") - 1)
+        _fake_run_folder(run_dir, "complete", OUTDATED_VERSION)
     elif old is not None:
         _fake_run_folder(run_dir, old)
     work = _fake_run_folder(out / ".sweep" / "new" / run_dir.name, new)
@@ -592,7 +597,7 @@ def test_a_redo_of_a_run_linked_in_from_another_study_replaces_the_link_only(tmp
     from cosim.experiments.sweep_child import _install
 
     other = _fake_run_folder(tmp_path / "other" / "t-shortest-s1-0123456789", "complete",
-                             current_version("sumo") - 1)
+                             OUTDATED_VERSION)
     before = snapshot(other)
     out = tmp_path / "out"
     out.mkdir()

@@ -3,6 +3,7 @@ and one contract run on the 5×5 SUMO grid in every world (same requests, same d
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -414,8 +415,8 @@ def test_a_request_from_a_point_to_itself_is_never_offered_to_a_taxi(grid_net, t
     ctl.finish()
     assert run_checks(ctl, sc) == {}
     close_run(ctl, tmp_path / "run", "complete", {})
-    rows = (tmp_path / "run" / "requests.csv").read_text().splitlines()
-    status = {row.split(",")[0]: row.split(",")[7] for row in rows[1:]}
+    with open(tmp_path / "run" / "requests.csv", newline="") as f:
+        status = {row["request_id"]: row["status"] for row in csv.DictReader(f)}
     assert status == {"Z": "completed" if world == "paper" else "zero_length", "A": "completed"}
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["answer_rate_pct"] == (100.0 if world == "paper" else 50.0)

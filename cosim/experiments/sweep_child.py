@@ -56,8 +56,9 @@ def sweep_dir(run_dir: Path) -> Path:
 
 def read_status(run_dir: Path) -> str:
     """The ``status`` in the run's summary.json; ``missing`` if none, ``unreadable`` if broken,
-    ``outdated`` if it is complete but simulated by a model version that changed its world
-    since (:func:`cosim.is_current`)."""
+    ``outdated`` if it is complete but simulated by a model version older than one that
+    changed it (its world, or, for a version that changed only some runs, this run:
+    :func:`cosim.is_current`)."""
     path = run_dir / "summary.json"
     if not path.is_file():
         return RunStatus.MISSING
