@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 from analysis import ablation
-from analysis.runs import RESTORED_MARKER, Run, RunError, find_runs, require_runs
+from analysis.runs import RESTORED_FILE, Run, RunError, find_runs, require_runs
 from analysis.table import (
     DIFFERENCE_METRICS,
     PAPER_METRICS,
@@ -113,7 +113,7 @@ def publish(study_dir: str | Path, name: str, docs: Path = DOCS, command: str = 
               "commit": commit, "published": time.strftime("%Y-%m-%d"),
               "model_versions": sorted({r.model_version for r in runs}),
               "runs_used": len(runs), "grid_points": total,
-              "runs_restored": sum((r.path / RESTORED_MARKER).is_file() for r in runs),
+              "runs_restored": sum((r.path / RESTORED_FILE).is_file() for r in runs),
               "left_out": [f"{p.name}: {why}" for p, why in run_set.skipped]}
     (out / "source.json").write_text(json.dumps(source, indent=2) + "\n", encoding="utf-8")
     write_runs_file(runs, out / RUNS_FILE)
@@ -185,7 +185,7 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
         marker = {**source, "unchanged_by": unchanged}
-        for name, obj in (("timing.json", timing), (RESTORED_MARKER, marker),
+        for name, obj in (("timing.json", timing), (RESTORED_FILE, marker),
                           ("summary.json", summary)):
             (tmp / name).write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
         tmp.replace(run_dir)  # a run folder appears whole or not at all

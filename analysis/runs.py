@@ -25,8 +25,6 @@ log = logging.getLogger(__name__)
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_RUNS = PROJECT_ROOT / "runs"
-#: a run folder written back from a published study (``analysis restore``): no CSV records
-RESTORED_MARKER = RESTORED_FILE
 #: what summary.json may say
 STATUSES = (RunStatus.RUNNING, RunStatus.COMPLETE, RunStatus.INTERRUPTED, RunStatus.FAILED,
             RunStatus.CHECK_FAILED)
@@ -146,7 +144,7 @@ class Run:
         path = self.path / name
         if not path.is_file():
             restored = ""
-            if (self.path / RESTORED_MARKER).is_file():
+            if (self.path / RESTORED_FILE).is_file():
                 restored = (" (the run was restored from its published summary, which keeps no "
                             "records: run it again, e.g. with the study's sweep after removing "
                             "its folder, to have them)")
@@ -277,8 +275,10 @@ def find_runs(paths: Iterable[str | Path], include_interrupted: bool = False,
     for p, why in skipped:
         log.warning("left out %s: %s", p, why)
     versions = sorted({r.model_version for r in runs})
-    stale = [r for r in runs if not is_current(r.model_version, r.world, r.path)]
-    if len(versions) > 1 and stale:
+    # only where versions mix: asking a version-5 SUMO run reads its requests.csv
+    stale = [r for r in runs if not is_current(r.model_version, r.world, r.path)] \
+        if len(versions) > 1 else []
+    if stale:
         log.warning("these runs come from %d model versions (%s; summary.json model_version), "
                     "and %d of them (e.g. %s) from a version that simulated their world otherwise "
                     "than today's: compare runs of one version only", len(versions),
