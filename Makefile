@@ -53,6 +53,11 @@ paper: $(NET)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# The edit-test loop: no SUMO, no simulation runs (tests marked slow in tests/conftest.py), ~1 min.
+.PHONY: test-fast
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
 # HTML report of the latest comparison under runs/ (runs/report/index.html, opens offline).
 .PHONY: report
 report: $(NET) $(DEMAND)
@@ -67,7 +72,7 @@ $(NB_STAMP): $(STAMP)
 notebooks: $(NB_STAMP) $(NET) $(DEMAND)
 	$(PY) -m analysis notebooks --runs $(RUNS_DIR)
 
-# ruff on everything; mypy on the planner and the simulation core ([tool.mypy] in pyproject.toml).
+# ruff on everything; mypy on every package, strict on the policy protocol ([tool.mypy]).
 lint: $(STAMP)
 	$(PY) -m ruff check sumo_net cosim planner analysis tests
 	$(PY) -m mypy

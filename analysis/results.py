@@ -45,7 +45,7 @@ from analysis.table import (
     format_csv,
     paired_differences,
 )
-from cosim import unchanged_by
+from cosim.schema import unchanged_by
 
 DOCS = Path("docs")
 #: the policies every row is paired against in paired.csv, in this order
@@ -240,10 +240,12 @@ def _render_table(rows: list[dict]) -> list[str]:
 
 
 def _render_paired(rows: list[dict]) -> list[str]:
-    head = ["row − reference", "seeds", *[m.heading for m in DIFFERENCE_METRICS]]
+    # a table published before a metric existed has no column for it: left out, not blank
+    metrics = [m for m in DIFFERENCE_METRICS if not rows or m.key in rows[0]]
+    head = ["row − reference", "seeds", *[m.heading for m in metrics]]
     body = [[f"{r['row']} − {r['minus']}" + (f" [{r['variant']}]" if r["variant"] else ""),
              r["paired_seeds"],
-             *[_signed(r[m.key], r[f"{m.key}_ci95"]) for m in DIFFERENCE_METRICS]] for r in rows]
+             *[_signed(r[m.key], r[f"{m.key}_ci95"]) for m in metrics]] for r in rows]
     return _markdown(head, body)
 
 

@@ -18,8 +18,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from cosim import RESTORED_FILE, is_current
-from cosim.schema import ADDED_FIELD_DEFAULTS, COLUMNS, NUMERIC_COLUMNS, RunStatus
+from cosim.schema import (
+    ADDED_FIELD_DEFAULTS,
+    COLUMNS,
+    NUMERIC_COLUMNS,
+    RESTORED_FILE,
+    RunStatus,
+    is_current,
+)
 
 log = logging.getLogger(__name__)
 

@@ -53,6 +53,11 @@ METRICS: tuple[Metric, ...] = (
     Metric("shared_orders", "shared orders", ".0f", paper=True),
     Metric("shared_km", "shared km", ".1f", paper=True),
     Metric("empty_km", "empty km", ".1f", paper=True),
+    # beside the paper's answer rate (riders delivered by the end of the demand window): those
+    # delivered by the end of the run's wind-down (demand.wind_down_s; the same without one)
+    # and the riders still aboard when the window closed
+    Metric("served_pct", "served %", ".1f"),
+    Metric("riding_at_end", "aboard at end", ".0f"),
     Metric("cancelled", "cancelled", ".0f"),
     Metric("mean_detour_ratio_shared", "detour ratio (shared)", ".3f"),
     Metric("vehicle_km_per_served", "veh-km / served", ".2f"),
@@ -63,7 +68,7 @@ METRICS: tuple[Metric, ...] = (
 )
 PAPER_METRICS = tuple(m for m in METRICS if m.paper)
 DIFFERENCE_METRICS = tuple(m for m in METRICS if m.key in (
-    "answer_rate_pct", "avg_wait_s", "empty_km", "vehicle_km_per_served"))
+    "answer_rate_pct", "served_pct", "avg_wait_s", "empty_km", "vehicle_km_per_served"))
 EXTRA_METRICS = tuple(m for m in METRICS if not m.paper)
 POLICY_ORDER = {"proposed": 0, "proposed-aware": 0.5, "shortest": 1, "noshare": 2}
 

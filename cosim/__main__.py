@@ -27,7 +27,10 @@ from sumo_net.cli import ArgumentParser
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=DEFAULT_SCENARIO,
                    help="scenario TOML (default: scenarios/shenzhen.toml)")
-    p.add_argument("--policy", choices=[m.value for m in Policy])
+    p.add_argument("--policy", metavar="POLICY",
+                   help="a built-in policy (" + ", ".join(m.value for m in Policy) + ") or one "
+                   "of your own: path/to/file.py:Name or package.module:Name; its settings "
+                   "with --set policy.FIELD=VALUE")
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float, metavar="SECONDS", help="simulated time")
     p.add_argument("--fleet", type=int, metavar="N", help="number of taxis")

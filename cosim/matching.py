@@ -21,7 +21,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from cosim.scenario import DetourRule
+from cosim.kinds import DetourRule
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,11 @@ class MatchParams:
     #: ``matching.order = "pool-first"``: a sharing request tries the partial taxis (within
     #: T_w) before the empty ones
     pool_first: bool = False
+    #: ``matching.partial_search = "nearest"``: only the nearest partial taxi is checked
+    partial_nearest_only: bool = False
+    #: ``matching.partial_radius = "d_m"``: only partial taxis within T_w (ETA on T̂ × the
+    #: ETA factor) are considered
+    partial_within_wait: bool = False
 
 
 class Routes(Protocol):
@@ -269,6 +274,10 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
             len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
             float(check.slack_a.max()))))
         by_eta = np.argsort(etas)
+        if params.partial_within_wait:
+            by_eta = by_eta[etas[by_eta] * params.eta_factor <= params.max_wait_s]
+        if params.partial_nearest_only:
+            by_eta = by_eta[:1]
         feasible = by_eta[check.ok[by_eta]]
         if not len(feasible):
             return False

@@ -35,31 +35,36 @@ distances by occupancy against the odometers, no taxi vanished) do.
 
 from __future__ import annotations
 
-from cosim.controller import Controller, TripStatus
-from cosim.world import SumoWorld, TaxiSnapshot
+from cosim.actions import RemovePassenger, apply_actions
+from cosim.controller import Controller
+from cosim.state import TripStatus
+from cosim.world import SumoWorld
 
 ASSIGNED, PICKED_UP = 4, 8  #: SUMO reservation states (``Reservation::state``)
 
 
 class NativeDispatchController(Controller):
     """A :class:`Controller` whose taxis SUMO dispatches: read state, inject, cancel after
-    T_m, advance SUMO, record."""
+    T_m, apply, advance SUMO, record."""
 
     def step(self) -> None:
         now = self.world.time_s
         self._read_native(now)
-        self._inject(now)
-        self._cancel_unassigned(now)
+        actions = self.inject(now)
+        actions += self._cancel_unassigned(now)
+        apply_actions(self.world, actions, self.taxis, self.graph, self.counters)
         self.world.step()
-        self._record(self.world.time_s)
+        self.recorder.after_step(self.world.time_s, self.world, self.taxis, self.trips,
+                                 len(self.pool), self.issued, self.eta.value)
 
-    def _read_native(self, now: float) -> TaxiSnapshot:
-        snap, changed, arrived = self._observe(now)
+    def _read_native(self, now: float) -> None:
+        snap, changed, arrived = self.read_world(now)
+        odometer = snap.taxis.odometer_m
         index = {tx.id: k for k, tx in enumerate(self.taxis)}
         assert isinstance(self.world, SumoWorld)  # SUMO's own dispatchers run only there
         states = self.world.reservation_states()
         newly = [t for p, st in states.items() if st in (ASSIGNED, PICKED_UP)
-                 and (t := self._by_person.get(p)) is not None
+                 and (t := self.by_person.get(p)) is not None
                  and self.trips[t].status is TripStatus.WAITING]
         if newly or changed:
             owner = self.world.taxi_customers()
@@ -74,17 +79,16 @@ class NativeDispatchController(Controller):
         for k in sorted(changed):
             taxi = self.taxis[k]
             riders = set(self.world.riders(taxi.id))
-            boarded = [t for p in sorted(riders) if (t := self._by_person.get(p)) is not None
+            boarded = [t for p in sorted(riders) if (t := self.by_person.get(p)) is not None
                        and t not in taxi.aboard]
             # picked up and dropped off within one step: only in `arrived`
             boarded += [t for t in taxi.to_pick if self.trips[t].request.id in arrived
                         and t not in boarded]
             for t in boarded:
-                self._board(k, t, now, snap.odometer_m[k])
+                self._board(k, t, now, odometer[k])
             for t in list(taxi.aboard):
                 if self.trips[t].request.id not in riders:
-                    self._dropped_off(k, t, now, snap.odometer_m[k])
-        return snap
+                    self.dropped_off(k, t, now, odometer[k])
 
     def _board(self, k: int, t: int, now: float, odometer: float) -> None:
         taxi, trip = self.taxis[k], self.trips[t]
@@ -102,13 +106,16 @@ class NativeDispatchController(Controller):
             for other in taxi.aboard:
                 self.trips[other].shared = True
 
-    def _cancel_unassigned(self, now: float) -> None:
+    def _cancel_unassigned(self, now: float) -> list[RemovePassenger]:
         """Remove the riders nobody took within T_m (their reservation is still unassigned)."""
-        keep = []
+        keep, gone = [], []
         for t in self.pool:
             trip = self.trips[t]
             if now - trip.request.time_s >= self.s.matching.max_pool_s:
-                self._cancel(trip)
+                trip.status = TripStatus.CANCELLED
+                gone.append(RemovePassenger(trip.request.id))
+                self.recorder.request(trip, self.taxis)
             else:
                 keep.append(t)
         self.pool = type(self.pool)(keep)
+        return gone

@@ -189,6 +189,7 @@ class PaperWorld:
     """The paper's macroscopic world: see the module docstring."""
 
     pickup_fraction = 0.0  # at the origin junction, the start of the pick-up edge
+    keeps_driven_edges = False  # a new route starts anew at index 0
     dropoff_fraction = 1.0  # at the destination junction, the end of the drop-off edge
 
     def __init__(self, net: Network, graph: RoadGraph, scenario: Scenario,
@@ -259,6 +260,10 @@ class PaperWorld:
             self._advance(int(k), t0, t1)
         self._time = t1
         self.step_wall_s += time.perf_counter() - t_start
+
+    def screenshot(self, path) -> None:
+        raise ValueError("the paper world has no view to save (screenshots need world sumo "
+                         "with --gui)")
 
     def close(self) -> None:
         pass

@@ -34,44 +34,44 @@ from pathlib import Path
 import numpy as np
 
 from cosim import MODEL_VERSION, records
-from cosim.controller import Controller, Trip, TripStatus
+from cosim.controller import Controller
+from cosim.policy import PolicyEnv, is_reference, make_policy
+from cosim.recorder import Recorder
 from cosim.records import CsvLog
 from cosim.routing import RoadGraph
 from cosim.scenario import (
-    PLANNING_POLICIES,
     PROJECT_ROOT,
-    Policy,
     Scenario,
-    WorldKind,
     scenario_to_dict,
     scenario_to_toml,
+    sumo_dispatch,
 )
 from cosim.schema import RunStatus
-from cosim.world import (
-    MESO_OPTIONS,
-    SumoMesoWorld,
-    SumoWorld,
-    World,
-    sumo_command,
-    taxi_additional_xml,
+from cosim.state import Trip, TripStatus
+from cosim.traveltime import TravelTimes
+from cosim.world import close_stray_simulation
+from cosim.worlds import (  # noqa: F401  (resolve_net, COMPONENT_NET: re-exported)
+    COMPONENT_NET,
+    DEFAULT_NET,
+    RunInputError,
+    make_world,
+    resolve_net,
+    routable_world_network,
+    world_demand,
+    world_network,
+    write_world_outputs,
 )
-from sumo_net.network import Network, load_network
+from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
 
-DEFAULT_NET = PROJECT_ROOT / "build" / "shenzhen" / "shenzhen.net.xml.gz"
 DEFAULT_RUNS = PROJECT_ROOT / "runs"
-COMPONENT_NET = "network.net.xml"  #: a run's network reduced to its largest strongly connected part
 LOCK_FILE = "run.lock"
 SUMMARY_ROOM = 4096  #: bytes the "running" summary.json reserves for an in-place "failed"
 
 
 class RunInterrupted(Exception):
     """SIGTERM or Ctrl-C arrived; the run stops and keeps what it has written."""
-
-
-class RunInputError(ValueError):
-    """A run's input file or output folder is unusable (a user error: one line, exit 2)."""
 
 
 class RunRefused(RunInputError):
@@ -83,58 +83,6 @@ class RunResult:
     run_dir: Path
     status: str
     summary: dict
-
-
-def resolve_net(scenario: Scenario) -> Path:
-    """The scenario's network file; the Shenzhen build (built on demand) by default."""
-    if scenario.net:
-        path = Path(scenario.net)
-        if path.is_dir():
-            raise RunInputError(f"network file {path} is a directory (scenario field net): "
-                                "expected a SUMO .net.xml[.gz] file")
-        if not path.is_file():
-            raise RunInputError(f"world paper: network file {path} not found (scenario field net)")
-        return path
-    if not DEFAULT_NET.is_file():
-        from sumo_net.build import build_network
-
-        log.info("building the Shenzhen network into %s", DEFAULT_NET.parent)
-        build_network(out_dir=DEFAULT_NET.parent)
-    return DEFAULT_NET
-
-
-def routable_network(net_path: Path, net: Network, run_dir: Path):
-    """(SUMO network file, Network, ComponentReport) a run drives on: ``net`` itself when its
-    edge graph is strongly connected, else its largest strongly connected component, written
-    into ``run_dir`` so that SUMO, the demand, the taxis and the background traffic all keep
-    to it."""
-    from sumo_net.component import largest_component, write_component_net
-
-    _, report = largest_component(net)
-    if report.edges_left_out:
-        log.info(report.describe())
-        reduced_path = run_dir / COMPONENT_NET
-        net = write_component_net(net_path, net, reduced_path)
-        net_path = reduced_path
-    return net_path, net, report
-
-
-def load_world_network(scenario: Scenario) -> tuple[Path | None, Network]:
-    """The network file (None for the paper's own data) and the :class:`Network` the
-    scenario's world runs on. The paper world takes the paper's node graph from NODES.mat /
-    LINKS.mat, or the scenario's ``net`` with every turn allowed."""
-    if scenario.world is not WorldKind.PAPER:
-        net_path = resolve_net(scenario)
-        return net_path, load_network(net_path)
-    from cosim.paper_world import as_paper_network, paper_network, paper_speed_mps
-
-    speed = paper_speed_mps(scenario)
-    if scenario.net:
-        path = Path(scenario.net)
-        if not path.exists():
-            raise RunInputError(f"world paper: network file {path} not found (scenario field net)")
-        return path, as_paper_network(load_network(path), speed)
-    return None, paper_network(speed)
 
 
 class _StopRequest:
@@ -177,8 +125,18 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
     alone = [t for t in done if not t.shared and t.direct_m > 0]
     alone_over = sum(1 for t in alone if t.odometer_dropoff_m - t.odometer_pickup_m
                      > scenario.matching.alpha * t.direct_m + tol)
+    # the paper's answer rate counts the riders delivered by the end of the demand window; with
+    # a wind-down (demand.wind_down_s) served_pct counts those delivered after it too
+    end = controller.window_end_s  # None: no wind-down, the run ended with the window
+    window_end = float("inf") if end is None else end + 1e-9
+    in_window = [t for t in done if t.dropoff_time_s <= window_end]
+    riding_at_end = sum(1 for t in issued if t.pickup_time_s <= window_end
+                        and not t.dropoff_time_s <= window_end)
     return {
-        "answer_rate_pct": 100.0 * len(done) / len(issued) if issued else float("nan"),
+        "answer_rate_pct": 100.0 * len(in_window) / len(issued) if issued else float("nan"),
+        "served_pct": 100.0 * len(done) / len(issued) if issued else float("nan"),
+        "riding_at_end": riding_at_end,
+        "completed_in_window": len(in_window),
         "avg_wait_s": float(np.sum(completed_wait) / len(done)) if done else float("nan"),
         "shared_orders": sum(1 for t in issued if t.shared),
         "shared_km": float(km[2]),
@@ -208,7 +166,7 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
         "taxis_never_inserted": int(np.isnan(inserted).sum()),
         "last_taxi_inserted_s": float(np.nanmax(inserted)) if np.isfinite(inserted).any()
         else float("nan"),
-        "policy": scenario.policy.value,
+        "policy": str(scenario.policy),
         "fleet": scenario.fleet.size,
         "seed": scenario.seed,
     }
@@ -219,7 +177,7 @@ def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
     failed: dict[str, str] = {}
     final = {TripStatus.COMPLETED, TripStatus.CANCELLED, TripStatus.WAITING_AT_END,
              TripStatus.ASSIGNED_AT_END, TripStatus.RIDING_AT_END, TripStatus.ZERO_LENGTH}
-    issued = controller.trips[:controller._next_trip]
+    issued = controller.trips[:controller.issued]
     open_ = [t.request.id for t in issued if t.status not in final]
     if open_:
         failed["request_states"] = f"{len(open_)} requests without a final state, e.g. {open_[0]}"
@@ -232,7 +190,7 @@ def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
     tol = scenario.matching.ride_tolerance_m
     rule = scenario.matching.detour_rule.value
     # SUMO's own dispatchers bound no ride by α (greedyShared bounds time losses): not checked
-    bounded = () if scenario.policy.sumo_dispatch is not None else (
+    bounded = () if sumo_dispatch(scenario.policy) is not None else (
         (True, "detour", "shared"), (False, "detour_alone", "solo"))
     for shared, name, who in bounded:
         over = [t.request.id for t in controller.trips if t.status is TripStatus.COMPLETED
@@ -257,29 +215,6 @@ def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
     return failed
 
 
-def sumo_setup(scenario: Scenario, net_path: Path, demand, run_dir: Path) -> list[str]:
-    """Write the taxi type into ``run_dir`` and return SUMO's command line for the scenario,
-    with the SUMO outputs the scenario's ``[outputs]`` asks for; write ``run.sumocfg`` (see
-    :func:`cosim.sumo_outputs.write_sumocfg`) when asked."""
-    from cosim import sumo_outputs
-
-    (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
-        scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
-        scenario.fleet.dropoff_duration_s))
-    dispatch = scenario.policy.sumo_dispatch or "traci"
-    extra = sumo_outputs.dispatch_options(scenario)
-
-    def command(additional: list[Path], more: list[str]) -> list[str]:
-        return sumo_command(net_path, [run_dir / "taxi.add.xml", *additional],
-                            demand.route_files, scenario.seed, scenario.step_length_s,
-                            scenario.fleet.idle, extra + more, dispatch=dispatch)
-
-    if scenario.outputs.sumocfg:
-        sumo_outputs.write_sumocfg(command([], []), scenario, run_dir)
-    additional, more = sumo_outputs.output_options(scenario, run_dir)
-    return command(additional, more)
-
-
 def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, run_dir: Path,
              rng: np.random.Generator, gui: bool = False) -> Controller:
     """Write the run's header files, start SUMO (in sumo-gui with ``gui``) and return a
@@ -289,22 +224,6 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
     _write_json(run_dir / "summary.json", {"status": RunStatus.RUNNING, "model_version": MODEL_VERSION,
                                            "scenario": scenario_to_dict(scenario)})
     graph = RoadGraph(net, scenario.routing)
-    planner = None
-    if scenario.policy in PLANNING_POLICIES:
-        from planner import PlannerParams, RoutePlanner
-        from planner.params import Backend, Competition, Objective
-
-        p = scenario.planner
-        aware = scenario.policy is Policy.PROPOSED_AWARE
-        planner = RoutePlanner(net, PlannerParams(
-            zeta=p.zeta, eta=p.eta, alpha=scenario.matching.alpha,
-            wait_s=scenario.matching.max_wait_s, radius_factor=p.competition_radius_factor,
-            objective=Objective(p.objective), backend=Backend(p.backend),
-            time_limit_s=p.time_limit_s,
-            detour_price_per_m=p.detour_price_per_km / 1000.0 if aware else 0.0,
-            budget_aware=aware and p.aware_attraction, competition=Competition(p.competition),
-            competition_spread_s=p.competition_spread_s, hazard_scale=p.hazard_scale,
-            base_hazard=p.base_hazard, paths=scenario.routing))
     logs = {
         "requests": CsvLog(run_dir / "requests.csv", records.REQUEST_COLUMNS),
         "plans": CsvLog(run_dir / "plans.csv", records.PLAN_COLUMNS),
@@ -314,24 +233,40 @@ def open_run(scenario: Scenario, net_path: Path | None, net: Network, demand, ru
     if scenario.record_positions_s > 0:
         logs["positions"] = records.PositionLog(run_dir / "positions.csv",
                                                 scenario.record_positions_s)
-    world: World
-    if scenario.world is WorldKind.PAPER:
-        from cosim.paper_world import PaperWorld
+    world = make_world(scenario, net_path, net, graph, demand, run_dir, gui=gui)
+    tt = TravelTimes(scenario.travel_time, net.edge_length_m, net.edge_speed_mps,
+                     world.uniform_speed_mps)
+    recorder = Recorder(net, logs, tt, scenario.travel_time.sample_period_s,
+                        scenario.record_interval_s, str(scenario.policy))
+    if sumo_dispatch(scenario.policy) is not None:
+        from cosim.native import NativeDispatchController
+        from cosim.policy import NoShare
 
-        world = PaperWorld(net, graph, scenario, np.random.default_rng([scenario.seed, 3]))
-    else:
-        if net_path is None:
-            raise ValueError("a SUMO world needs a network file")
-        cmd = sumo_setup(scenario, net_path, demand, run_dir)
-        if scenario.world is WorldKind.SUMO_MESO:
-            world = SumoMesoWorld(cmd + MESO_OPTIONS, list(net.edge_ids))
-        else:
-            world = SumoWorld(cmd, list(net.edge_ids), gui=gui)
-    controller_class = Controller
-    if scenario.policy.sumo_dispatch is not None:
-        from cosim.native import NativeDispatchController as controller_class
-    return controller_class(scenario, net, graph, world, demand.requests, demand.rates_at,
-                            planner, logs, rng)
+        return NativeDispatchController(scenario, net, graph, world, demand.requests,
+                                        demand.rates_at, NoShare(), recorder, rng)
+    env = PolicyEnv(net=net, planner_settings=scenario.planner,
+                    make_planner=lambda aware: route_planner(scenario, net, aware))
+    policy = make_policy(str(scenario.policy), dict(scenario.policy_settings), env)
+    return Controller(scenario, net, graph, world, demand.requests, demand.rates_at, policy,
+                      recorder, rng, trusted=not is_reference(str(scenario.policy)))
+
+
+def route_planner(scenario: Scenario, net: Network, aware: bool):
+    """The paper's route planner with the scenario's ``[planner]`` settings; ``aware``: with
+    ``proposed-aware``'s detour price and budget-aware attraction."""
+    from planner import PlannerParams, RoutePlanner
+    from planner.params import Backend, Competition, Objective
+
+    p = scenario.planner
+    return RoutePlanner(net, PlannerParams(
+        zeta=p.zeta, eta=p.eta, alpha=scenario.matching.alpha,
+        wait_s=scenario.matching.max_wait_s, radius_factor=p.competition_radius_factor,
+        objective=Objective(p.objective), backend=Backend(p.backend),
+        time_limit_s=p.time_limit_s,
+        detour_price_per_m=p.detour_price_per_km / 1000.0 if aware else 0.0,
+        budget_aware=aware and p.aware_attraction, competition=Competition(p.competition),
+        competition_spread_s=p.competition_spread_s, hazard_scale=p.hazard_scale,
+        base_hazard=p.base_hazard, paths=scenario.routing))
 
 
 def close_run(controller: Controller, run_dir: Path, status: str, extra: dict,
@@ -350,13 +285,10 @@ def close_run(controller: Controller, run_dir: Path, status: str, extra: dict,
                        f"{key}_max": float(ms.max()) if len(ms) else None})
     try:
         _write_taxi_distance(run_dir, controller)
-        if controller.s.outputs.sumocfg and controller.s.world is not WorldKind.PAPER:
-            from cosim.sumo_outputs import write_replay_routes
-
-            write_replay_routes(controller, run_dir)
+        write_world_outputs(controller, run_dir)
     finally:
         controller.world.close()
-        for lg in controller.logs.values():
+        for lg in controller.recorder.logs.values():
             with contextlib.suppress(OSError):  # a failed write has raised already
                 lg.close()
     summary = {"status": status, "model_version": MODEL_VERSION,
@@ -444,7 +376,7 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
     if threading.current_thread() is threading.main_thread():  # signals need the main thread
         previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        net_path, net = load_world_network(scenario)
+        net_path, net = world_network(scenario)
         with run_lock(run_dir):
             return _run_locked(scenario, net_path, net, run_dir, progress, stop, gui, screenshot)
     finally:
@@ -463,10 +395,9 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
     component = None
     try:
         _write_json(run_dir / "summary.json", header)
-        if net_path is not None and scenario.world is not WorldKind.PAPER:
-            net_path, net, component = routable_network(net_path, net, run_dir)
+        net_path, net, component = routable_world_network(scenario, net_path, net, run_dir)
         rng = np.random.default_rng(scenario.seed)
-        demand = _prepare_world_demand(scenario, net, net_path, run_dir)
+        demand = world_demand(scenario, net, net_path, run_dir)
         controller = open_run(scenario, net_path, net, demand, run_dir, rng, gui=gui)
         stop.immediate = False
     except BaseException as exc:
@@ -474,7 +405,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
         if controller is not None:
             controller.world.close()
         else:
-            _close_stray_sumo()
+            close_stray_simulation()
         interrupted = isinstance(exc, KeyboardInterrupt | RunInterrupted)
         status = RunStatus.INTERRUPTED if interrupted else RunStatus.FAILED
         error = "".join(traceback.format_exception(exc))
@@ -493,15 +424,16 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=n_steps, unit="step", desc=scenario.policy.value, mininterval=2.0)
+            bar = tqdm(total=n_steps, unit="step", desc=str(scenario.policy), mininterval=2.0)
         for i in range(n_steps):
             if stop.signal is not None:
                 raise RunInterrupted()
             _step(controller, screenshot if i == n_steps - 1 else None)
             if bar is not None and i % 60 == 59:
                 bar.update(60)
-                bar.set_postfix_str(f"requests {controller._next_trip} "
+                bar.set_postfix_str(f"requests {controller.issued} "
                                     f"waiting {len(controller.pool)}")
+        _wind_down(controller, scenario, stop)
         controller.finish()
         failed = run_checks(controller, scenario)
         if failed:
@@ -535,28 +467,26 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
     return RunResult(run_dir, str(summary["status"]), summary)
 
 
+def _wind_down(controller: Controller, scenario: Scenario, stop: _StopRequest) -> None:
+    """``demand.wind_down_s``: after the demand window no request is issued; the run goes on
+    until every accepted rider is delivered (and the pool is empty), at most that long."""
+    if scenario.demand.wind_down_s <= 0:
+        return
+    controller.window_end_s = controller.world.time_s
+    controller.issuing = False
+    for _ in range(int(round(scenario.demand.wind_down_s / scenario.step_length_s))):
+        if not controller.riders_open():
+            break
+        if stop.signal is not None:
+            raise RunInterrupted()
+        controller.step()
+
+
 def _step(controller: Controller, screenshot: Path | None) -> None:
     """One control step; with ``screenshot``, sumo-gui saves its view during it."""
-    if screenshot is not None and isinstance(controller.world, SumoWorld):
+    if screenshot is not None:
         controller.world.screenshot(screenshot)
     controller.step()
-
-
-def _prepare_world_demand(scenario: Scenario, net: Network, net_path: Path | None, run_dir: Path):
-    """The run's requests (and background routes in a SUMO world)."""
-    from cosim.demand.source import prepare_demand
-
-    if scenario.world is not WorldKind.PAPER:
-        return prepare_demand(scenario, net, net_path, run_dir)
-    import dataclasses
-
-    from cosim.paper_world import junction_stop_edges
-
-    # no background vehicle is simulated: none is written
-    bare = dataclasses.replace(scenario, background=dataclasses.replace(
-        scenario.background, vehicles_per_hour=0.0))
-    demand = prepare_demand(bare, net, net_path, run_dir)
-    return dataclasses.replace(demand, requests=junction_stop_edges(net, demand.requests))
 
 
 def _finish_quietly(controller: Controller) -> None:
@@ -565,16 +495,6 @@ def _finish_quietly(controller: Controller) -> None:
         controller.finish()
     except Exception as exc:
         log.error("could not write the open requests' end states: %s", exc)
-
-
-def _close_stray_sumo() -> None:
-    """Close a simulation a failed set-up may have left open (libsumo: one per process)."""
-    try:
-        import libsumo
-
-        libsumo.close()
-    except Exception:  # none was running
-        pass
 
 
 def _write_final_summary(run_dir: Path, summary: dict) -> None:
@@ -609,7 +529,7 @@ def _write_final_summary(run_dir: Path, summary: dict) -> None:
 
 def _write_taxi_distance(run_dir: Path, controller: Controller) -> None:
     lg = CsvLog(run_dir / "taxi_distance.csv", records.TAXI_DISTANCE_COLUMNS)
-    odo = controller._last_odometer
+    odo = controller.recorder.last_odometer
     lg.write_many([{"taxi": tx.id, "km_empty": tx.km_by_occupancy[0],
                     "km_one_aboard": tx.km_by_occupancy[1], "km_two_aboard": tx.km_by_occupancy[2],
                     "km_total": tx.km_by_occupancy.sum(),

@@ -22,10 +22,21 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
-from enum import Enum, StrEnum
+from enum import Enum
 from pathlib import Path
 
 from cosim.demand.requests import LOCATIONS, TIME_UNITS, TripColumns
+from cosim.kinds import (  # noqa: F401  (re-exported: the scenario's names)
+    PLANNING_POLICIES,
+    DetourRule,
+    MatchOrder,
+    PartialRadius,
+    PartialSearch,
+    Policy,
+    TravelTimeMode,
+    WorldKind,
+    sumo_dispatch,
+)
 from sumo_net.shortest import PathSettings
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -39,64 +50,10 @@ class ScenarioError(ValueError):
     """A scenario field has a value that is not allowed."""
 
 
-class Policy(StrEnum):
-    """How a taxi is routed after it picks up its first passenger."""
-
-    PROPOSED = "proposed"  #: the planner's route (max probability of a second pickup)
-    #: the planner with a detour price, budget-aware attraction and rolling re-planning
-    #: (``planner.detour_price_per_km``, ``aware_attraction``, ``replan_interval_s``)
-    PROPOSED_AWARE = "proposed-aware"
-    SHORTEST = "shortest"  #: the shortest path by length; pooling allowed
-    NOSHARE = "noshare"  #: the shortest path; never pools
-    #: SUMO's own taxi dispatchers (``--device.taxi.dispatch-algorithm``): SUMO matches, pools
-    #: and routes; the controller only injects the requests, cancels after T_m and records
-    SUMO_GREEDY = "sumo-greedy"
-    SUMO_GREEDY_SHARED = "sumo-greedyShared"
-    SUMO_ROUTE_EXTENSION = "sumo-routeExtension"
-
-    @property
-    def sumo_dispatch(self) -> str | None:
-        """SUMO's dispatch algorithm for a ``sumo-*`` baseline, else None (ours: ``traci``)."""
-        return self.value.removeprefix("sumo-") if self.value.startswith("sumo-") else None
-
-
-#: the policies whose rides are planned by :class:`planner.RoutePlanner`
-PLANNING_POLICIES = frozenset({Policy.PROPOSED, Policy.PROPOSED_AWARE})
-#: ``[planner]`` fields only ``proposed-aware`` reads (left out of other policies' run ids)
 AWARE_FIELDS = ("detour_price_per_km", "aware_attraction", "replan_interval_s")
 #: ``[planner]`` match-model fields and their defaults, left out of run ids at the default
 MATCH_MODEL_DEFAULTS = {"competition": "paper", "competition_spread_s": 60.0,
                         "hazard_scale": 1.0, "base_hazard": 0.0}
-
-
-class DetourRule(StrEnum):
-    """What the pooling check bounds for rider A (aboard) when B would join; B always has
-    ride ≤ α × B's direct distance."""
-
-    CUMULATIVE = "cumulative"  #: A's whole ride, what A has ridden included, ≤ α × A's direct
-    REMAINING = "remaining"  #: A's ride from here ≤ α × A's shortest distance from here
-
-
-class MatchOrder(StrEnum):
-    """Which taxis a sharing request tries first (``matching.order``)."""
-
-    EMPTY_FIRST = "empty-first"  #: the paper's FCFS: an empty taxi within T_w, else a partial one
-    POOL_FIRST = "pool-first"  #: beyond the paper: a partial taxi within T_w, else an empty one
-
-
-class WorldKind(StrEnum):
-    """What moves the taxis (see :mod:`cosim.world` and :mod:`cosim.paper_world`)."""
-
-    SUMO = "sumo"  #: SUMO's microscopic model through libsumo (the default)
-    SUMO_MESO = "sumo-meso"  #: SUMO's mesoscopic model (``--mesosim``), same inputs
-    PAPER = "paper"  #: the paper's macroscopic world: node graph, one network speed v^t
-
-
-class TravelTimeMode(StrEnum):
-    """Where edge travel times T̂ and the matching radius come from."""
-
-    MEASURED = "measured"  #: per-edge times measured in SUMO, smoothed
-    MFD = "mfd"  #: one network speed v^t from the MFD of the current accumulation
 
 
 @dataclass(frozen=True)
@@ -116,6 +73,9 @@ class DemandSettings:
     #: <personTrip modes="taxi"/>) is a request (see cosim.demand.source)
     persons_file: str = ""
     synthetic_uniform: bool = False  #: uniform OD over junctions (for user networks without data)
+    #: after the demand window (``duration_s``) no request is issued and the run goes on until
+    #: every accepted rider is delivered, for at most this long (0: the run ends at the window)
+    wind_down_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -161,6 +121,11 @@ class MatchingSettings:
     ride_tolerance_m: float = 100.0  #: slack in the end-of-run check ride ≤ α × direct
     detour_rule: DetourRule = DetourRule.CUMULATIVE  #: see :class:`DetourRule`
     order: MatchOrder = MatchOrder.EMPTY_FIRST  #: see :class:`MatchOrder`
+    #: the partial stage checks the nearest feasible partial taxi (ours) or only the nearest
+    #: one (the paper's text); see :class:`PartialSearch`
+    partial_search: PartialSearch = PartialSearch.NEAREST_FEASIBLE
+    #: partial taxis at any distance (ours) or within d_m = T_w · v only (the paper's text)
+    partial_radius: PartialRadius = PartialRadius.NONE
     #: ETAs scaled by actual / predicted time of the last N pickups by empty taxis (0: off)
     eta_learning_pickups: int = 50
 
@@ -238,7 +203,9 @@ class Scenario:
     duration_s: float = 10800.0
     step_length_s: float = 1.0
     seed: int = 1
-    policy: Policy = Policy.PROPOSED
+    #: a built-in policy (:class:`Policy`) or a user's own, ``path/to/file.py:Name`` or
+    #: ``module:Name`` (:mod:`cosim.policy`)
+    policy: str = Policy.PROPOSED
     record_interval_s: float = 60.0
     record_positions_s: float = 30.0  #: taxi positions into positions.csv every so often; 0 = off
     world: WorldKind = WorldKind.SUMO
@@ -255,6 +222,9 @@ class Scenario:
     #: distance tables: all-pairs matrices, or above ``on_demand_above_edges`` edges rows on
     #: demand in an LRU cache of ``cache_mb`` per table (same results; sumo_net/shortest.py)
     routing: PathSettings = field(default_factory=PathSettings)
+    #: a user policy's own settings (``policy.<field>`` on the command line, ``[policy_settings]``
+    #: in a file), as (field, value) pairs validated against the policy's ``Settings``
+    policy_settings: tuple[tuple[str, typing.Any], ...] = ()
 
     def __post_init__(self) -> None:
         if self.planner.budget_factor is None:  # the default follows matching.alpha
@@ -276,6 +246,10 @@ class Scenario:
             del matching["detour_rule"]
         if noshare or self.matching.order is MatchOrder.EMPTY_FIRST:
             del matching["order"]
+        if noshare or self.matching.partial_search is PartialSearch.NEAREST_FEASIBLE:
+            del matching["partial_search"]
+        if noshare or self.matching.partial_radius is PartialRadius.NONE:
+            del matching["partial_radius"]
 
     def run_id(self) -> str:
         """Short stable hash of the resolved scenario. The settings of a world the run does not
@@ -289,6 +263,8 @@ class Scenario:
         them are one run: ``planner.*`` for ``shortest`` and ``noshare``, the
         ``proposed-aware`` fields (:data:`AWARE_FIELDS`) for ``proposed``, and
         ``matching.detour_rule`` and ``matching.order`` for ``noshare`` (which never pools;
+        a user's policy keeps every ``planner.*`` field and adds the sha256 of its file, and
+        its id names its class;
         ``order`` is left out at its default, empty-first, too). ``outputs`` (which SUMO
         files are written) and ``routing`` (how distances are stored, not what they are) are
         left out; ``trips_columns`` unless a trip CSV is replayed,
@@ -304,9 +280,11 @@ class Scenario:
             del d["demand"]["persons_file"]
         if self.demand.min_ride_m == 0:
             del d["demand"]["min_ride_m"]
-        if self.policy.sumo_dispatch is None:
+        if self.demand.wind_down_s == 0:
+            del d["demand"]["wind_down_s"]
+        if sumo_dispatch(self.policy) is None:
             del d["sumo_dispatch"]
-        if self.policy not in PLANNING_POLICIES:
+        if isinstance(self.policy, Policy) and self.policy not in PLANNING_POLICIES:
             del d["planner"]
         elif self.policy is Policy.PROPOSED:  # proposed ids stay what they were
             for key in AWARE_FIELDS:
@@ -322,9 +300,16 @@ class Scenario:
             del d["paper_world"]
         if self.world is WorldKind.SUMO:
             del d["world"]
+        if not isinstance(self.policy, Policy):  # a user's policy: its file's contents too
+            from cosim.policy import label, source_digest
+
+            d["policy_source_sha256"] = source_digest(self.policy)
+            name = label(self.policy)
+        else:
+            name = self.policy.value
         blob = json.dumps(d, sort_keys=True).encode()
         digest = hashlib.sha256(blob).hexdigest()[:10]
-        return f"{self.name}-{self.policy.value}-s{self.seed}-{digest}"
+        return f"{self.name}-{name}-s{self.seed}-{digest}"
 
 
 _SECTIONS = {"demand": DemandSettings, "fleet": FleetSettings, "matching": MatchingSettings,
@@ -381,6 +366,53 @@ def _coerce(name: str, value, typ):
     raise TypeError(f"unsupported field type {typ} for {name}")
 
 
+def _coerce_policy(value) -> str:
+    """A built-in policy's name as :class:`Policy`; a user's ``file.py:Name`` or
+    ``module:Name`` as it is (loaded and checked in :func:`validate`)."""
+    _check(isinstance(value, str), "policy", value, "a policy name")
+    if ":" in value:
+        return value
+    try:
+        return Policy(value)
+    except ValueError:
+        allowed = ", ".join(m.value for m in Policy)
+        raise ScenarioError(f"scenario field policy = {value!r}: expected one of {allowed}, or "
+                            "a policy of your own as path/to/file.py:Name or module:Name") \
+            from None
+
+
+def _check_policy(s: Scenario) -> Scenario:
+    """Load a user's policy (refusing one that does not satisfy the protocol) and coerce its
+    settings to the types its ``Settings`` declares; a built-in policy takes no settings."""
+    if isinstance(s.policy, Policy):
+        if s.policy_settings:
+            key = s.policy_settings[0][0]
+            raise ScenarioError(f"unknown scenario field policy.{key}: policy "
+                                f"{s.policy.value} has no settings of its own (policy.<field> "
+                                "is for a policy of your own)")
+        return s
+    from cosim.policy import PolicyError, settings_class
+
+    try:
+        settings = settings_class(s.policy)
+    except PolicyError as exc:
+        raise ScenarioError(str(exc)) from None
+    given = dict(s.policy_settings)
+    if settings is None:
+        if given:
+            raise ScenarioError(f"unknown scenario field policy.{next(iter(given))}: policy "
+                                f"{s.policy} declares no Settings")
+        return s
+    hints = typing.get_type_hints(settings)
+    known = {f.name for f in dataclasses.fields(settings)}
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise ScenarioError(f"unknown scenario field policy.{unknown[0]} for policy {s.policy} "
+                            f"(known: {', '.join(sorted(known)) or 'none'})")
+    coerced = tuple(sorted((k, _coerce(f"policy.{k}", v, hints[k])) for k, v in given.items()))
+    return dataclasses.replace(s, policy_settings=coerced)
+
+
 def _int_or_float(text: str) -> int | float:
     try:
         return int(text)
@@ -401,6 +433,11 @@ def _build(cls, data: dict, prefix: str):
         if key in _SECTIONS and cls is Scenario:
             _check(isinstance(value, dict), name, value, "a table")
             kwargs[key] = _build(_SECTIONS[key], value, f"{name}.")
+        elif cls is Scenario and key == "policy":
+            kwargs[key] = _coerce_policy(value)
+        elif cls is Scenario and key == "policy_settings":
+            _check(isinstance(value, dict), name, value, "a table of the policy's settings")
+            kwargs[key] = tuple(sorted(value.items()))
         else:
             kwargs[key] = _coerce(name, value, hints[key])
     return cls(**kwargs)
@@ -437,6 +474,8 @@ def validate(s: Scenario) -> Scenario:
            "a probability in [0, 1]")
     _check(0 < d.max_snap_m <= 10000, "demand.max_snap_m", d.max_snap_m,
            "a distance in (0, 10000] m")
+    _check(math.isfinite(d.wind_down_s) and 0 <= d.wind_down_s <= 86400, "demand.wind_down_s",
+           d.wind_down_s, "a time in [0, 86400] s (0: the run ends with the demand window)")
     _check(0 <= d.min_ride_m <= 100000, "demand.min_ride_m", d.min_ride_m,
            "a distance in [0, 100000] m (0: every OD pair)")
     _check(d.min_ride_m == 0 or not (d.trips_csv or d.persons_file or d.synthetic_uniform),
@@ -533,16 +572,16 @@ def validate(s: Scenario) -> Scenario:
            "at least one step and at most 3600 s")
     _check(0 < sd.abs_loss_threshold_s <= 86400, "sumo_dispatch.abs_loss_threshold_s",
            sd.abs_loss_threshold_s, "a positive time in s (at most 86400)")
-    if s.policy.sumo_dispatch is not None:
+    if sumo_dispatch(s.policy) is not None:
         _check(s.world is WorldKind.SUMO, "world", s.world.value,
-               f"sumo with policy {s.policy.value} (SUMO's own dispatcher)")
+               f"sumo with policy {s.policy} (SUMO's own dispatcher)")
     w = s.paper_world
     _check(w.speed in ("mfd", "fixed"), "paper_world.speed", w.speed, "mfd or fixed")
     _check(0 <= w.background_accumulation <= 1e7, "paper_world.background_accumulation",
            w.background_accumulation, "a vehicle count in [0, 1e7]")
     _check(0 < w.fixed_speed_mps <= 100, "paper_world.fixed_speed_mps", w.fixed_speed_mps,
            "a speed in (0, 100] m/s")
-    return s
+    return _check_policy(s)
 
 
 def parse_override(text: str) -> tuple[list[str], str]:
@@ -550,7 +589,10 @@ def parse_override(text: str) -> tuple[list[str], str]:
     if "=" not in text:
         raise ScenarioError(f"override {text!r}: expected FIELD=VALUE, e.g. fleet.size=120")
     key, value = text.split("=", 1)
-    return key.strip().split("."), value.strip()
+    keys = key.strip().split(".")
+    if len(keys) == 2 and keys[0] == "policy":  # a user policy's own setting
+        keys[0] = "policy_settings"
+    return keys, value.strip()
 
 
 def load_scenario(path: str | Path | None = None, overrides: list[str] | None = None) -> Scenario:
@@ -588,6 +630,10 @@ def scenario_to_dict(s: Scenario) -> dict:
     out: dict = {}
     for f in dataclasses.fields(s):
         v = getattr(s, f.name)
+        if f.name == "policy_settings":  # only when the policy has some (older runs lack it)
+            if v:
+                out[f.name] = dict(v)
+            continue
         out[f.name] = ({g.name: plain(getattr(v, g.name)) for g in dataclasses.fields(v)}
                        if dataclasses.is_dataclass(v) else plain(v))
     return out

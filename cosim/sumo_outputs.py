@@ -38,8 +38,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from cosim.controller import TripStatus
-from cosim.scenario import Policy, Scenario
+from cosim.scenario import Policy, Scenario, sumo_dispatch
+from cosim.state import TripStatus
 from cosim.world import TAXI_TYPE
 from sumo_net.binaries import sumo_env
 
@@ -54,7 +54,7 @@ REQUEST_ROUTES = "requests.rou.xml"
 
 def dispatch_options(scenario: Scenario) -> list[str]:
     """The taxi device's options for a ``sumo-*`` baseline (none for our own dispatch)."""
-    if scenario.policy.sumo_dispatch is None:
+    if sumo_dispatch(scenario.policy) is None:
         return []
     sd = scenario.sumo_dispatch
     out = ["--device.taxi.dispatch-period", f"{sd.period_s:g}"]
@@ -127,7 +127,7 @@ def write_replay_routes(controller, run_dir: Path) -> None:
     net = controller.net
     lines = ["<routes>"]
     for k, taxi in enumerate(controller.taxis):
-        edge = net.edge_ids[controller._start_edges[k]] if k < len(controller._start_edges) \
+        edge = net.edge_ids[controller.start_edges[k]] if k < len(controller.start_edges) \
             else ""
         if not edge:
             continue
@@ -137,7 +137,7 @@ def write_replay_routes(controller, run_dir: Path) -> None:
     lines.append("</routes>")
     (run_dir / TAXI_ROUTES).write_text("\n".join(lines) + "\n")
     lines = ["<routes>"]
-    for trip in controller.trips[:controller._next_trip]:
+    for trip in controller.trips[:controller.issued]:
         if trip.status is TripStatus.ZERO_LENGTH:
             continue
         r = trip.request

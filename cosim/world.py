@@ -136,6 +136,9 @@ class World(Protocol):
 
     teleports: int
     uniform_speed_mps: float | None
+    #: a replaced route keeps the edges already driven in front (SUMO), so the route index goes
+    #: on counting from them; False: a new route starts at index 0 (the paper world)
+    keeps_driven_edges: bool
     pickup_fraction: float
     dropoff_fraction: float
 
@@ -145,6 +148,10 @@ class World(Protocol):
     def step(self) -> None: ...
 
     def close(self) -> None: ...
+
+    def screenshot(self, path: Path) -> None:
+        """Save the view of a world with a GUI into ``path`` (refused where there is none)."""
+        ...
 
     def add_taxi(self, taxi_id: str, edge_id: str, depart_pos: str = "random") -> None: ...
 
@@ -236,6 +243,7 @@ class SumoWorld:
     module and the binary differ)."""
 
     pickup_fraction = 0.5  # mid-edge kerbside stops
+    keeps_driven_edges = True
     uniform_speed_mps: float | None = None  # traffic sets each vehicle's speed
     dropoff_fraction = 0.5
 
@@ -503,7 +511,11 @@ class SumoMesoWorld(SumoWorld):
       round the block to it) is held here and inserted once the taxi has left the edge;
       ``stop_count`` counts the held stops.
     - **Odometer.** Meso's own (``getDistance``) counts every edge left behind twice; it is
-      counted here from the positions along the route."""
+      counted here from the positions along the route.
+    - **Route index.** Meso's ``setRoute`` replaces the whole route (micro keeps the edges
+      already driven in front of it): a new route starts at index 0."""
+
+    keeps_driven_edges = False
 
     def __init__(self, command: list[str], edge_ids: list[str]):
         super().__init__(command, edge_ids)
@@ -644,3 +656,13 @@ class SumoMesoWorld(SumoWorld):
             d = (self._length[e0] - p0 + sum(self._length[x] for x in between) + pos)
         self._odometer[taxi_id] += d
         return self._odometer[taxi_id]
+
+
+def close_stray_simulation() -> None:
+    """Close a simulation a failed set-up may have left open (libsumo: one per process)."""
+    try:
+        import libsumo
+
+        libsumo.close()
+    except Exception:  # none was running
+        pass

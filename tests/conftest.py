@@ -13,6 +13,26 @@ import scipy.io
 
 from sumo_net.data import data_dir
 
+#: fixtures that build a network with SUMO's tools or need the Shenzhen data: a test using one
+#: is ``slow`` (left out of ``make test-fast``), as is one marked ``sumo`` or ``shenzhen``
+SLOW_FIXTURES = {"grid_net", "shenzhen_build", "shenzhen_data"}
+#: test files whose tests run simulations (SUMO or paper-world runs of minutes)
+SLOW_FILES = {"test_sweep.py", "test_hostile.py", "test_newcomer.py", "test_sumo_native.py",
+              "test_scale_and_networks.py", "test_viewer.py", "test_analysis_notebooks.py",
+              "test_bench.py", "test_bignet.py", "test_cache.py", "test_policy.py",
+              "test_wind_down.py", "test_worlds.py", "test_cosim.py", "test_demand_shenzhen.py",
+              "test_planner_shenzhen.py", "test_aware.py", "test_calibrate.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the tests that run simulations or need SUMO's tools or the Shenzhen data ``slow``
+    (``make test-fast`` runs ``-m "not slow"``; ``make test`` runs all)."""
+    for item in items:
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if (fixtures & SLOW_FIXTURES or item.get_closest_marker("sumo")
+                or item.get_closest_marker("shenzhen") or item.path.name in SLOW_FILES):
+            item.add_marker(pytest.mark.slow)
+
 
 @pytest.fixture(scope="session", autouse=True)
 def session_cache(tmp_path_factory):

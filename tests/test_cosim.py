@@ -13,11 +13,12 @@ from collections import deque
 import numpy as np
 import pytest
 
-from cosim.controller import TripStatus, _Routes
 from cosim.demand.source import DemandInputs, Request
 from cosim.matching import AssignEmpty, pooling_check
+from cosim.observe import StepSnapshot
 from cosim.run import RunInputError, close_run, open_run, run, run_checks
 from cosim.scenario import DetourRule, ScenarioError, load_scenario
+from cosim.state import TripStatus
 from sumo_net.network import load_network
 
 
@@ -143,17 +144,22 @@ def _snapshot(road, pos, speed_mps=0.0, odometer_m=0.0, persons=0):
                         brake_gap_m=brake_gap_m(np.array([speed_mps]), 4.5, 1.0))
 
 
+def view(ctl, snap):
+    """The controller's step snapshot of a world snapshot."""
+    return StepSnapshot(snap, ctl.net, ctl.start_edges, lambda k: ctl.world.route(ctl.taxis[k].id))
+
+
 def etas(ctl, t, snap, taxis):
     """Seconds for the taxis to reach trip t's pickup, as matching is given them."""
-    edges, pos, _ = ctl._where(snap)
-    return ctl.pickup_etas(ctl._waiting(t), edges[taxis], pos[taxis], snap.brake_gap_m[taxis])
+    edges, pos, _ = view(ctl, snap).where()
+    return ctl.routes.etas(ctl._waiting(t), edges[taxis], pos[taxis], snap.brake_gap_m[taxis])
 
 
 def pooling(ctl, t, snap):
     """matching's pooling check of trip t against the controller's partial taxis."""
-    fleet = ctl._fleet_view(snap)
+    fleet = view(ctl, snap).fleet(ctl.taxis, ctl.trips)
     m = ctl.s.matching
-    return pooling_check(ctl._waiting(t), list(fleet.partial), fleet, _Routes(ctl), m.alpha,
+    return pooling_check(ctl._waiting(t), list(fleet.partial), fleet, ctl.routes, m.alpha,
                          m.detour_rule)
 
 
@@ -166,21 +172,17 @@ def test_eta_on_the_pickup_edge_by_hand(grid, tmp_path):
     trip = ctl.trips[0]
     trip.depart_pos_m = 100.0
     o, v = net.edge("A0B0"), 13.89
-    ctl._where_now = None
     assert etas(ctl, 0, _snapshot("A0B0", 40.0), [0])[0] == pytest.approx(60 / v)
-    ctl._where_now = None
     behind = etas(ctl, 0, _snapshot("A0B0", 150.0), [0])[0]
     block_m = ctl.graph.cycle_m[o]  # round the block from the end of A0B0 to its end
     assert block_m > 720  # four 200 m sides (edges end at the junction shapes)
     assert behind == pytest.approx((50 + block_m - 100) / v, rel=1e-3)
     # 5 m short of the pickup: reached straight when standing, round the block at 13 m/s (it
     # needs 12.5 m to stop: 13 + 8.5 + 4 m in three 1 s steps at 4.5 m/s²)
-    ctl._where_now = None
     assert etas(ctl, 0, _snapshot("A0B0", 95.0), [0])[0] == pytest.approx(5 / v)
-    ctl._where_now = None
     moving = etas(ctl, 0, _snapshot("A0B0", 95.0, speed_mps=13.0), [0])[0]
     assert moving == pytest.approx((5 + block_m) / v, rel=1e-3)
-    loop = ctl._times_to(o).path_from(o, behind=True)
+    loop = ctl.routes.times_to(o).path_from(o, behind=True)
     assert loop[0] == loop[-1] == o and len(loop) == 5
     assert ctl.graph.route_ride_length(loop, 0.0, net.edge_length_m[o]) == pytest.approx(
         net.edge_length_m[o] + block_m, rel=1e-3)
@@ -385,29 +387,28 @@ def test_eta_factor_is_learnt_from_pickups_and_gates_t_w(grid, tmp_path):
                                          matching__max_wait_s=30),
                 [request(net, "r0", 1000, "A0B0", "D0E0")], ["A1A0"])
     for _ in range(9):
-        ctl._learn_eta(30.0, 20.0)
+        ctl.eta.learn(30.0, 20.0)
     assert ctl.eta_factor == 1.0
-    ctl._learn_eta(60.0, 20.0)
+    ctl.eta.learn(60.0, 20.0)
     assert ctl.eta_factor == pytest.approx((9 * 30 + 60) / (10 * 20))
     for _ in range(20):  # only the last 20 count
-        ctl._learn_eta(40.0, 20.0)
+        ctl.eta.learn(40.0, 20.0)
     assert ctl.eta_factor == pytest.approx(2.0)
     trip = ctl.trips[0]
     trip.depart_pos_m = 100.0
-    ctl._where_now = None
     trip.reservation = "booked"
     ctl.pool = deque([0])
     snap = _snapshot("A0B0", 0.0)  # 100 m ahead: 7.2 s on T̂, 14.4 s scaled
-    assert ctl._decide(ctl.trips[0].request.time_s, snap) == [
+    assert ctl.decide_matching(ctl.trips[0].request.time_s, view(ctl, snap)) == [
         AssignEmpty(0, 0, pytest.approx(100 / 13.89))]
-    ctl.eta_factor = 5.0  # 36 s > T_w = 30 s
-    assert ctl._decide(ctl.trips[0].request.time_s, snap) == []
+    ctl.eta.value = 5.0  # 36 s > T_w = 30 s
+    assert ctl.decide_matching(ctl.trips[0].request.time_s, view(ctl, snap)) == []
     assert etas(ctl, 0, snap, [0])[0] == pytest.approx(100 / 13.89)
     ctl.world.close()
 
     off = start(grid, tmp_path / "off", scenario(matching__eta_learning_pickups=0), [], ["A1A0"])
     for _ in range(30):
-        off._learn_eta(40.0, 20.0)
+        off.eta.learn(40.0, 20.0)
     assert off.eta_factor == 1.0
     off.world.close()
 
@@ -477,7 +478,6 @@ def test_pooling_counts_the_loop_when_the_partial_taxi_cannot_stop(grid, tmp_pat
     pos = b.depart_pos_m - 5.0
     done = g.ride_length(a.request.origin_edge, a.depart_pos_m, c0d0, pos)
     for speed, extra in ((0.0, 0.0), (13.0, g.cycle_m[c0d0])):
-        ctl._where_now = None
         snap = _snapshot("C0D0", pos, speed_mps=speed, odometer_m=done, persons=1)
         check = pooling(ctl, 1, snap)
         order_a, ride_a, ride_b, ok = check.order_a, check.ride_a, check.ride_b, check.ok
@@ -502,7 +502,6 @@ def _rule_case(ctl, net, extra_ridden_m: float):
     a.odometer_pickup_m = 0.0
     e, pos = net.edge("B0C0"), 50.0
     done = g.ride_length(a.request.origin_edge, a.depart_pos_m, e, pos) + extra_ridden_m
-    ctl._where_now = None
     snap = _snapshot("B0C0", pos, odometer_m=done, persons=1)
     # the legs by hand: taxi → B's pickup → B's drop-off → A's drop-off
     rest_a = (g.ride_length(e, pos, b.request.origin_edge, b.depart_pos_m)
@@ -598,10 +597,10 @@ def test_other_taxis_see_a_partial_taxis_remaining_planned_route(grid, tmp_path)
     checked = 0
     while trips_by_id(ctl)["A"].status is TripStatus.RIDING:
         snap = ctl.world.taxis()
-        ctl._where_now = None
-        edge, _ = ctl._position(0, snap)
+        edge, _ = view(ctl, snap).position(0)
         if snap.road[0] in net.edge_index:  # on an edge, not inside a junction
-            (route,) = ctl._fleet_snapshot(1, snap).partial_routes
+            (route,) = view(ctl, snap).planner_fleet(
+                1, ctl.taxis, ctl.trips, ctl.eta.value, {}, ctl.world.keeps_driven_edges).partial_routes
             assert int(route[0]) == edge and net.edge_ids[route[-1]] == "E2E3"
             checked += 1
         ctl.step()

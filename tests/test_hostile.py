@@ -187,7 +187,7 @@ def test_bad_scenario_value_is_one_line_error(override, message, world, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["run", "--policy", "greedy"], "argument --policy: invalid choice: 'greedy'"),
+    (["run", "--policy", "greedy"], "scenario field policy = 'greedy': expected one of proposed"),
     (["run", "--fleet", "abc"], "argument --fleet: invalid int value: 'abc'"),
     (["run", "--seed", "1.5"], "argument --seed: invalid int value: '1.5'"),
     (["run", "--duration", "nan"], "duration_s = nan: expected a finite number"),
@@ -647,14 +647,14 @@ def test_complete_run_is_never_downgraded(grid_net, world, capsys, monkeypatch):
     assert_one_line_error(rc, err, "holds a complete run", "refused")
 
     # and a signal during the refused rerun's set-up cannot touch it either
-    import cosim.run
+    import cosim.worlds
 
     def interrupted_load(path):
         os.kill(os.getpid(), signal.SIGINT)
         return real_load(path)
 
-    real_load = cosim.run.load_network
-    monkeypatch.setattr(cosim.run, "load_network", interrupted_load)
+    real_load = cosim.worlds.load_network
+    monkeypatch.setattr(cosim.worlds, "load_network", interrupted_load)
     rc, _, err = _run_cli(capsys, out, grid_net, "--duration", "60")
     assert rc == 130 and err.strip().startswith("error: interrupted before the run started")
     assert snapshot(world) == before

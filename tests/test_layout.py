@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("sumo_net", "cosim", "planner", "analysis")
 #: the one cosim module analysis may import: plain names of the run files, columns, statuses
-ANALYSIS_MAY_IMPORT = {"cosim", "cosim.schema"}  # cosim: the model versions
+ANALYSIS_MAY_IMPORT = {"cosim", "cosim.schema"}  # cosim: the package, on the way to its schema
 
 
 def module_name(path: Path) -> str:
@@ -137,15 +137,58 @@ def test_matching_and_planning_decide_without_a_world():
                     todo.append(d)
         return seen
 
-    worlds = {"cosim.world", "cosim.paper_world", "cosim.controller", "cosim.run"}
-    for module in ("cosim.matching", "cosim.planning"):
+    worlds = {"cosim.world", "cosim.paper_world", "cosim.worlds", "cosim.controller",
+              "cosim.run", "cosim.scenario"}
+    for module in ("cosim.matching", "cosim.planning", "cosim.policy", "cosim.kinds"):
         assert reach(module) & worlds == set(), module
+
+
+def _source_lines(pattern: str) -> dict[str, int]:
+    """Project modules (tests excluded) with the number of their code lines matching
+    ``pattern`` (comments and docstrings left out)."""
+    import re
+    import tokenize
+
+    found = {}
+    for name, path in all_modules().items():
+        with open(path, "rb") as f:
+            tokens = list(tokenize.tokenize(f.readline))
+        code_lines = {t.start[0] for t in tokens if t.type == tokenize.NAME}
+        text = path.read_text().splitlines()
+        hits = sum(1 for i in code_lines if re.search(pattern, text[i - 1]))
+        if hits:
+            found[name] = hits
+    return found
+
+
+def test_only_the_world_module_touches_libsumo():
+    assert set(_source_lines(r"\bimport libsumo\b|\blibsumo\.")) == {"cosim.world"}
+
+
+def test_only_the_worlds_module_knows_the_world_kinds():
+    """The run, the controller and the decisions see a World; which kind it is stays in
+    cosim/worlds.py (the scenario validates the field, the sweep prices a run by it)."""
+    allowed = {"cosim.kinds", "cosim.scenario", "cosim.worlds", "cosim.experiments.sweep"}
+    assert set(_source_lines(r"\bWorldKind\b")) - allowed == set()
+
+
+def test_no_class_or_module_grows_past_its_budget():
+    """The controller stays split: no class of the core over 300 lines, and the step's modules
+    (controller, actions, observe, recorder, policy, planning, ...) under 400 lines each."""
+    mods = all_modules()
+    for name in ("cosim.controller", "cosim.actions", "cosim.observe", "cosim.recorder",
+                 "cosim.policy", "cosim.planning", "cosim.state", "cosim.eta", "cosim.booking"):
+        tree = ast.parse(mods[name].read_text())
+        assert len(mods[name].read_text().splitlines()) <= 400, name
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef):
+                assert node.end_lineno - node.lineno + 1 <= 300, f"{name}.{node.name}"
 
 
 def test_the_schema_module_is_plain():
     graph = import_graph()
     assert graph["cosim.schema"] == set()
-    assert graph["cosim"] == set()
+    assert graph["cosim"] == {"cosim.schema"}
 
 
 def test_the_schema_names_columns_the_records_write():

@@ -198,3 +198,44 @@ def test_the_match_order_names_its_runs_only_where_it_can_matter():
     with pytest.raises(ScenarioError, match="matching.order = 'first': expected one of "
                                             "empty-first, pool-first"):
         load_scenario(None, ["matching.order=first"])
+
+
+@pytest.mark.parametrize("who", ["A", "B"])
+def test_a_ride_exactly_at_alpha_is_accepted_and_a_hair_over_is_not(who):
+    """The α checks are ride ≤ α × direct (inclusive). α = 1.25 and every distance below is
+    exact in binary. A: the taxi at 0 takes B from 100 to 500 on A's way to 1000 (direct 800):
+    A rides 1000 m = 1.25 × 800. B: A drops at 200, B rides 100 → -700 (direct 800) after it:
+    100 + 900 = 1000 m = 1.25 × 800."""
+    if who == "A":
+        f = fleet([0.0], empty=[], partial={0: rider(1000.0, 800.0)})
+        b = request(1, 100.0, 500.0)
+    else:
+        f = fleet([0.0], empty=[], partial={0: rider(200.0, 1000.0)})
+        b = request(1, 100.0, -700.0)
+    got = match([b], f, Street(), params(alpha=1.25))
+    assert isinstance(got[-1], Pool) and got[-1].taxi == 0
+    ride = got[-1].ride_a_m if who == "A" else got[-1].ride_b_m
+    assert ride == 1000.0
+    refused = match([b], f, Street(), params(alpha=1.25 - 1e-9))
+    assert not any(isinstance(d, Pool) for d in refused)
+
+
+def test_the_papers_literal_reading_checks_only_the_nearest_partial_taxi_within_d_m():
+    """Taxi 0 (10 s from B's pickup) would make its rider A exceed α; taxi 1 (40 s away) keeps
+    both within α. Ours (nearest feasible, any distance) pools taxi 1; the paper's text (only
+    the nearest partial taxi is checked) pools none; within d_m = T_w · v (T_w 30 s) taxi 1 is
+    out of reach."""
+    f = fleet([4900.0, 5400.0], empty=[],
+              partial={0: rider(4950.0, 100.0), 1: rider(9000.0, 4000.0)})
+    b = request(1, 5000.0, 8000.0)
+    ours = match([b], f, Street(), params(max_wait_s=30.0))
+    assert ours[-1] == Pool(1, 1, pytest.approx(40.0), False, pytest.approx(4400.0),
+                            pytest.approx(3000.0), pytest.approx(4800.0))
+    for literal in (dict(partial_nearest_only=True), dict(partial_within_wait=True)):
+        got = match([b], f, Street(), params(max_wait_s=30.0, **literal))
+        assert not any(isinstance(d, Pool) for d in got), literal
+    # within d_m and the nearest one feasible: the literal reading pools it too
+    near = fleet([4900.0], empty=[], partial={0: rider(9000.0, 4100.0)})
+    got = match([b], near, Street(), params(max_wait_s=30.0, partial_nearest_only=True,
+                                            partial_within_wait=True))
+    assert isinstance(got[-1], Pool) and got[-1].taxi == 0

@@ -411,7 +411,7 @@ def test_a_request_from_a_point_to_itself_is_never_offered_to_a_taxi(grid_net, t
         assert t["Z"].direct_m == pytest.approx(net.edge_length_m[net.edge("B0C0")])
     else:
         assert t["Z"].status is TripStatus.ZERO_LENGTH and t["Z"].taxi == -1
-        assert t["Z"].direct_m == 0.0 and "Z" not in ctl._by_person
+        assert t["Z"].direct_m == 0.0 and "Z" not in ctl.by_person
     ctl.finish()
     assert run_checks(ctl, sc) == {}
     close_run(ctl, tmp_path / "run", "complete", {})

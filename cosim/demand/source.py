@@ -12,12 +12,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 
-from cosim.scenario import Scenario
 from sumo_net.network import Network
+
+if TYPE_CHECKING:  # the demand reads a scenario's fields; it does not import the scenario module
+    from cosim.scenario import Scenario
 
 
 @dataclass(frozen=True)

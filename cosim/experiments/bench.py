@@ -70,7 +70,7 @@ def bench_controlled(scenario: Scenario, repeat: int = 1) -> dict:
         world.append(summary.get("world_step_time_s") or 0.0)
         cpu.append(c)
         mem.append(m)
-    return {"policy": scenario.policy.value, "duration_s": scenario.duration_s,
+    return {"policy": str(scenario.policy), "duration_s": scenario.duration_s,
             "fleet": scenario.fleet.size,
             "requests_per_hour": list(scenario.demand.requests_per_hour),
             "background_veh_h": scenario.background.vehicles_per_hour, "repeat": repeat,
@@ -108,7 +108,7 @@ def bench(scenario: Scenario, repeat: int = 1) -> dict:
     b, c = statistics.median(bare), statistics.median(ctrl)
     world = statistics.median(ctrl_world)
     bc, cc = statistics.median(bare_cpu), statistics.median(ctrl_cpu)
-    return {"policy": scenario.policy.value, "duration_s": scenario.duration_s,
+    return {"policy": str(scenario.policy), "duration_s": scenario.duration_s,
             "background_veh_h": scenario.background.vehicles_per_hour, "repeat": repeat,
             "bare_wall_s": b, "controlled_wall_s": c, "ratio": c / b if b > 0 else float("nan"),
             # where the extra time goes: SUMO's own steps in the controlled run (persons, stops,

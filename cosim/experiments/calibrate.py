@@ -67,8 +67,8 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True,
 
     Edge speeds are averaged over the samples from ``warmup_s`` on (the network fills first)."""
     from cosim.demand.source import prepare_demand
-    from cosim.run import resolve_net, routable_network, sumo_setup
     from cosim.world import SumoWorld
+    from cosim.worlds import resolve_net, routable_network, sumo_setup
 
     net_path = resolve_net(scenario)
     # the build's tables (beside the net) carry the data lengths; any other network is read as is

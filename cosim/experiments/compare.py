@@ -43,17 +43,18 @@ def _run_one(scenario: Scenario, out: Path):
 def format_table(rows: dict[str, dict]) -> str:
     """Ours beside the paper's, one line each."""
     head = (f"{'policy':<14}{'':>6}{'answer %':>10}{'wait s':>9}{'shared':>8}"
-            f"{'shared km':>11}{'empty km':>10}")
+            f"{'shared km':>11}{'empty km':>10}{'served %':>10}{'aboard':>8}")
     lines = [head, "-" * len(head)]
     for name, summary in rows.items():
-        ours = [summary.get(m) for m in METRICS]
+        # served_pct and the riders aboard at the end of the window beside the paper's metrics
+        ours = [summary.get(m) for m in (*METRICS, "served_pct", "riding_at_end")]
         paper = PAPER_TABLE.get(name)
-        for label, vals in (("ours", ours), ("paper", paper)):
+        for label, vals in (("ours", ours), ("paper", paper and (*paper, None, None))):
             if vals is None:
                 continue
             cells = []
-            for v, w, fmt in zip(vals, (10, 9, 8, 11, 10), (".1f", ".1f", "d", ".1f", ".1f"),
-                                 strict=True):
+            for v, w, fmt in zip(vals, (10, 9, 8, 11, 10, 10, 8),
+                                 (".1f", ".1f", "d", ".1f", ".1f", ".1f", "d"), strict=True):
                 cells.append(f"{'–':>{w}}" if v is None or v != v else f"{v:>{w}{fmt}}")
             lines.append(f"{name if label == 'ours' else '':<14}{label:>6}" + "".join(cells))
     return "\n".join(lines)

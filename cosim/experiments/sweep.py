@@ -264,7 +264,10 @@ def _plain(v):
 
 
 def field_value(s: Scenario, key: str):
-    """The value of a dotted scenario field, e.g. ``field_value(s, "fleet.size")``."""
+    """The value of a dotted scenario field, e.g. ``field_value(s, "fleet.size")``; a user
+    policy's own setting ``policy.<field>`` (None where the point's policy does not set it)."""
+    if key.startswith("policy."):
+        return _plain(dict(s.policy_settings).get(key.removeprefix("policy.")))
     obj: Any = s
     for part in key.split("."):
         obj = getattr(obj, part)
@@ -487,7 +490,10 @@ def _points(where: str, scenario_path: Path, fixed: dict, grids: list[dict], gri
 
 def _check_grid_value(where: str, scenario_path: Path, fixed_over: list[str], base: Scenario,
                       key: str, value) -> None:
-    """One grid value alone with the fixed overrides: a valid scenario, of the field's type."""
+    """One grid value alone with the fixed overrides: a valid scenario, of the field's type. A
+    user policy's setting (``policy.<field>``) needs its policy: it is checked at each point."""
+    if key.startswith("policy."):
+        return
     try:
         one, _ = _resolve(scenario_path, [*fixed_over, _override(key, value)])
     except (ScenarioError, StudyError) as exc:

@@ -1,0 +1,142 @@
+"""One step's snapshot of the fleet, as the deciding functions see it.
+
+:class:`StepSnapshot` wraps the world's :class:`~cosim.world.TaxiSnapshot` taken at the start
+of the step: every taxi's (edge, position) and, for a taxi on a junction, the edge a new route
+must start with; read once, before any decision of the step is applied. From it come the plain
+views the decisions take: the matcher's :class:`~cosim.matching.Fleet` and the planner's
+:class:`~planner.FleetSnapshot`, the latter with the routes planned earlier in the same step
+passed in as values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from cosim.matching import Fleet, Rider
+from cosim.planning import RouteAsk
+from cosim.state import TaxiState, Trip
+from cosim.world import TaxiSnapshot
+from sumo_net.network import Network
+
+
+class StepSnapshot:
+    """The fleet at the start of a step (module docstring). ``route_of(k)`` reads taxi k's
+    route from the world (only taxis on a junction need it, and only once)."""
+
+    def __init__(self, snap: TaxiSnapshot, net: Network, start_edges: np.ndarray,
+                 route_of: Callable[[int], Sequence[str]]):
+        self.taxis = snap
+        self.net = net
+        self._start_edges = start_edges
+        self._route_of = route_of
+        self._where: tuple[np.ndarray, np.ndarray, dict[int, list[int]]] | None = None
+
+    def where(self) -> tuple[np.ndarray, np.ndarray, dict[int, list[int]]]:
+        """Every taxi's (edge, position) and, for taxis on a junction, its route prefix. A taxi
+        not yet inserted is at the start of its start edge (it is never a candidate)."""
+        if self._where is None:
+            snap, index = self.taxis, self.net.edge_index
+            edges = np.empty(len(snap.road), dtype=int)
+            pos = snap.lane_pos_m.astype(float)
+            prefixes: dict[int, list[int]] = {}
+            for k, road in enumerate(snap.road):
+                e = index.get(road)
+                if not snap.in_network[k]:
+                    e = int(self._start_edges[k])
+                    pos[k] = 0.0
+                elif e is None:  # on a junction: the edge it enters, at its start
+                    route = self._route_of(k)
+                    ri = int(snap.route_index[k])
+                    e = index[route[min(ri + 1, len(route) - 1)]]
+                    pos[k] = 0.0
+                    if ri + 1 < len(route):
+                        prefixes[k] = [index[route[ri]]]
+                edges[k] = e
+            self._where = (edges, pos, prefixes)
+        return self._where
+
+    def position(self, k: int) -> tuple[int, float]:
+        """(edge index, position) of taxi k; on a junction, the start of the edge it enters."""
+        edges, pos, _ = self.where()
+        return int(edges[k]), float(pos[k])
+
+    def route_prefix(self, k: int) -> list[int]:
+        """Edges a new route must start with: the edge behind the junction the taxi is on."""
+        return self.where()[2].get(k, [])
+
+    def route_ahead(self, k: int) -> list[int]:
+        """The route taxi k is driving, from the edge it is on (as :meth:`position` names it);
+        SUMO keeps the edges already driven in a vehicle's route."""
+        index = self.net.edge_index
+        route = self._route_of(k)
+        ahead = [index[r] for r in route[int(self.taxis.route_index[k]):]]
+        e, _ = self.position(k)
+        return ahead[ahead.index(e):] if e in ahead else []
+
+    def route_ask(self, k: int, rider: Trip, replan: bool) -> RouteAsk:
+        """Taxi k with its one rider aboard, as a policy is asked to route it."""
+        e, pos = self.position(k)
+        return RouteAsk(taxi=k, request_id=rider.request.id, edge=e, pos_m=pos,
+                        brake_gap_m=float(self.taxis.brake_gap_m[k]),
+                        dest_edge=rider.request.destination_edge,
+                        dropoff_pos_m=rider.arrival_pos_m, direct_m=rider.direct_m,
+                        ridden_m=float(self.taxis.odometer_m[k] - rider.odometer_pickup_m),
+                        replan=replan,
+                        route_ahead=tuple(self.route_ahead(k)) if replan else None)
+
+    def fleet(self, taxis: list[TaxiState], trips: list[Trip]) -> Fleet:
+        """The matcher's view: where every taxi is, the empty ones in the network and the
+        partial ones whose rider shares, with that rider."""
+        edges, pos, _ = self.where()
+        snap = self.taxis
+        in_network = snap.in_network.tolist()
+        empty = []
+        partial = {}
+        for k, tx in enumerate(taxis):
+            if tx.is_empty:
+                if in_network[k]:
+                    empty.append(k)
+            elif tx.is_partial and (a := trips[tx.aboard[0]]).request.shares:
+                partial[k] = Rider(a.request.destination_edge, a.arrival_pos_m,
+                                   snap.odometer_m[k] - a.odometer_pickup_m, a.direct_m)
+        return Fleet(edges, pos, snap.brake_gap_m, tuple(empty), partial)
+
+    def planner_fleet(self, k_self: int, taxis: list[TaxiState], trips: list[Trip],
+                      eta_factor: float, planned: dict[int, list[int]],
+                      keeps_driven_edges: bool):
+        """The planner's view of the other taxis: empty ones, ones dropping their last rider,
+        and the remaining planned routes of partial ones. ``planned`` holds the routes planned
+        earlier in this step (not yet applied), which count as those taxis' plans; they are cut
+        from the route index as the world will count it once applied (``keeps_driven_edges``:
+        SUMO keeps the edges driven in front of a replaced route, the paper world does not)."""
+        from planner import FleetSnapshot
+
+        edges, pos, _ = self.where()
+        snap = self.taxis
+        in_network = snap.in_network.tolist()
+        route_index = snap.route_index.tolist()
+        empty_k: list[int] = []  # whose (edge, position) the fcfs competition's ETAs start from
+        drop_edges: list[int] = []
+        routes = []
+        for k, taxi in enumerate(taxis):
+            if k == k_self or not in_network[k]:
+                continue
+            if taxi.is_empty:
+                empty_k.append(k)
+            elif taxi.is_dropping_last:
+                drop_edges.append(trips[taxi.aboard[0]].request.destination_edge)
+            elif taxi.is_partial and (route := planned.get(k, taxi.planned_route)):
+                start = taxi.planned_route_start
+                if k in planned:
+                    start = route_index[k] if keeps_driven_edges else 0
+                idx = min(max(route_index[k] - start, 0), len(route) - 1)
+                routes.append(np.asarray(route[idx:], dtype=int))
+        xy = self.net.junction_xy
+        empty_edges = edges[empty_k]
+        return FleetSnapshot(empty_xy=xy[self.net.edge_to[empty_edges]].reshape(-1, 2),
+                             drop_xy=xy[self.net.edge_from[np.array(drop_edges, dtype=int)]]
+                             .reshape(-1, 2), partial_routes=tuple(routes),
+                             empty_edges=empty_edges, empty_pos_m=pos[empty_k],
+                             eta_factor=eta_factor)
