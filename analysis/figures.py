@@ -444,15 +444,16 @@ def plot_answer_rate_vs_fleet(runs: RunsLike, out_dir: str | Path,
                  + " seeds")
         ax.errorbar(x, y, yerr=err, color=color, marker=marker, ls=ls, capsize=4, ms=7,
                     label=f"{policy}{' [' + variant + ']' if variant else ''} ({seeds})")
+    from analysis.table import PAPER_TABLE, paper_scenario
+
     for label, vals in (("proposed", 100), ("shortest", 100), ("noshare", 100),
                         ("noshare +20%", 120)):
-        if any(r.policy == label.split()[0] for r in rs):
-            from analysis.table import PAPER_TABLE
-
+        if any(r.policy == label.split()[0] and paper_scenario(r) for r in rs):
             color, marker, _ = _style(label.split()[0])
             ax.plot(vals, PAPER_TABLE[label][0], marker, ms=10, mfc="none", mec=color, mew=1.6)
-    ax.plot([], [], "o", ms=10, mfc="none", mec="0.3", mew=1.6,
-            label="open markers: the paper (one 3 h run each)")
+    if any(paper_scenario(r) for r in rs):
+        ax.plot([], [], "o", ms=10, mfc="none", mec="0.3", mew=1.6,
+                label="open markers: the paper (one 3 h run each)")
     ax.set_xlabel("fleet size (taxis)")
     ax.set_ylabel("answer rate (%)")
     ax.set_title("Answer rate vs fleet size (error bars: 95 % CI over seeds)")

@@ -19,7 +19,13 @@ from pathlib import Path
 import pandas as pd
 
 from cosim import RESTORED_FILE, is_current
-from cosim.schema import ADDED_FIELD_DEFAULTS, COLUMNS, NUMERIC_COLUMNS, RunStatus
+from cosim.schema import (
+    ADDED_FIELD_DEFAULTS,
+    COLUMNS,
+    INPUT_FILE_FIELDS,
+    NUMERIC_COLUMNS,
+    RunStatus,
+)
 
 log = logging.getLogger(__name__)
 
@@ -133,6 +139,14 @@ class Run:
     @property
     def start_hour(self) -> float:
         return float(self.scenario.get("demand", {}).get("start_hour", 0.0))
+
+    @property
+    def inputs(self) -> dict:
+        """sha256 of each input file the run read (summary.json ``inputs``; dotted field →
+        digest, a list for the list fields); empty for a run that names none, or one made
+        before runs recorded them."""
+        inputs = self.summary.get("inputs")
+        return dict(inputs) if isinstance(inputs, dict) else {}
 
     @property
     def finished_at(self) -> float:
@@ -347,11 +361,62 @@ def later_fields(runs: Sequence[Run]) -> set[str]:
     return set().union(*flats) - set.intersection(*flats) if flats else set()
 
 
+def flat_scenario(run: Run) -> dict:
+    """The run's flattened scenario, each input file (:data:`INPUT_FILE_FIELDS`) named with
+    the start of its contents' digest where the run recorded one (``a.rou.xml #1f2e3d4c``):
+    runs of one path but other contents are then other scenarios."""
+    flat = flatten(run.scenario)
+    for name, digest in run.inputs.items():
+        value = flat.get(name)
+        if isinstance(value, str) and isinstance(digest, str):
+            flat[name] = f"{value} #{digest[:8]}"
+        elif isinstance(value, tuple) and isinstance(digest, list) and len(digest) == len(value):
+            flat[name] = tuple(f"{v} #{d[:8]}" for v, d in zip(value, digest, strict=True))
+    return flat
+
+
+def input_conflicts(runs: Sequence[Run]) -> list[str]:
+    """Runs that name one input file by the same path but read other contents (the file was
+    edited between them, or one run is older than the digests): one line each."""
+    out = []
+    for name in INPUT_FILE_FIELDS:
+        by_path: dict[str, dict[str, Run]] = {}
+        for r in runs:
+            value = flatten(r.scenario).get(name)
+            if not value:
+                continue
+            digest = r.inputs.get(name)
+            key = json.dumps(value, default=str)
+            by_path.setdefault(key, {}).setdefault(json.dumps(digest), r)
+        for key, seen in by_path.items():
+            if len(seen) < 2:
+                continue
+            (da, a), (db, b) = list(seen.items())[:2]
+            def show(d: str) -> str:
+                v = json.loads(d)
+                return "not recorded (the run predates input digests)" if v is None else \
+                    "sha256 " + (v[:12] if isinstance(v, str) else "/".join(x[:12] for x in v))
+            out.append(f"runs {a.run_id} and {b.run_id} both read {name} = {json.loads(key)} "
+                       f"but not the same contents ({show(da)} against {show(db)}): the file "
+                       "changed between them; keep such runs in separate folders (or run "
+                       "the old ones again)")
+    return out
+
+
+def check_inputs(runs: Sequence[Run]) -> None:
+    """:class:`RunError` (one line, the first conflict) if :func:`input_conflicts` finds any."""
+    conflicts = input_conflicts(runs)
+    if conflicts:
+        more = f" (and {len(conflicts) - 1} more)" if len(conflicts) > 1 else ""
+        raise RunError("refused to put side by side " + conflicts[0] + more)
+
+
 def scenario_key(run: Run, ignore: Iterable[str] = ()) -> str:
     """Canonical text of the run's scenario without the ``ignore`` fields (dotted names) and
-    the fields that only say what the run records."""
+    the fields that only say what the run records; input files by their contents too
+    (:func:`flat_scenario`)."""
     skip = set(ignore)
-    flat = {k: v for k, v in flatten(run.scenario).items()
+    flat = {k: v for k, v in flat_scenario(run).items()
             if k not in skip and not is_recording_field(k)}
     return json.dumps(flat, sort_keys=True, default=str)
 

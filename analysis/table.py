@@ -19,7 +19,14 @@ from itertools import pairwise
 import numpy as np
 from scipy import stats
 
-from analysis.runs import Run, RunError, flatten, is_recording_field, later_fields
+from analysis.runs import (
+    Run,
+    RunError,
+    check_inputs,
+    flat_scenario,
+    is_recording_field,
+    later_fields,
+)
 from cosim.schema import RunStatus
 
 #: Table I of the paper (one run each; copied from SPEC.md): answer rate %, average waiting
@@ -175,7 +182,7 @@ def read_fields(run: Run, ignore: Sequence[str] = ()) -> dict:
     """The run's flattened scenario without ``ignore`` and the fields its policy never reads
     (as its run id leaves them out): ``planner.*`` for ``shortest`` and ``noshare``,
     :data:`AWARE_FIELDS` for ``proposed``, ``matching.detour_rule`` for ``noshare``."""
-    flat = flatten(run.scenario)
+    flat = flat_scenario(run)
     unread = set(ignore)
     if run.policy in ("shortest", "noshare"):
         unread |= {k for k in flat if k.startswith("planner.")}
@@ -192,9 +199,13 @@ def build_table(runs: Sequence[Run], by_variant: bool = True) -> list[TableRow]:
     A variant is told apart only by fields its policy reads, so ``shortest`` runs group
     together whatever their ``planner.*`` says, and pair with every planner variant; fields
     some runs lack (added to the code after them) and recording-only fields never split a
-    group. ``by_variant=False`` groups by policy and fleet alone (an ablation rung)."""
+    group. ``by_variant=False`` groups by policy and fleet alone (an ablation rung).
+    Runs that read one input file by the same path but with other contents are refused
+    (:class:`RunError` naming them: :func:`analysis.runs.input_conflicts`); the paper's
+    numbers stand beside a row only for the paper's scenario (:func:`paper_scenario`)."""
     import json
 
+    check_inputs(runs)
     ignore = ("policy", "fleet.size", "seed", *later_fields(runs))
     read = {id(r): read_fields(r, ignore) for r in runs}
     groups: dict[tuple[str, int, str], list[Run]] = {}
@@ -220,7 +231,8 @@ def build_table(runs: Sequence[Run], by_variant: bool = True) -> list[TableRow]:
             run_ids=tuple(sorted(r.run_id for r in members)),
             values={m.key: mean_ci([metric_value(r, m) for r in members]) for m in METRICS},
             # the paper ran each policy at fleet 100, and noshare also at +20 %; no other fleet
-            paper=PAPER_TABLE.get(label) if fleet == base or label != policy else None,
+            paper=PAPER_TABLE.get(label) if (fleet == base or label != policy)
+            and all(paper_scenario(r) for r in members) else None,
             includes_interrupted=any(r.status == RunStatus.INTERRUPTED for r in members),
             includes_check_failed=any(r.status == RunStatus.CHECK_FAILED for r in members),
             by_seed={m.key: _by_seed(members, m) for m in DIFFERENCE_METRICS},
@@ -289,14 +301,73 @@ def _short(v) -> str:
     return str(v)
 
 
+#: scenario fields that make a run another scenario than the paper's (its network or its
+#: requests are not the paper's): set, the paper's numbers are not shown beside the run's
+NOT_PAPER_FIELDS = ("net", "demand.trips_csv", "demand.persons_file",
+                    "demand.synthetic_uniform", "sumo.route_files", "sumo.additional_files")
+
+
+def paper_scenario(run: Run) -> bool:
+    """Whether the run simulates the paper's scenario: the Shenzhen network and the Shenzhen
+    demand model (its schedule, duration and fleet may differ: the notes say so)."""
+    from analysis.runs import flatten
+
+    flat = flatten(run.scenario)
+    return not any(flat.get(name) for name in NOT_PAPER_FIELDS)
+
+
+#: riders aboard at the end of a run, from summary.json's status_counts
+ABOARD_AT_END = "riding_at_end"
+#: a run is flagged when more of its requests than this were still aboard at its end (the
+#: default 3 h scenario, whose demand falls off in its last hour, ends with about 4 %)
+ABOARD_FLAG_SHARE = 0.05
+
+
+def aboard_share(run: Run) -> float:
+    """The share of the run's requests still riding when it ended (0 when it has none)."""
+    n = int((run.summary.get("status_counts") or {}).get(ABOARD_AT_END, 0) or 0)
+    requests = int(run.summary.get("requests") or 0)
+    return n / requests if requests else 0.0
+
+
+def run_flags(runs: Sequence[Run]) -> list[str]:
+    """Flags beside a table: runs shorter than the paper's 3 h, runs that ended with more than
+    :data:`ABOARD_FLAG_SHARE` of their requests still aboard (rides neither answered nor
+    cancelled: the answer rate is low by them); one line each kind."""
+    out = []
+    short = [r for r in runs if r.duration_s < PAPER_DURATION_S]
+    if short:
+        hours = sorted({r.duration_s / 3600 for r in short})
+        out.append(f"SHORT RUN: {len(short)} of {len(runs)} run(s) simulate "
+                   + ", ".join(f"{h:.3g} h" for h in hours) + " (the paper: 3 h): the demand "
+                   "peak is not reached and rides still under way are not answered, so answer "
+                   "rates and totals are not comparable with the paper's")
+    aboard = [(r, aboard_share(r)) for r in runs]
+    aboard = [(r, x) for r, x in aboard if x > ABOARD_FLAG_SHARE]
+    if aboard:
+        worst = max(aboard, key=lambda x: x[1])
+        out.append(f"RIDERS ABOARD AT THE END: in {len(aboard)} of {len(runs)} run(s) more than "
+                   f"{ABOARD_FLAG_SHARE:.0%} of the requests were still riding when the run "
+                   f"ended (most: {worst[1]:.0%} in {worst[0].run_id}); they count as not "
+                   "answered, so the answer rate is low by them")
+    return out
+
+
 def comparability_notes(runs: Sequence[Run]) -> list[str]:
-    """Where the runs' setup differs from the paper's (so the numbers are not comparable)."""
-    notes = [PAPER_SETUP]
+    """Where the runs' setup differs from the paper's (so the numbers are not comparable),
+    and the flags of :func:`run_flags`."""
+    paper = [r for r in runs if paper_scenario(r)]
+    notes = [PAPER_SETUP] if paper else []
+    if len(paper) < len(runs):
+        notes.append(f"{len(runs) - len(paper)} run(s) simulate another scenario than the "
+                     "paper's (their own network, requests or SUMO files): the paper's numbers "
+                     "are not shown beside them")
+    notes += run_flags(runs)
     durations = sorted({r.duration_s for r in runs})
-    if any(d != PAPER_DURATION_S for d in durations):
+    if paper and any(d != PAPER_DURATION_S for d in durations):
         notes.append("these runs simulate " + ", ".join(f"{d / 3600:.3g} h" for d in durations)
                      + " (paper 3 h): totals (shared orders, km) scale with the duration")
-    demands = sorted({r.requests_per_hour for r in runs})
+    demands = sorted({r.requests_per_hour for r in paper})
     if any(d != (400.0, 800.0, 400.0) for d in demands):
         notes.append("demand " + "; ".join("/".join(f"{x:g}" for x in d) for d in demands)
                      + " requests per hour (paper 400/800/400)")

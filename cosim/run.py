@@ -43,6 +43,7 @@ from cosim.scenario import (
     Policy,
     Scenario,
     WorldKind,
+    input_record,
     scenario_to_dict,
     scenario_to_toml,
 )
@@ -54,6 +55,7 @@ from cosim.world import (
     World,
     sumo_command,
     taxi_additional_xml,
+    user_sumo_args,
 )
 from sumo_net.network import Network, load_network
 
@@ -267,7 +269,7 @@ def sumo_setup(scenario: Scenario, net_path: Path, demand, run_dir: Path) -> lis
         scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
         scenario.fleet.dropoff_duration_s))
     dispatch = scenario.policy.sumo_dispatch or "traci"
-    extra = sumo_outputs.dispatch_options(scenario)
+    extra = sumo_outputs.dispatch_options(scenario) + user_sumo_args(**vars(scenario.sumo))
 
     def command(additional: list[Path], more: list[str]) -> list[str]:
         return sumo_command(net_path, [run_dir / "taxi.add.xml", *additional],
@@ -458,7 +460,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
 
     t_setup = time.perf_counter()
     header = {"status": RunStatus.RUNNING, "model_version": MODEL_VERSION,
-              "scenario": scenario_to_dict(scenario)}
+              "scenario": scenario_to_dict(scenario), **input_record(scenario)}
     controller = None
     component = None
     try:
@@ -521,7 +523,8 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
               # the part of the loop spent inside the world's steps (SUMO or the paper world)
               "world_step_time_s": getattr(controller.world, "step_wall_s", None)}
     extra = {"failed_checks": failed, "error": error,
-             "network": component.to_dict() if component is not None else None}
+             "network": component.to_dict() if component is not None else None,
+             **input_record(scenario)}
     if demand.replay is not None:
         extra["replay"] = demand.replay
     try:

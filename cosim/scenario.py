@@ -17,7 +17,9 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import re
+import shlex
 import tomllib
 import types
 import typing
@@ -26,6 +28,7 @@ from enum import Enum, StrEnum
 from pathlib import Path
 
 from cosim.demand.requests import LOCATIONS, TIME_UNITS, TripColumns
+from cosim.schema import INPUT_FILE_FIELDS
 from sumo_net.shortest import PathSettings
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -141,6 +144,20 @@ class SumoDispatchSettings:
 
 
 @dataclass(frozen=True)
+class SumoSettings:
+    """The rest of a SUMO user's scenario (the SUMO worlds only): their own route and
+    additional files and SUMO options, passed to SUMO beside what the co-simulation writes."""
+
+    #: background vehicles, flows and routes (SUMO's ``--route-files``), loaded as they are
+    route_files: tuple[str, ...] = ()
+    #: stops, taxi stands, detectors, calibrators (SUMO's ``--additional-files``)
+    additional_files: tuple[str, ...] = ()
+    #: SUMO options passed through, e.g. ``["--lateral-resolution", "0.8"]``; the options the
+    #: co-simulation sets itself are refused (:data:`cosim.world.OWNED_OPTIONS`)
+    extra_args: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class FleetSettings:
     """Taxis: how many, seats, and what they do while idle."""
 
@@ -252,6 +269,7 @@ class Scenario:
     trips_columns: TripColumns = field(default_factory=TripColumns)
     outputs: OutputSettings = field(default_factory=OutputSettings)
     sumo_dispatch: SumoDispatchSettings = field(default_factory=SumoDispatchSettings)
+    sumo: SumoSettings = field(default_factory=SumoSettings)
     #: distance tables: all-pairs matrices, or above ``on_demand_above_edges`` edges rows on
     #: demand in an LRU cache of ``cache_mb`` per table (same results; sumo_net/shortest.py)
     routing: PathSettings = field(default_factory=PathSettings)
@@ -293,8 +311,20 @@ class Scenario:
         files are written) and ``routing`` (how distances are stored, not what they are) are
         left out; ``trips_columns`` unless a trip CSV is replayed,
         ``demand.persons_file`` and ``demand.min_ride_m`` when unset, and ``sumo_dispatch``
-        except for ``sumo-*``."""
+        except for ``sumo-*``, ``sumo`` when it names no file and no option.
+
+        Input files (:data:`~cosim.schema.INPUT_FILE_FIELDS`: the network, the trip CSV, the
+        person file, route and additional files) enter by what they contain, not by their path
+        (:func:`input_digests`): an edited file gives a new id, the same file elsewhere the same
+        id. A scenario that names no input file (the Shenzhen default: its network is the
+        build of ``make net``, which the model version covers) keeps the id it always had."""
         d = scenario_to_dict(self)
+        digests = input_digests(self)
+        if digests:
+            for name in digests:
+                section, _, key = name.rpartition(".")
+                (d[section] if section else d)[key] = None  # the path: by content below
+            d["inputs"] = digests
         del d["record_positions_s"]
         del d["outputs"]
         del d["routing"]
@@ -331,7 +361,93 @@ _SECTIONS = {"demand": DemandSettings, "fleet": FleetSettings, "matching": Match
              "planner": PlannerSettings, "travel_time": TravelTimeSettings,
              "background": BackgroundSettings, "paper_world": PaperWorldSettings,
              "trips_columns": TripColumns, "outputs": OutputSettings,
-             "sumo_dispatch": SumoDispatchSettings, "routing": PathSettings}
+             "sumo_dispatch": SumoDispatchSettings, "sumo": SumoSettings,
+             "routing": PathSettings}
+
+
+#: sections scenario_to_dict (so scenario.toml and summary.json) leaves out at their defaults
+OMITTED_AT_DEFAULT = {"sumo": SumoSettings()}
+
+#: (resolved path, size, mtime in ns) → sha256 of the file's bytes (hashed once a process)
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def file_digest(path: str | Path) -> str:
+    """sha256 of the file's bytes, or ``missing`` / ``unreadable`` (the run then refuses it)."""
+    try:
+        st = os.stat(path)
+        key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+        if key not in _DIGESTS:
+            h = hashlib.sha256()
+            with open(path, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            _DIGESTS[key] = h.hexdigest()
+        return _DIGESTS[key]
+    except FileNotFoundError:
+        return "missing"
+    except OSError:
+        return "unreadable"
+
+
+def input_files(s: Scenario) -> dict[str, list[str]]:
+    """The input files the scenario names (dotted field → paths), unset fields left out."""
+    out: dict[str, list[str]] = {}
+    for name in INPUT_FILE_FIELDS:
+        section, _, key = name.rpartition(".")
+        value = getattr(getattr(s, section) if section else s, key)
+        paths = [value] if isinstance(value, str) else list(value)
+        if any(paths):
+            out[name] = [p for p in paths if p]
+    return out
+
+
+_XML_CHECKED: dict[tuple[str, int, int], str | None] = {}
+
+
+def xml_file_problem(path: str) -> str | None:
+    """Why SUMO could not read ``path`` as an XML file (None: it can); .gz files unpacked."""
+    import gzip
+    import xml.etree.ElementTree as ET
+
+    p = Path(path)
+    if p.is_dir():
+        return "it is a directory"
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        return "not found"
+    except OSError as exc:
+        return f"cannot be read: {exc.strerror}"
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _XML_CHECKED:
+        try:
+            with (gzip.open(p, "rb") if p.suffix == ".gz" else open(p, "rb")) as fh:
+                for _ in ET.iterparse(fh):
+                    pass
+            _XML_CHECKED[key] = None
+        except ET.ParseError as exc:
+            _XML_CHECKED[key] = f"not well-formed XML: {exc}"
+        except (OSError, EOFError) as exc:
+            _XML_CHECKED[key] = f"cannot be read: {getattr(exc, 'strerror', None) or exc}"
+    return _XML_CHECKED[key]
+
+
+def input_record(s: Scenario) -> dict:
+    """``{"inputs": input_digests(s)}`` for summary.json, or ``{}`` when no input file is named
+    (the Shenzhen default's summary.json stays as it was)."""
+    digests = input_digests(s)
+    return {"inputs": digests} if digests else {}
+
+
+def input_digests(s: Scenario) -> dict[str, str | list[str]]:
+    """sha256 of every input file the scenario names (a list for the list fields, in order);
+    empty for a scenario that names none. What summary.json keeps under ``inputs``."""
+    out: dict[str, str | list[str]] = {}
+    for name, paths in input_files(s).items():
+        digests = [file_digest(p) for p in paths]
+        out[name] = digests if name.startswith("sumo.") else digests[0]
+    return out
 
 
 def _check(cond: bool, name: str, value, allowed: str) -> None:
@@ -352,6 +468,8 @@ def _coerce(name: str, value, typ):
             allowed = ", ".join(m.value for m in typ)
             raise ScenarioError(f"scenario field {name} = {value!r}: expected one of {allowed}") \
                 from None
+    if origin is tuple and typing.get_args(typ)[0] is str:
+        return _strings(name, value)
     if origin is tuple:
         if isinstance(value, str):
             value = [v for v in value.strip("[]").replace(",", " ").split() if v]
@@ -379,6 +497,17 @@ def _coerce(name: str, value, typ):
         _check(isinstance(value, str), name, value, "a string")
         return value
     raise TypeError(f"unsupported field type {typ} for {name}")
+
+
+def _strings(name: str, value) -> tuple[str, ...]:
+    """A list of strings; on the command line, shell words (``--set sumo.extra_args="--a 1"``)."""
+    if isinstance(value, str):
+        try:
+            value = shlex.split(value)
+        except ValueError as exc:
+            raise ScenarioError(f"scenario field {name} = {value!r}: {exc}") from None
+    _check(isinstance(value, list | tuple), name, value, "a list of strings")
+    return tuple(_coerce(f"{name}[{i}]", v, str) for i, v in enumerate(value))
 
 
 def _int_or_float(text: str) -> int | float:
@@ -536,6 +665,24 @@ def validate(s: Scenario) -> Scenario:
     if s.policy.sumo_dispatch is not None:
         _check(s.world is WorldKind.SUMO, "world", s.world.value,
                f"sumo with policy {s.policy.value} (SUMO's own dispatcher)")
+    u = s.sumo
+    for name in ("route_files", "additional_files"):
+        for i, path in enumerate(getattr(u, name)):
+            _check(path.strip() != "" and "," not in path, f"sumo.{name}[{i}]", path,
+                   "a file path without ',' (SUMO splits file lists on it)")
+        for i, path in enumerate(getattr(u, name)):
+            problem = xml_file_problem(path)
+            _check(problem is None, f"sumo.{name}[{i}]", path, f"a readable SUMO XML file "
+                   f"({problem})")
+    if s.world is WorldKind.PAPER:
+        for name in ("route_files", "additional_files", "extra_args"):
+            _check(not getattr(u, name), f"sumo.{name}", list(getattr(u, name)),
+                   "nothing with world paper (no SUMO runs there); use world sumo or sumo-meso")
+    if u.extra_args:
+        from cosim.world import extra_args_problem
+
+        problem = extra_args_problem(list(u.extra_args))
+        _check(problem is None, "sumo.extra_args", list(u.extra_args), str(problem))
     w = s.paper_world
     _check(w.speed in ("mfd", "fixed"), "paper_world.speed", w.speed, "mfd or fixed")
     _check(0 <= w.background_accumulation <= 1e7, "paper_world.background_accumulation",
@@ -578,7 +725,9 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
 
 
 def scenario_to_dict(s: Scenario) -> dict:
-    """Plain dict of the scenario (enums as their values), for TOML/JSON output and hashing."""
+    """Plain dict of the scenario (enums as their values), for TOML/JSON output and hashing.
+    The sections of :data:`OMITTED_AT_DEFAULT` are left out at their defaults (runs made
+    before they existed keep their scenario.toml and summary.json byte for byte)."""
     def plain(v):
         if isinstance(v, Enum):
             return v.value
@@ -588,6 +737,8 @@ def scenario_to_dict(s: Scenario) -> dict:
     out: dict = {}
     for f in dataclasses.fields(s):
         v = getattr(s, f.name)
+        if f.name in OMITTED_AT_DEFAULT and v == OMITTED_AT_DEFAULT[f.name]:
+            continue
         out[f.name] = ({g.name: plain(getattr(v, g.name)) for g in dataclasses.fields(v)}
                        if dataclasses.is_dataclass(v) else plain(v))
     return out

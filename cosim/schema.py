@@ -42,6 +42,11 @@ NUMERIC_COLUMNS = {
                           "odometer_km"],
 }
 
+#: scenario fields (dotted) that name input files: a run id hashes what each file contains, and
+#: summary.json keeps the digests under ``inputs`` (only for runs that set one of them)
+INPUT_FILE_FIELDS = ("net", "demand.trips_csv", "demand.persons_file", "sumo.route_files",
+                     "sumo.additional_files")
+
 #: the paper's five metrics, as summary.json names them
 METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
 

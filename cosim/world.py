@@ -196,11 +196,153 @@ def taxi_additional_xml(capacity: int, pickup_s: float, dropoff_s: float) -> str
 """
 
 
+#: SUMO options the co-simulation sets itself from the scenario: refused in ``sumo.extra_args``
+OWNED_OPTIONS = frozenset({
+    "configuration-file", "save-configuration", "save-configuration.relative", "save-template",
+    "save-schema", "net-file", "route-files", "additional-files", "seed", "random",
+    "step-length", "begin", "end", "device.taxi.dispatch-algorithm",
+    "device.taxi.idle-algorithm", "device.taxi.dispatch-period",
+    "device.taxi.dispatch-algorithm.params", "tripinfo-output",
+    "tripinfo-output.write-unfinished", "fcd-output", "fcd-output.geo", "fcd-output.params",
+    "device.fcd.period", "mesosim", "meso-junction-control", "meso-edgelength", "remote-port",
+    "num-clients", "start", "quit-on-end", "window-size"})
+#: what the co-simulation sets unless ``sumo.extra_args`` says otherwise
+DEFAULT_OPTIONS = {"no-step-log": "true", "no-warnings": "true", "duration-log.disable": "true",
+                   "time-to-teleport": "300", "collision.action": "warn"}
+#: the list options whose files a user adds (``sumo.route_files``, ``sumo.additional_files``)
+FILE_LISTS = ("additional-files", "route-files")
+
+
+@dataclass(frozen=True)
+class SumoOption:
+    name: str
+    type: str  #: SUMO's type: BOOL, INT, FLOAT, TIME, STR, FILE, STR[], ...
+
+
+def sumo_options() -> dict[str, SumoOption]:
+    """Every option of this SUMO and its synonyms → the option (from ``sumo --save-template``,
+    read once a process)."""
+    global _OPTIONS
+    if _OPTIONS is None:
+        import subprocess
+        import tempfile
+        import xml.etree.ElementTree as ET
+
+        from sumo_net.binaries import sumo_env
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "template.xml"
+            subprocess.run([sumo_binary("sumo"), "--save-template", str(path)], env=sumo_env(),
+                           capture_output=True, check=False)
+            root = ET.parse(path).getroot()
+        options: dict[str, SumoOption] = {}
+        for section in root:
+            for element in section:
+                opt = SumoOption(element.tag, element.get("type", "STR"))
+                for name in [element.tag, *element.get("synonymes", "").split()]:
+                    options[name] = opt
+        _OPTIONS = options
+    return _OPTIONS
+
+
+_OPTIONS: dict[str, SumoOption] | None = None
+_BOOL_WORDS = ("true", "false", "on", "off", "yes", "no", "1", "0", "x", "-")
+
+
+def parse_sumo_args(args: list[str]) -> list[tuple[str, str | None]]:
+    """``--name value`` / ``--name=value`` / ``-n value`` / a bare boolean ``--name`` → [(SUMO's
+    option name, its value or None)]; :class:`ValueError` naming what is wrong (an unknown
+    option, a value without an option, a missing value)."""
+    options = sumo_options()
+    out: list[tuple[str, str | None]] = []
+    i = 0
+    while i < len(args):
+        token = args[i]
+        if not token.startswith("-") or token in ("-", "--"):
+            raise ValueError(f"{token!r} is no option (SUMO options start with '-' or '--')")
+        name, eq, value = token.lstrip("-").partition("=")
+        opt = options.get(name)
+        if opt is None:
+            raise ValueError(f"SUMO has no option {token!r} (sumo --help lists them)")
+        if eq:
+            out.append((opt.name, value))
+        elif opt.type == "BOOL":
+            nxt = args[i + 1] if i + 1 < len(args) else ""
+            if nxt.lower() in _BOOL_WORDS:
+                out.append((opt.name, nxt))
+                i += 1
+            else:
+                out.append((opt.name, None))
+        else:
+            if i + 1 >= len(args):
+                raise ValueError(f"option {token!r} needs a value ({opt.type})")
+            out.append((opt.name, args[i + 1]))
+            i += 1
+        i += 1
+    return out
+
+
+def extra_args_problem(args: list[str]) -> str | None:
+    """What is wrong with ``sumo.extra_args`` (None: nothing): unknown options, options the
+    co-simulation owns (named), an option given twice."""
+    try:
+        parsed = parse_sumo_args(args)
+    except ValueError as exc:
+        return str(exc)
+    owned = sorted({name for name, _ in parsed if name in OWNED_OPTIONS})
+    if owned:
+        return ("SUMO options the co-simulation does not own; these it sets itself: "
+                + ", ".join(f"--{n}" for n in owned)
+                + " (use net, sumo.route_files, sumo.additional_files, seed, step_length_s, "
+                  "duration_s, fleet.idle, sumo_dispatch.*, [outputs], world)")
+    names = [name for name, _ in parsed]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        return "each option once; given twice: " + ", ".join(f"--{n}" for n in twice)
+    return None
+
+
+def user_sumo_args(route_files: tuple[str, ...] | list[str],
+                   additional_files: tuple[str, ...] | list[str],
+                   extra_args: tuple[str, ...] | list[str]) -> list[str]:
+    """The scenario's ``[sumo]`` section as command-line tokens for :func:`sumo_command`."""
+    out: list[str] = []
+    if route_files:
+        out += ["--route-files", ",".join(str(Path(p).resolve()) for p in route_files)]
+    if additional_files:
+        out += ["--additional-files", ",".join(str(Path(p).resolve()) for p in additional_files)]
+    return out + list(extra_args)
+
+
 def sumo_command(net: Path, additional: list[Path], routes: list[Path], seed: int,
                  step_length_s: float, idle: str, extra: list[str] | None = None,
                  dispatch: str = "traci") -> list[str]:
     """SUMO's command line, one token per element; ``dispatch`` is the taxi device's dispatch
-    algorithm (``traci``: the controller dispatches)."""
+    algorithm (``traci``: the controller dispatches). In ``extra``, ``--route-files`` and
+    ``--additional-files`` add their files to the run's own (the user's files after ours: SUMO
+    reads them in order), and an option of :data:`DEFAULT_OPTIONS` replaces our value."""
+    files: dict[str, list[str]] = {"additional-files": [str(p) for p in additional],
+                                   "route-files": [str(p) for p in routes]}
+    defaults = dict(DEFAULT_OPTIONS)
+    rest: list[str] = []
+    tokens = list(extra or [])
+    i = 0
+    while i < len(tokens):
+        name, eq, value = tokens[i].lstrip("-").partition("=")
+        if tokens[i].startswith("--") and name in (*FILE_LISTS, *DEFAULT_OPTIONS):
+            nxt = tokens[i + 1] if i + 1 < len(tokens) else ""
+            if not eq and (DEFAULT_OPTIONS.get(name) != "true" or nxt.lower() in _BOOL_WORDS):
+                i += 1
+                value = nxt
+            elif not eq:  # a bare boolean
+                value = "true"
+            if name in FILE_LISTS:
+                files[name] += [v for v in value.split(",") if v]
+            else:
+                defaults[name] = value
+        else:
+            rest.append(tokens[i])
+        i += 1
     cmd = [
         sumo_binary("sumo"),
         "--net-file", str(net),
@@ -208,17 +350,13 @@ def sumo_command(net: Path, additional: list[Path], routes: list[Path], seed: in
         "--step-length", str(step_length_s),
         "--device.taxi.dispatch-algorithm", dispatch,
         "--device.taxi.idle-algorithm", idle,
-        "--no-step-log", "true",
-        "--no-warnings", "true",
-        "--duration-log.disable", "true",
-        "--time-to-teleport", "300",
-        "--collision.action", "warn",
     ]
-    if additional:
-        cmd += ["--additional-files", ",".join(str(p) for p in additional)]
-    if routes:
-        cmd += ["--route-files", ",".join(str(p) for p in routes)]
-    return cmd + (extra or [])
+    for name, value in defaults.items():
+        cmd += [f"--{name}", value]
+    for name in FILE_LISTS:
+        if files[name]:
+            cmd += [f"--{name}", ",".join(files[name])]
+    return cmd + rest
 
 
 #: sumo-gui starts at once, closes at the end and opens large enough to see the taxis

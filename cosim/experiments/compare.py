@@ -14,8 +14,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from analysis.table import PAPER_TABLE
-from cosim.scenario import Policy, Scenario
+from analysis.table import ABOARD_AT_END, ABOARD_FLAG_SHARE, PAPER_DURATION_S, PAPER_TABLE
+from cosim.scenario import Policy, Scenario, input_files
 from cosim.schema import METRICS, RunStatus
 
 
@@ -40,14 +40,40 @@ def _run_one(scenario: Scenario, out: Path):
     return result.run_dir, result.status, result.summary
 
 
-def format_table(rows: dict[str, dict]) -> str:
-    """Ours beside the paper's, one line each."""
+def is_paper_scenario(s: Scenario) -> bool:
+    """The Shenzhen network and demand model: no input file of the user's, no synthetic OD."""
+    return not input_files(s) and not s.demand.synthetic_uniform
+
+
+def flags(base: Scenario, rows: dict[str, dict]) -> list[str]:
+    """What makes the comparison's numbers unlike the paper's: another scenario, a run shorter
+    than 3 h, riders still aboard at the end (as ``analysis table`` flags them)."""
+    out = []
+    if not is_paper_scenario(base):
+        out.append("note: another scenario than the paper's (own network, requests or SUMO "
+                   "files): the paper's numbers are not shown")
+    if base.duration_s < PAPER_DURATION_S:
+        out.append(f"SHORT RUN: {base.duration_s / 3600:.3g} h simulated (the paper: 3 h): the "
+                   "demand peak is not reached and rides under way are not answered, so the "
+                   "answer rates are not comparable with the paper's")
+    for name, summary in rows.items():
+        n = int((summary.get("status_counts") or {}).get(ABOARD_AT_END, 0) or 0)
+        requests = int(summary.get("requests") or 0)
+        if requests and n / requests > ABOARD_FLAG_SHARE:
+            out.append(f"RIDERS ABOARD AT THE END: {name}: {n} of {requests} requests "
+                       f"({n / requests:.0%}) were still riding when the run ended (counted "
+                       "as not answered)")
+    return out
+
+
+def format_table(rows: dict[str, dict], show_paper: bool = True) -> str:
+    """Ours beside the paper's (``show_paper``: for the paper's scenario only), one line each."""
     head = (f"{'policy':<14}{'':>6}{'answer %':>10}{'wait s':>9}{'shared':>8}"
             f"{'shared km':>11}{'empty km':>10}")
     lines = [head, "-" * len(head)]
     for name, summary in rows.items():
         ours = [summary.get(m) for m in METRICS]
-        paper = PAPER_TABLE.get(name)
+        paper = PAPER_TABLE.get(name) if show_paper else None
         for label, vals in (("ours", ours), ("paper", paper)):
             if vals is None:
                 continue
@@ -111,7 +137,9 @@ def compare(base: Scenario, out: Path, workers: int = 2) -> int:
                   flush=True)
     ordered = {n: results[n][2] for n in scenarios if results[n][2]}
     print()
-    print(format_table(ordered))
+    print(format_table(ordered, show_paper=is_paper_scenario(base)))
+    for line in flags(base, ordered):
+        print(line)
     print()
     for name in scenarios:
         run_dir, status, _ = results[name]
