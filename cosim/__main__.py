@@ -231,7 +231,19 @@ def _input_notes(summary: dict) -> list[str]:
         max_snap_m = summary["scenario"]["demand"]["max_snap_m"]
         lines += ["  " + line for line in drop_lines(replay["dropped"],
                                                      TripFilters(max_snap_m=max_snap_m))]
+        if replay.get("moved_to_taxi_edge"):
+            lines.append(f"  moved  {replay['moved_to_taxi_edge']:>6,}  ends to the nearest edge a "
+                         f"taxi can use (walk mean {replay['walk_m_mean']:.0f} m, max "
+                         f"{replay['walk_m_max']:.0f} m; walks.csv)")
+        for key, label in (("person_flows", "personFlow elements expanded"),
+                           ("vehicles_loaded_as_background",
+                            "vehicles of the person file loaded as background traffic")):
+            if replay.get(key):
+                lines.append(f"  {label}: {replay[key]:,}")
+        if replay.get("taxi_group"):
+            lines.append(f"  the fleet serves as taxi group {replay['taxi_group']!r}")
     return lines
+
 def _calibrate_fit(scenario, out: Path, args) -> int:
     from cosim.experiments.calibrate import DAYS, DEFAULT_CALIBRATION_DIR, fit
 

@@ -133,6 +133,10 @@ def reason_labels(filters: TripFilters) -> dict[str, str]:
         "destination_edge_not_on_network": "drop-off edge not on the network",
         "same_edge": "pickup and drop-off on one edge",
         "not_one_taxi_ride": "person whose plan is not one taxi ride",
+        "origin_no_taxi_edge_within_max_snap_m": f"pickup > {f.max_snap_m:g} m from an edge a "
+                                                 "taxi can use",
+        "destination_no_taxi_edge_within_max_snap_m": f"drop-off > {f.max_snap_m:g} m from an "
+                                                      "edge a taxi can use",
     }
 
 

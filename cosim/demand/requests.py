@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -266,13 +267,50 @@ PERSON_COLUMNS = TripColumns(time="depart", time_unit="seconds", location="edge"
                              origin_edge="from", destination_edge="to", id="id")
 
 
+#: what a person file's stage may name as its taxi: SUMO's ``lines="taxi"`` and taxi groups
+#: ``taxi:GROUP``; ``ANY`` (any vehicle with room, as SUMO's DRT game writes) is served by the
+#: taxis too
+TAXI_LINE, TAXI_GROUP_PREFIX, ANY_LINE = "taxi", "taxi:", "ANY"
+#: top-level elements of a person file that are vehicles (loaded as background traffic)
+VEHICLE_TAGS = ("vehicle", "trip", "flow")
+#: what the vehicles of a person file need beside them
+VEHICLE_SUPPORT_TAGS = ("vType", "vTypeDistribution", "route", "routeDistribution")
+
+
+@dataclass
+class PersonFile:
+    """The taxi requests of a SUMO person file as a table (id, depart in s, from, to edge or
+    ``busStop:ID``, group), what was left out (reason → count) and the vehicles beside them."""
+
+    table: pd.DataFrame
+    skipped: dict[str, int]
+    vehicles: int = 0  #: <vehicle>, <trip> and <flow> elements (loaded as background)
+    flows_expanded: int = 0  #: <personFlow> elements, expanded as SUMO does
+    groups: tuple[str, ...] = ()  #: the taxi groups the file's rides name (``taxi:GROUP``)
+
+
 def read_person_file(path: Path) -> tuple[pd.DataFrame, int]:
-    """The taxi requests of a SUMO route/person file (read with sumolib): every ``<person>``
-    whose plan is one taxi ride, ``<ride from=.. to=.. lines="taxi"/>`` or ``<personTrip
-    from=.. to=.. modes="taxi"/>``, as a table (id, depart in s, from, to edge ids).
-    Returns the table and how many persons were left out (other plans: walks, several
-    stages, other lines or modes, a ``busStop`` end, a ``triggered`` depart). The file's
-    departPos/arrivalPos are not read: our riders wait and alight mid-edge."""
+    """:func:`read_persons` as (table of id, depart, from, to; persons left out)."""
+    persons = read_persons(path)
+    return persons.table[["id", "depart", "from", "to"]], sum(persons.skipped.values())
+
+
+def read_persons(path: Path) -> PersonFile:
+    """The taxi requests of a SUMO route/person file (read with sumolib), as SUMO reads them:
+
+    - every ``<person>`` whose plan is one taxi ride: ``<ride from=.. to=.. lines="taxi"/>``
+      (or ``lines="taxi:GROUP"``, SUMO's taxi groups, or ``lines="ANY"``) or ``<personTrip
+      from=.. to=.. modes="taxi"/>``; a ride may start or end at a ``busStop`` (the edge of
+      its lane, read from the scenario's additional files) and may follow one ``<stop>``
+      where the person waits (SUMO's DRT game: ``<stop busStop=.. duration=../><ride
+      busStop=.. lines="ANY"/>``: requested at depart + the stop's duration, from the stop);
+    - every ``<personFlow>`` expanded as SUMO does: ``number`` persons evenly over
+      [begin, end), or one every ``period`` (``perHour``: 3600 / perHour) from ``begin``, or
+      with ``probability`` per second (drawn from a generator seeded by the flow's id), ids
+      ``FLOWID.0``, ``FLOWID.1``, ...
+    Persons with other plans (walks, several rides, other lines or modes, a ``triggered``
+    depart) are left out and counted. The file's departPos/arrivalPos are not read: our riders
+    wait and alight mid-edge."""
     import xml.etree.ElementTree as ET
 
     import sumolib
@@ -282,37 +320,145 @@ def read_person_file(path: Path) -> tuple[pd.DataFrame, int]:
         raise DemandError(f"person file {path} is a directory: expected a SUMO .rou.xml file")
     if not path.is_file():
         raise DemandError(f"person file {path} not found")
-    rows, skipped = [], 0
+    rows: list[dict] = []
+    skipped = {"not_one_taxi_ride": 0}
+    flows = vehicles = 0
     try:
-        for person in sumolib.xml.parse(str(path), "person"):
-            stages = [c for c in person.getChildList() if c.name in
-                      ("ride", "personTrip", "walk", "stop", "transship", "tranship")]
-            ok = len(stages) == 1 and _is_taxi_stage(stages[0])
-            try:
-                depart = sumolib.miscutils.parseTime(person.depart) if ok else None
-            except (TypeError, ValueError):
-                ok = False
-            if not ok or depart is None:
-                skipped += 1
+        for el in sumolib.xml.parse(str(path), ["person", "personFlow", *VEHICLE_TAGS]):
+            if el.name in VEHICLE_TAGS:
+                vehicles += 1
                 continue
-            st = stages[0]
-            rows.append({"id": person.id, "depart": repr(float(depart)),
-                         "from": st.getAttributeSecure("attr_from", ""),
-                         "to": st.getAttributeSecure("to", "")})
+            ride = _taxi_ride(el)
+            if el.name == "personFlow":
+                flows += 1
+                departs = _flow_departs(el, path) if ride is not None else []
+                ids = [f"{el.id}.{i}" for i in range(len(departs))]
+            else:
+                try:
+                    depart = sumolib.miscutils.parseTime(el.depart)
+                except (TypeError, ValueError, AttributeError):
+                    depart = None
+                departs, ids = ([] if depart is None else [float(depart)]), [el.id]
+            if ride is None or not departs:
+                skipped["not_one_taxi_ride"] += 1
+                continue
+            origin, destination, wait_s, group = ride
+            rows += [{"id": pid, "depart": repr(t + wait_s), "from": origin, "to": destination,
+                      "group": group} for pid, t in zip(ids, departs, strict=False)]
     except ET.ParseError as exc:
         raise DemandError(f"person file {path} is not readable XML: {exc}") from None
     if not rows:
-        raise DemandError(f"person file {path} holds no <person> with one taxi ride "
-                          f"(<ride from=.. to=.. lines=\"taxi\"/> or <personTrip from=.. "
-                          f"to=.. modes=\"taxi\"/>); {skipped} persons with other plans")
-    return pd.DataFrame(rows, columns=["id", "depart", "from", "to"]), skipped
+        raise DemandError(f"person file {path} holds no <person> or <personFlow> with one "
+                          f"taxi ride (<ride from=.. to=.. lines=\"taxi\"/> or <personTrip "
+                          f"from=.. to=.. modes=\"taxi\"/>); {skipped['not_one_taxi_ride']} "
+                          "persons with other plans")
+    table = pd.DataFrame(rows, columns=["id", "depart", "from", "to", "group"])
+    groups = tuple(sorted({g for g in table["group"] if g}))
+    return PersonFile(table, skipped, vehicles, flows, groups)
 
 
-def _is_taxi_stage(stage) -> bool:
-    """A ride by taxi or a person trip by taxi, from one edge to another (no stops)."""
-    if stage.getAttributeSecure("busStop") or not stage.getAttributeSecure("attr_from") \
-            or not stage.getAttributeSecure("to"):
-        return False
+def _flow_departs(flow, path: Path) -> list[float]:
+    """The departure times of a ``<personFlow>``'s persons, as SUMO spaces them."""
+    import sumolib
+
+    def time(name: str, default: float | None) -> float | None:
+        value = flow.getAttributeSecure(name)
+        if value is None:
+            return default
+        try:
+            return float(sumolib.miscutils.parseTime(value))
+        except (TypeError, ValueError):
+            raise DemandError(f"person file {path}: personFlow {flow.id!r} {name}={value!r} "
+                              "is not a time") from None
+
+    begin = time("begin", 0.0) or 0.0
+    end = time("end", None)
+    number = flow.getAttributeSecure("number")
+    period = flow.getAttributeSecure("period")
+    per_hour = flow.getAttributeSecure("perHour")
+    probability = flow.getAttributeSecure("probability")
+    try:
+        if number is not None:
+            n = int(number)
+            if period is not None:  # number and period: SUMO ends the flow after n persons
+                step = float(period)
+            else:  # number over [begin, end): SUMO's end defaults to 24 h
+                step = ((86400.0 if end is None else end) - begin) / n if n > 0 else 0.0
+            return [begin + i * step for i in range(max(n, 0))]
+        if period is not None or per_hour is not None:
+            step = float(period) if period is not None else 3600.0 / float(per_hour)
+            stop = 86400.0 if end is None else float(end)
+            if step <= 0:
+                raise ValueError
+            return [float(t) for t in np.arange(begin, stop, step)]
+        if probability is not None:
+            p = float(probability)
+            stop = 86400.0 if end is None else float(end)
+            seed = int.from_bytes(hashlib.sha256(flow.id.encode()).digest()[:4], "little")
+            draws = np.random.default_rng(seed).random(int(max(stop - begin, 0)))
+            return [begin + float(i) for i in np.flatnonzero(draws < p)]
+    except (TypeError, ValueError, ZeroDivisionError):
+        raise DemandError(f"person file {path}: personFlow {flow.id!r} has no usable number, "
+                          "period, perHour or probability") from None
+    raise DemandError(f"person file {path}: personFlow {flow.id!r} needs number, period, "
+                      "perHour or probability (as SUMO does)")
+
+
+def _end(stage, attr: str) -> str:
+    """An edge id, or ``busStop:ID`` for a stop (resolved against the additional files)."""
+    stop = stage.getAttributeSecure("busStop") or stage.getAttributeSecure("trainStop")
+    if attr == "to" and stop:
+        return f"busStop:{stop}"
+    return stage.getAttributeSecure("attr_from" if attr == "from" else "to", "") or ""
+
+
+def _taxi_ride(person) -> tuple[str, str, float, str] | None:
+    """(from, to, wait before the ride in s, taxi group) of a plan that is one taxi ride
+    (optionally after one waiting ``<stop>``), else None."""
+    stages = [c for c in person.getChildList() if c.name in
+              ("ride", "personTrip", "walk", "stop", "transship", "tranship")]
+    wait, origin = 0.0, ""
+    if len(stages) == 2 and stages[0].name == "stop":
+        stop = stages[0]
+        where = stop.getAttributeSecure("busStop") or stop.getAttributeSecure("trainStop")
+        origin = f"busStop:{where}" if where else (
+            (stop.getAttributeSecure("lane") or "").rpartition("_")[0]
+            or stop.getAttributeSecure("edge") or "")
+        try:
+            wait = float(stop.getAttributeSecure("duration", "0") or 0)
+        except ValueError:
+            return None
+        stages = stages[1:]
+    if len(stages) != 1:
+        return None
+    st = stages[0]
+    group = _taxi_group(st)
+    if group is None or st.getAttributeSecure("triggered"):
+        return None
+    origin = _end(st, "from") or origin
+    destination = _end(st, "to")
+    if not origin or not destination:
+        return None
+    return origin, destination, wait, group
+
+
+def _taxi_group(stage) -> str | None:
+    """The taxi group a ride or person trip asks for ("" any taxi), None if it is no taxi ride."""
+    if stage.name == "ride":
+        lines = (stage.getAttributeSecure("lines", "") or "").split()
+        for line in lines:
+            if line == TAXI_LINE or line == ANY_LINE:
+                return ""
+            if line.startswith(TAXI_GROUP_PREFIX):
+                return line.removeprefix(TAXI_GROUP_PREFIX)
+        return None
+    if stage.name == "personTrip":
+        modes = (stage.getAttributeSecure("modes", "") or "").split()
+        if modes == [TAXI_LINE]:
+            return ""
+        if len(modes) == 1 and modes[0].startswith(TAXI_GROUP_PREFIX):
+            return modes[0].removeprefix(TAXI_GROUP_PREFIX)
+    return None
     if stage.name == "ride":
         return "taxi" in (stage.getAttributeSecure("lines", "") or "").split()
     if stage.name == "personTrip":

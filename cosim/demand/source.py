@@ -166,11 +166,14 @@ def _from_stream(net: Network, stream, scenario: Scenario,
                          kept(stream.origin_edge), kept(stream.destination_edge), kept(stream.ids))
 
 
-def _replayed(scenario: Scenario, net: Network, req_rng, dscen) -> tuple[object, dict]:
-    """The request stream of ``demand.trips_csv`` or ``demand.persons_file``, and its report."""
+def _replayed(scenario: Scenario, net: Network, req_rng, dscen, net_path: Path | None = None,
+              run_dir: Path | None = None) -> tuple[object, dict]:
+    """The request stream of ``demand.trips_csv`` or ``demand.persons_file``, and its report
+    (a person file as SUMO reads it: :mod:`cosim.demand.persons`)."""
+    from cosim.demand.config import DemandError
     from cosim.demand.requests import (
         PERSON_COLUMNS,
-        read_person_file,
+        read_persons,
         replay_requests,
         trips_to_stream,
     )
@@ -183,14 +186,34 @@ def _replayed(scenario: Scenario, net: Network, req_rng, dscen) -> tuple[object,
                                          share_probability=d.share_probability,
                                          duration_s=scenario.duration_s)
         return stream, {"file": str(d.trips_csv), **report}
-    table, skipped = read_person_file(Path(d.persons_file))
-    stream, report = trips_to_stream(table, Path(d.persons_file), net, req_rng, scenario=dscen,
-                                     columns=PERSON_COLUMNS, max_snap_m=d.max_snap_m,
+    from cosim.demand.persons import check_groups, move_to_taxi_edges, resolve_stops
+
+    path = Path(d.persons_file)
+    persons = read_persons(path)
+    group = check_groups(persons, path)
+    table = resolve_stops(persons, scenario.sumo.additional_files, path)
+    table, moved = move_to_taxi_edges(table, net, net_path, d.max_snap_m, run_dir)
+    if table.empty:
+        raise DemandError(f"no person of {path} has both ends within max_snap_m = "
+                          f"{d.max_snap_m:g} m of an edge a taxi can use ({moved['dropped']})")
+    stream, report = trips_to_stream(table[["id", "depart", "from", "to"]], path, net, req_rng,
+                                     scenario=dscen, columns=PERSON_COLUMNS,
+                                     max_snap_m=d.max_snap_m,
                                      share_probability=d.share_probability,
                                      duration_s=scenario.duration_s)
-    report["rows_read"] += skipped
-    report["dropped"] = {"not_one_taxi_ride": skipped, **report["dropped"]}
-    return stream, {"file": str(d.persons_file), **report}
+    lost = sum(moved["dropped"].values())
+    report["rows_read"] += sum(persons.skipped.values()) + lost
+    report["dropped"] = {**persons.skipped, **moved["dropped"], **report["dropped"]}
+    extra = {k: v for k, v in moved.items() if k != "dropped"}
+    if persons.flows_expanded:
+        extra["person_flows"] = persons.flows_expanded
+    if group:
+        extra["taxi_group"] = group
+    if persons.vehicles:
+        extra["vehicles_loaded_as_background"] = persons.vehicles
+    if not extra.get("moved_to_taxi_edge"):
+        extra.pop("moved_to_taxi_edge", None)
+    return stream, {"file": str(d.persons_file), **report, **extra}
 
 
 def prepare_demand(scenario: Scenario, net: Network, net_path: Path | None,
@@ -223,10 +246,15 @@ def prepare_demand(scenario: Scenario, net: Network, net_path: Path | None,
             raise ValueError("background traffic needs the Shenzhen OD pattern; set "
                              "background.vehicles_per_hour = 0 when replaying a trip CSV "
                              "or a person file")
-        stream, replay = _replayed(scenario, net, req_rng, dscen)
+        stream, replay = _replayed(scenario, net, req_rng, dscen, net_path, run_dir)
         requests = _from_stream(net, stream, scenario, np.random.default_rng([seed, 2]))
-        return DemandInputs(requests, empirical_rates(net, requests, scenario.duration_s), [],
-                            replay=replay)
+        routes = []
+        if replay.get("vehicles_loaded_as_background"):
+            from cosim.demand.persons import write_vehicle_routes
+
+            routes.append(write_vehicle_routes(Path(d.persons_file), run_dir))
+        return DemandInputs(requests, empirical_rates(net, requests, scenario.duration_s),
+                            routes, replay=replay)
     model = estimate_demand(net, None, DemandConfig(filters=TripFilters(max_snap_m=d.max_snap_m),
                                                     scenario=dscen))
     rates = model.rates(dscen)
