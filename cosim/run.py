@@ -269,7 +269,8 @@ def sumo_setup(scenario: Scenario, net_path: Path, demand, run_dir: Path) -> lis
         scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
         scenario.fleet.dropoff_duration_s))
     dispatch = scenario.policy.sumo_dispatch or "traci"
-    extra = sumo_outputs.dispatch_options(scenario) + user_sumo_args(**vars(scenario.sumo))
+    extra = sumo_outputs.dispatch_options(scenario) + user_sumo_args(**vars(scenario.sumo),
+                                                                      run_dir=run_dir)
 
     def command(additional: list[Path], more: list[str]) -> list[str]:
         return sumo_command(net_path, [run_dir / "taxi.add.xml", *additional],

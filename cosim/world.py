@@ -205,7 +205,7 @@ OWNED_OPTIONS = frozenset({
     "device.taxi.dispatch-algorithm.params", "tripinfo-output",
     "tripinfo-output.write-unfinished", "fcd-output", "fcd-output.geo", "fcd-output.params",
     "device.fcd.period", "mesosim", "meso-junction-control", "meso-edgelength", "remote-port",
-    "num-clients", "start", "quit-on-end", "window-size"})
+    "num-clients", "start", "quit-on-end", "window-size", "output-prefix"})
 #: what the co-simulation sets unless ``sumo.extra_args`` says otherwise
 DEFAULT_OPTIONS = {"no-step-log": "true", "no-warnings": "true", "duration-log.disable": "true",
                    "time-to-teleport": "300", "collision.action": "warn"}
@@ -217,6 +217,7 @@ FILE_LISTS = ("additional-files", "route-files")
 class SumoOption:
     name: str
     type: str  #: SUMO's type: BOOL, INT, FLOAT, TIME, STR, FILE, STR[], ...
+    section: str = ""  #: its section of SUMO's configuration: input, output, report, ...
 
 
 def sumo_options() -> dict[str, SumoOption]:
@@ -238,7 +239,7 @@ def sumo_options() -> dict[str, SumoOption]:
         options: dict[str, SumoOption] = {}
         for section in root:
             for element in section:
-                opt = SumoOption(element.tag, element.get("type", "STR"))
+                opt = SumoOption(element.tag, element.get("type", "STR"), section.tag)
                 for name in [element.tag, *element.get("synonymes", "").split()]:
                     options[name] = opt
         _OPTIONS = options
@@ -259,11 +260,13 @@ def parse_sumo_args(args: list[str]) -> list[tuple[str, str | None]]:
     while i < len(args):
         token = args[i]
         if not token.startswith("-") or token in ("-", "--"):
-            raise ValueError(f"{token!r} is no option (SUMO options start with '-' or '--')")
+            raise ValueError(f"options and their values ({token!r} is no option: SUMO options "
+                             "start with '-' or '--')")
         name, eq, value = token.lstrip("-").partition("=")
         opt = options.get(name)
         if opt is None:
-            raise ValueError(f"SUMO has no option {token!r} (sumo --help lists them)")
+            raise ValueError(f"options SUMO knows (it has no option {token!r}; sumo --help "
+                             "lists them)")
         if eq:
             out.append((opt.name, value))
         elif opt.type == "BOOL":
@@ -275,7 +278,7 @@ def parse_sumo_args(args: list[str]) -> list[tuple[str, str | None]]:
                 out.append((opt.name, None))
         else:
             if i + 1 >= len(args):
-                raise ValueError(f"option {token!r} needs a value ({opt.type})")
+                raise ValueError(f"a value after {token!r} ({opt.type})")
             out.append((opt.name, args[i + 1]))
             i += 1
         i += 1
@@ -291,27 +294,99 @@ def extra_args_problem(args: list[str]) -> str | None:
         return str(exc)
     owned = sorted({name for name, _ in parsed if name in OWNED_OPTIONS})
     if owned:
-        return ("SUMO options the co-simulation does not own; these it sets itself: "
+        return ("options the co-simulation does not set itself; it owns "
                 + ", ".join(f"--{n}" for n in owned)
-                + " (use net, sumo.route_files, sumo.additional_files, seed, step_length_s, "
-                  "duration_s, fleet.idle, sumo_dispatch.*, [outputs], world)")
+                + " (set them through net, sumo.route_files, sumo.additional_files, seed, "
+                  "step_length_s, duration_s, fleet.idle, sumo_dispatch.*, [outputs], world)")
     names = [name for name, _ in parsed]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
-        return "each option once; given twice: " + ", ".join(f"--{n}" for n in twice)
+        return "each option once (given twice: " + ", ".join(f"--{n}" for n in twice) + ")"
     return None
+
+
+#: elements of additional files whose ``file`` attribute SUMO writes (detectors, mean data,
+#: probes), and the ``output`` attribute of calibrators
+OUTPUT_ELEMENTS = frozenset({
+    "e1Detector", "inductionLoop", "e2Detector", "laneAreaDetector", "e3Detector",
+    "entryExitDetector", "instantInductionLoop", "edgeData", "laneData", "edgeRelations",
+    "tazRelations", "routeProbe", "vTypeProbe"})
+CALIBRATOR_ELEMENTS = frozenset({"calibrator", "routeProbe"})
+#: attributes of additional files that name files SUMO reads (kept pointing at them)
+INPUT_ATTRIBUTES = {"include": "href", "rerouter": "file", "variableSpeedSign": "file"}
+#: where a run keeps copies of the user's additional files that write outputs
+USER_INPUTS_DIR = "sumo_inputs"
+#: where a run's SUMO outputs asked for by the user's files or options go
+USER_OUTPUTS_DIR = "sumo_outputs"
+
+
+def _writes_outputs(path: Path) -> bool:
+    import xml.etree.ElementTree as ET
+
+    for _, el in ET.iterparse(path):
+        if (el.tag in OUTPUT_ELEMENTS and el.get("file")) or \
+                (el.tag in CALIBRATOR_ELEMENTS and el.get("output")):
+            return True
+    return False
+
+
+def _redirected_copy(path: Path, run_dir: Path) -> Path:
+    """A copy of the additional file ``path`` in the run folder whose outputs go into
+    ``run_dir/sumo_outputs`` (by their file names) and whose inputs still name the user's
+    files (absolute paths); SUMO would otherwise write them beside the user's file."""
+    import xml.etree.ElementTree as ET
+
+    tree = ET.parse(path)
+    outputs = run_dir / USER_OUTPUTS_DIR
+    outputs.mkdir(exist_ok=True)
+    for el in tree.getroot().iter():
+        for attr in (["file"] if el.tag in OUTPUT_ELEMENTS else []) + \
+                (["output"] if el.tag in CALIBRATOR_ELEMENTS else []):
+            if el.get(attr):
+                el.set(attr, str(outputs / Path(el.get(attr, "")).name))
+        attr = INPUT_ATTRIBUTES.get(el.tag, "")
+        if attr and el.get(attr):
+            el.set(attr, str((path.parent / el.get(attr, "")).resolve()))
+    target = run_dir / USER_INPUTS_DIR / path.name
+    target.parent.mkdir(exist_ok=True)
+    tree.write(target, encoding="UTF-8", xml_declaration=True)
+    return target
 
 
 def user_sumo_args(route_files: tuple[str, ...] | list[str],
                    additional_files: tuple[str, ...] | list[str],
-                   extra_args: tuple[str, ...] | list[str]) -> list[str]:
-    """The scenario's ``[sumo]`` section as command-line tokens for :func:`sumo_command`."""
+                   extra_args: tuple[str, ...] | list[str],
+                   run_dir: Path | None = None) -> list[str]:
+    """The scenario's ``[sumo]`` section as command-line tokens for :func:`sumo_command`.
+
+    Nothing is written outside ``run_dir``: an additional file with detectors, mean data or
+    calibrators that write files is used through a copy in ``run_dir/sumo_inputs`` whose
+    outputs go into ``run_dir/sumo_outputs``, and so do the files of output and report
+    options in ``extra_args`` (``--summary-output x.xml`` → ``sumo_outputs/x.xml``)."""
     out: list[str] = []
     if route_files:
         out += ["--route-files", ",".join(str(Path(p).resolve()) for p in route_files)]
-    if additional_files:
-        out += ["--additional-files", ",".join(str(Path(p).resolve()) for p in additional_files)]
-    return out + list(extra_args)
+    adds = [Path(p).resolve() for p in additional_files]
+    if run_dir is not None:
+        adds = [_redirected_copy(p, run_dir) if _writes_outputs(p) else p for p in adds]
+    if adds:
+        out += ["--additional-files", ",".join(str(p) for p in adds)]
+    args = list(extra_args)
+    if run_dir is not None and args:
+        options = sumo_options()
+        i = 0
+        while i < len(args):
+            name, eq, value = args[i].lstrip("-").partition("=")
+            opt = options.get(name)
+            if opt is not None and opt.type == "FILE" and opt.section in ("output", "report"):
+                (run_dir / USER_OUTPUTS_DIR).mkdir(exist_ok=True)
+                if eq:
+                    args[i] = f"--{opt.name}={run_dir / USER_OUTPUTS_DIR / Path(value).name}"
+                elif i + 1 < len(args):
+                    args[i + 1] = str(run_dir / USER_OUTPUTS_DIR / Path(args[i + 1]).name)
+                    i += 1
+            i += 1
+    return out + args
 
 
 def sumo_command(net: Path, additional: list[Path], routes: list[Path], seed: int,

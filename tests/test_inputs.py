@@ -91,6 +91,7 @@ def test_route_and_additional_files_enter_the_id_and_the_command(tmp_path):
     (["-a", "x.add.xml"], "--additional-files"),
     (["--device.taxi.dispatch-algorithm", "greedy"], "--device.taxi.dispatch-algorithm"),
     (["--no-such-option", "1"], "no option '--no-such-option'"),
+    (["--lateral-resolution", "0.8", "--lateral-resolution", "0.4"], "given twice"),
 ])
 def test_extra_args_refused_with_a_line_naming_them(tmp_path, args, words):
     persons = tmp_path / "persons.rou.xml"

@@ -1,0 +1,60 @@
+"""The rest of a SUMO user's scenario (issue 34, item 1): their route and additional files and
+SUMO options, in micro and meso; nothing written outside the run folder."""
+
+from __future__ import annotations
+
+import subprocess
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from cosim.scenario import load_scenario
+from sumo_net.binaries import sumo_binary, sumo_env
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "tiny"
+
+
+@pytest.fixture(scope="module")
+def user_files(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("user")
+    subprocess.run([sumo_binary("netconvert"), "--node-files", str(EXAMPLES / "tiny.nod.xml"),
+                    "--edge-files", str(EXAMPLES / "tiny.edg.xml"), "--proj.utm", "true",
+                    "--output-file", str(d / "tiny.net.xml")], check=True, env=sumo_env(),
+                   capture_output=True)
+    (d / "bg.rou.xml").write_text(
+        '<routes><vType id="car" vClass="passenger"/>'
+        '<flow id="bg" type="car" begin="0" end="300" number="6" from="D1C1" to="B1A1"/>'
+        "</routes>\n")
+    (d / "adds").mkdir()
+    (d / "adds" / "det.add.xml").write_text(
+        '<additional><edgeData id="mine" file="mine.xml" period="300"/></additional>\n')
+    return d
+
+
+@pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
+def test_route_additional_files_and_options_reach_sumo(tmp_path, user_files, world):
+    from cosim.run import run
+
+    d = user_files
+    scenario = load_scenario(EXAMPLES / "persons.toml", [
+        f"net={d / 'tiny.net.xml'}", f"demand.persons_file={EXAMPLES / 'persons.rou.xml'}",
+        f"world={world}", "duration_s=600", "outputs.fcd=false", "outputs.edgedata=false",
+        f"sumo.route_files={d / 'bg.rou.xml'}",
+        f"sumo.additional_files={d / 'adds' / 'det.add.xml'}",
+        "sumo.extra_args=--summary-output summary.xml --time-to-teleport 200"])
+    before = sorted(p.name for p in d.rglob("*"))
+    res = run(scenario, tmp_path / "runs")
+    assert res.status == "complete", res.summary.get("error")
+    assert sorted(p.name for p in d.rglob("*")) == before  # nothing beside the user's files
+    out = res.run_dir / "sumo_outputs"
+    assert ET.parse(out / "mine.xml").getroot().find("interval") is not None
+    steps = ET.parse(out / "summary.xml").getroot().findall("step")
+    assert steps and max(int(s.get("inserted")) for s in steps) >= 6 + scenario.fleet.size
+    ids = {t.get("id") for t in ET.parse(res.run_dir / "tripinfo.xml").getroot().iter("tripinfo")}
+    assert {f"bg.{i}" for i in range(6)} <= ids  # the user's flow drove
+    cfg = ET.parse(res.run_dir / "run.sumocfg").getroot()
+    assert str(d / "bg.rou.xml") in cfg.find(".//route-files").get("value")
+    assert cfg.find(".//time-to-teleport").get("value") == "200"
+    assert set(res.summary["inputs"]) == {"net", "demand.persons_file", "sumo.route_files",
+                                          "sumo.additional_files"}
