@@ -100,7 +100,8 @@ def test_a_person_flow_of_20_gives_20_requests_and_footways_walk(tmp_path, foot_
     flow = requests[requests.request_id.str.startswith("pf.")]
     assert len(flow) == 20
     assert sorted(flow.request_time_s) == [30.0 * i for i in range(20)]
-    # w1 starts on a footway whose middle is ~35 m from A1B1: moved there, the walk recorded; w2 is too far
+    # w1 starts on a footway whose middle is ~35 m from A1B1: moved there, the walk recorded;
+    # w2 is too far
     walks = pd.read_csv(res.run_dir / "walks.csv")
     assert walks.to_dict("records") == [{"request_id": "w1", "end": "origin", "file_edge": "foot",
                                          "taxi_edge": "A1B1", "walk_m": pytest.approx(35.0,
