@@ -27,11 +27,13 @@ from analysis.network import (
     OBSERVED_CSV,
     attraction_per_s,
     edge_indices,
+    edge_shapes,
     load_network,
     load_od_share,
+    load_run_network,
     shortest_walk,
 )
-from analysis.runs import MissingInputError, Run, RunError, as_runs
+from analysis.runs import MissingInputError, Run, RunError, as_runs, run_clock_hour
 from analysis.table import POLICY_ORDER, build_table
 
 log = logging.getLogger(__name__)
@@ -129,7 +131,11 @@ def _pick_plan(plans: pd.DataFrame, hour: int, request_id: str | None) -> pd.Ser
     return p.loc[gain.idxmax()]
 
 
-def _polyline(net, edges: np.ndarray) -> np.ndarray:
+def _polyline(net, edges: np.ndarray, shapes: list[list[float]] | None = None) -> np.ndarray:
+    """A route's points: the edges' SUMO shapes one after another, else their junctions."""
+    if shapes is not None:
+        return np.concatenate([np.asarray(shapes[int(e)], dtype=float).reshape(-1, 2)
+                               for e in edges])
     j = np.concatenate([[net.edge_from[edges[0]]], net.edge_to[edges]])
     return net.junction_xy[j]
 
@@ -163,10 +169,12 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
                        "planned routes)")
     run = candidates[0]
     plans = run.read_csv("plans.csv", "the route map")
-    net = load_network(network_dir, "the route map")
+    net, net_file = load_run_network([run], network_dir, "the route map")
+    shapes = edge_shapes(net, net_file)
     demand = run.scenario.get("demand", {})
     od = None
-    if not demand.get("trips_csv") and not demand.get("synthetic_uniform"):
+    if not (demand.get("trips_csv") or demand.get("synthetic_uniform")
+            or demand.get("persons_file")):
         od = load_od_share(net, demand_dir, "the route map", demand.get("max_snap_m"))
     rph = run.requests_per_hour or (0.0,)
     hours = _hours(run)
@@ -180,8 +188,10 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
     # undirected segments once
     pair = np.sort(np.stack([net.edge_from, net.edge_to], axis=1), axis=1)
     _, first = np.unique(pair, axis=0, return_index=True)
-    seg_xy = np.stack([net.junction_xy[net.edge_from[first]], net.junction_xy[net.edge_to[first]]],
-                      axis=1) / 1000.0
+    seg_xy = (np.stack([net.junction_xy[net.edge_from[first]],
+                        net.junction_xy[net.edge_to[first]]], axis=1) / 1000.0
+              if shapes is None else
+              [np.asarray(shapes[int(e)], dtype=float).reshape(-1, 2) / 1000.0 for e in first])
     values = []
     for h, p in zip(hours, picks, strict=True):
         if p is None or od is None:
@@ -199,7 +209,7 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
         rate_txt = f"{rph[h]:g} requests/h" if h < len(rph) else ""
         ax.set_title(f"hour {h + 1} ({rate_txt})" if p is None else
                      f"hour {h + 1} ({rate_txt}): {p.request_id} planned at "
-                     f"{_clock(run.start_hour, p.time_s)}")
+                     f"{_clock(run_clock_hour(run), p.time_s)}")
         if val is None:
             lc = LineCollection(seg_xy, colors="#bbbbbb", linewidths=0.6)
         else:
@@ -221,7 +231,8 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
         if abs(short_len - float(p.shortest_length_m)) > 1.0:
             log.warning("%s: drawn shortest route %.0f m (%s), plans.csv shortest_length_m %.0f m",
                         p.request_id, short_len, how, p.shortest_length_m)
-        pxy, sxy = _polyline(net, planned) / 1000.0, _polyline(net, shortest) / 1000.0
+        pxy = _polyline(net, planned, shapes) / 1000.0
+        sxy = _polyline(net, shortest, shapes) / 1000.0
         ax.plot(pxy[:, 0], pxy[:, 1], color="black", lw=5.2, solid_capstyle="round")
         ax.plot(pxy[:, 0], pxy[:, 1], color="#E69F00", lw=3.2, solid_capstyle="round",
                 label=f"planned {p.length_m / 1000:.2f} km, J = {p.J:.3f}")
@@ -275,7 +286,10 @@ def _zoom(ax, xy: np.ndarray, min_span_km: float = 3.0) -> None:
     ax.set_ylim(mid[1] - span / 2, mid[1] + span / 2)
 
 
-def _clock(start_hour: float, time_s: float) -> str:
+def _clock(start_hour: float | None, time_s: float) -> str:
+    """A time of day, or SUMO's time (t = … s) for a run whose requests carry none."""
+    if start_hour is None:
+        return f"t = {time_s:.0f} s"
     minutes = int(round(start_hour * 60 + time_s / 60.0))
     return f"{minutes // 60 % 24:02d}:{minutes % 60:02d}"
 

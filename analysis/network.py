@@ -51,6 +51,92 @@ def load_network(directory: str | Path | None = None, purpose: str = "this figur
         raise RunError(f"the network tables in {d} are unusable: {exc}") from None
 
 
+#: what a run keeps of its network when its edge graph was not strongly connected
+COMPONENT_NET = "network.net.xml"
+
+
+def run_network_source(run) -> Path | None:
+    """The SUMO network file a run drove on: its own ``network.net.xml`` (the part it kept), else
+    the scenario's ``net`` when set (the Shenzhen build when None). A network file that has
+    changed since the run (its recorded digest differs) is refused with the reason."""
+    kept = run.path / COMPONENT_NET
+    if kept.is_file():
+        return kept
+    net = str(run.scenario.get("net") or "")
+    if not net:
+        return None
+    path = Path(net)
+    if not path.is_file():
+        raise MissingInputError(f"{path} not found: run {run.run_id} drove on it (scenario "
+                                "field net); pass --network-dir to show the run on another copy")
+    recorded = run.inputs.get("net")
+    if isinstance(recorded, str):
+        import hashlib
+
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        if digest != recorded:
+            raise RunError(f"{path} has changed since run {run.run_id} drove on it (sha256 "
+                           f"{digest[:12]}, the run recorded {recorded[:12]}): not the run's "
+                           "network")
+    return path
+
+
+def load_run_network(runs, directory: str | Path | None = None,
+                     purpose: str = "this figure") -> tuple[Network, Path | None]:
+    """The network the runs drove on and the SUMO file it comes from (for edge shapes; None
+    when there is none): ``directory`` when given (tables or a folder with one .net.xml),
+    else each run's own (:func:`run_network_source`); runs on different networks are refused."""
+    from sumo_net.network import load_network as load_any
+
+    if directory is not None:
+        d = Path(directory)
+        if d.is_file():
+            return _read_net_file(d, load_any), d
+        nets = sorted(d.glob("*.net.xml*")) if d.is_dir() else []
+        return load_network(d, purpose), (nets[0] if len(nets) == 1 else None)
+    sources = {r.run_id: run_network_source(r) for r in runs}
+    distinct = {str(p.resolve()) if p else "" for p in sources.values()}
+    if len(distinct) > 1:
+        raise RunError(f"{purpose}: the runs drove on different networks ("
+                       + ", ".join(sorted(d or 'the Shenzhen build' for d in distinct))
+                       + "); show them one network at a time")
+    source = next(iter(sources.values()), None)
+    if source is None:
+        nets = sorted(DEFAULT_NETWORK_DIR.glob("*.net.xml*"))
+        return load_network(None, purpose), (nets[0] if len(nets) == 1 else None)
+    return _read_net_file(source, load_any), source
+
+
+def _read_net_file(path: Path, load_any) -> Network:
+    try:
+        return load_any(path)
+    except (NetworkError, OSError, ValueError) as exc:
+        raise RunError(f"the network {path} is unusable: {exc}") from None
+
+
+def edge_shapes(net: Network, net_file: Path | None) -> list[list[float]] | None:
+    """Each edge's shape as SUMO draws it (sumolib; a flat x, y list in network metres, to
+    0.1 m), in the order of ``net``'s edges; None without a network file or when the file
+    lacks one of the edges."""
+    if net_file is None:
+        return None
+    import sumolib
+
+    try:
+        sumo_net = sumolib.net.readNet(str(net_file), withInternal=False)
+    except Exception as exc:  # sumolib raises whatever its parser does
+        log.warning("edge shapes of %s not read (%s): straight edges drawn", net_file, exc)
+        return None
+    out = []
+    for e in net.edge_ids:
+        if not sumo_net.hasEdge(str(e)):
+            log.warning("%s lacks edge %s: straight edges drawn", net_file, e)
+            return None
+        shape = sumo_net.getEdge(str(e)).getShape()
+        out.append([round(float(v), 1) for xy in shape for v in xy[:2]])
+    return out
+
+
 def edge_indices(net: Network, ids, what: str = "route") -> np.ndarray:
     """Edge indices of ``ids``; :class:`RunError` naming the first unknown edge."""
     idx = net.edge_index

@@ -331,6 +331,19 @@ def as_runs(items: Run | str | Path | Sequence[Run | str | Path]) -> list[Run]:
     return out
 
 
+def run_clock_hour(run: Run) -> float | None:
+    """The hour of day the run's time 0 stands for, or None when its requests carry no time of
+    day (a SUMO person file, a trip CSV in seconds, synthetic demand: SUMO's own clock, from
+    0). The Shenzhen demand model and a trip CSV of clock times start at demand.start_hour."""
+    demand = run.scenario.get("demand", {})
+    columns = run.scenario.get("trips_columns", {})
+    if demand.get("persons_file") or demand.get("synthetic_uniform"):
+        return None
+    if demand.get("trips_csv") and columns.get("time_unit", "clock") != "clock":
+        return None
+    return run.start_hour
+
+
 def flatten(d: dict, prefix: str = "") -> dict:
     """Nested dict → {"a.b": value}; lists become tuples so values are hashable."""
     out = {}

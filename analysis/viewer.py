@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
 
-from analysis.network import _walk_graph, edge_indices, load_network
-from analysis.runs import Run, RunError, as_runs
+from analysis.network import _walk_graph, edge_indices, edge_shapes, load_run_network
+from analysis.runs import Run, RunError, as_runs, run_clock_hour
 from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
@@ -57,11 +57,38 @@ def _nums(values, digits: int | None = None) -> list:
     return [v if k else None for v, k in zip(a.tolist(), ok.tolist(), strict=True)]
 
 
-def network_data(net: Network) -> dict:
-    """Junction coordinates (m, to 0.1 m) and each edge's end junctions and id."""
-    return {"jx": _nums(net.junction_xy[:, 0], 1), "jy": _nums(net.junction_xy[:, 1], 1),
-            "ef": net.edge_from.tolist(), "et": net.edge_to.tolist(),
-            "ids": [str(e) for e in net.edge_ids], "source": str(net.source)}
+def network_data(net: Network, shapes: list[list[float]] | None = None) -> dict:
+    """Junction coordinates (m, to 0.1 m), each edge's end junctions, id and the point halfway
+    along it (where a rider waits), and, from the SUMO file, each edge's shape (``shape``: flat
+    x, y lists; absent: straight edges between the junctions)."""
+    if shapes is None:
+        xy = net.junction_xy
+        mid = (xy[net.edge_from] + xy[net.edge_to]) / 2
+    else:
+        mid = np.array([_halfway(s) for s in shapes]).reshape(-1, 2)
+    out = {"jx": _nums(net.junction_xy[:, 0], 1), "jy": _nums(net.junction_xy[:, 1], 1),
+           "ef": net.edge_from.tolist(), "et": net.edge_to.tolist(),
+           "mx": _nums(mid[:, 0], 1), "my": _nums(mid[:, 1], 1),
+           "ids": [str(e) for e in net.edge_ids], "source": str(net.source)}
+    if shapes is not None:
+        out["shape"] = shapes
+    return out
+
+
+def _halfway(flat: list[float]) -> tuple[float, float]:
+    """The point halfway along a flat x, y polyline."""
+    pts = np.asarray(flat, dtype=float).reshape(-1, 2)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    if len(seg) == 0 or seg.sum() == 0:
+        return float(pts[0, 0]), float(pts[0, 1])
+    half = seg.sum() / 2
+    k = int(np.searchsorted(np.cumsum(seg), half))
+    before = float(np.cumsum(seg)[k - 1]) if k > 0 else 0.0
+    f = (half - before) / seg[k] if seg[k] > 0 else 0.0
+    p = pts[k] + f * (pts[k + 1] - pts[k])
+    return float(p[0]), float(p[1])
+
+
 
 
 def positions_data(run: Run) -> dict | None:
@@ -173,7 +200,7 @@ def run_data(run: Run, net: Network) -> dict:
     return {
         "id": run.run_id, "status": run.status, "policy": run.policy, "fleet": run.fleet,
         "seed": run.seed, "duration_s": run.duration_s, "model_version": run.model_version,
-        "start_hour": run.start_hour,
+        "start_hour": run_clock_hour(run),
         "metrics": {k: s.get(k) for k in ("answer_rate_pct", "avg_wait_s", "shared_orders",
                                           "shared_km", "empty_km", "requests", "completed")},
         "positions": positions_data(run), "requests": requests_data(run, net),
@@ -196,10 +223,13 @@ def render_html(data: dict) -> str:
 
 def build_view(run_dirs, out: str | Path, network_dir: str | Path | None = None) -> Path:
     """Write the viewer page of the runs in ``run_dirs`` (run directories or folders of them,
-    any status) to ``out``; every run must be on the network of ``network_dir``."""
+    any status) to ``out``; every run must be on one network: the one the runs keep
+    (:func:`analysis.network.load_run_network`), or ``network_dir`` when given, drawn with
+    its edges' shapes where a SUMO file is there."""
     runs = as_runs(run_dirs)
-    net = load_network(network_dir, "the viewer")
-    data = {"network": network_data(net), "runs": [run_data(r, net) for r in runs],
+    net, net_file = load_run_network(runs, network_dir, "the viewer")
+    data = {"network": network_data(net, edge_shapes(net, net_file)),
+            "runs": [run_data(r, net) for r in runs],
             "phases": list(PHASES), "curves": {k: list(v) for k, v in CURVES.items()}}
     for r in data["runs"]:
         if r["positions"] is None:

@@ -48,6 +48,8 @@ FCD = "fcd.xml.gz"
 EDGEDATA = "edgedata.xml"
 EDGEDATA_ADD = "edgedata.add.xml"
 SUMOCFG = "run.sumocfg"
+REPLAY_SUMOCFG = "replay.sumocfg"
+REPLAY_PREFIX = "replay-"  #: what a replay's outputs are called (SUMO's --output-prefix)
 TAXI_ROUTES = "taxis.rou.xml"
 REQUEST_ROUTES = "requests.rou.xml"
 
@@ -99,6 +101,9 @@ def write_sumocfg(command: list[str], scenario: Scenario, run_dir: Path) -> Path
     path = run_dir / SUMOCFG
     cmd += ["--end", f"{scenario.duration_s:g}", "--save-configuration", str(path),
             "--save-configuration.relative", "true"]
+    if scenario.sumo.additional_files or scenario.sumo.extra_args:
+        # the user's detectors and output options: a replay writes replay-<name>, never the run's
+        cmd += ["--output-prefix", REPLAY_PREFIX]
     done = subprocess.run(cmd, env=sumo_env(), capture_output=True, text=True, check=False)
     if done.returncode != 0 or not path.is_file():
         raise RuntimeError(f"SUMO could not write {path}: {done.stderr.strip()}")
@@ -149,6 +154,39 @@ def write_replay_routes(controller, run_dir: Path) -> None:
             f'arrivalPos="{trip.arrival_pos_m:.2f}" lines="taxi"/>\n    </person>')
     lines.append("</routes>")
     (run_dir / REQUEST_ROUTES).write_text("\n".join(lines) + "\n")
+    if (run_dir / SUMOCFG).is_file():
+        write_replay_sumocfg(run_dir)
+
+
+def write_replay_sumocfg(run_dir: Path) -> Path:
+    """``replay.sumocfg``: ``run.sumocfg`` with the run's requests (``requests.rou.xml``) and
+    SUMO's greedy dispatcher serving them (every 10 s) where the run's own controller
+    dispatched (``traci``), so that ``sumo-gui -c replay.sumocfg`` shows the same persons
+    being picked up and dropped off. It replays the network, the background traffic, the
+    fleet's start and the requests; not our matching, pooling or routes (SUMO's greedy makes
+    those), nor cancellations after T_m (SUMO's riders wait until served). Whatever it writes
+    is called ``replay-<name>`` (``--output-prefix``), so it never overwrites the run's files."""
+    tree = ET.parse(run_dir / SUMOCFG)
+    root = tree.getroot()
+    routes = root.find(".//route-files")
+    if routes is not None:
+        files = [f for f in routes.get("value", "").split(",") if f]
+        routes.set("value", ",".join([*files, REQUEST_ROUTES]))
+    algorithm = root.find(".//device.taxi.dispatch-algorithm")
+    if algorithm is not None and algorithm.get("value") == "traci":
+        algorithm.set("value", "greedy")
+        parent = next(p for p in root.iter() if algorithm in list(p))
+        if root.find(".//device.taxi.dispatch-period") is None:
+            ET.SubElement(parent, "device.taxi.dispatch-period", value="10")
+    if root.find(".//output-prefix") is None:
+        output = root.find("output")
+        if output is None:
+            output = ET.SubElement(root, "output")
+        ET.SubElement(output, "output-prefix", value=REPLAY_PREFIX)
+    path = run_dir / REPLAY_SUMOCFG
+    ET.indent(tree, space="    ")
+    tree.write(path, encoding="UTF-8", xml_declaration=True)
+    return path
 
 
 def read_edgedata(path: Path) -> dict[tuple[float, str], tuple[float, float]]:

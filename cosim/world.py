@@ -36,6 +36,7 @@ stage, stops and teleports work.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import operator
@@ -443,6 +444,28 @@ def gui_command(command: list[str]) -> list[str]:
     return [sumo_binary("sumo-gui"), *command[1:], *GUI_OPTIONS]
 
 
+@contextlib.contextmanager
+def _proj_environment():
+    """PROJ_LIB/PROJ_DATA of the wheel's PROJ database while a SUMO child starts (as the
+    wheel's own launchers set them; without them sumo-gui prints "Cannot find proj.db" and
+    shows no geo-coordinates); the process's own environment is restored after."""
+    import os
+
+    from sumo_net.binaries import sumo_env
+
+    saved = {k: os.environ.get(k) for k in ("PROJ_LIB", "PROJ_DATA")}
+    env = sumo_env()
+    os.environ.update({k: env[k] for k in saved if k in env})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 class SumoWorld:
     """A running SUMO simulation driven through libsumo (one per process), or, with ``gui``,
     through traci in a ``sumo-gui`` window (libsumo and traci share their API; only the
@@ -470,7 +493,11 @@ class SumoWorld:
         self._taxis: list[str] = []
         self.teleports = 0
         try:
-            ts.start(command)
+            if gui:  # sumo-gui is a child process: it finds PROJ's data through the environment
+                with _proj_environment():
+                    ts.start(command)
+            else:
+                ts.start(command)
         except ts.TraCIException as exc:
             raise SumoError(f"SUMO did not start: {exc}") from exc
         except Exception as exc:  # libsumo raises a plain error for bad command lines

@@ -58,3 +58,36 @@ def test_route_additional_files_and_options_reach_sumo(tmp_path, user_files, wor
     assert cfg.find(".//time-to-teleport").get("value") == "200"
     assert set(res.summary["inputs"]) == {"net", "demand.persons_file", "sumo.route_files",
                                           "sumo.additional_files"}
+    # a replay writes the user's outputs as replay-<name>: the run's own stay as they are
+    mine = (out / "mine.xml").read_bytes()
+    subprocess.run([sumo_binary("sumo"), "-c", str(res.run_dir / "replay.sumocfg"), "--end",
+                    "60"], check=True, env=sumo_env(), capture_output=True, cwd=tmp_path)
+    assert (out / "mine.xml").read_bytes() == mine
+    assert (out / "replay-mine.xml").is_file() and (out / "replay-summary.xml").is_file()
+
+
+def test_replay_sumocfg_serves_the_run_s_requests(tmp_path, user_files):
+    """replay.sumocfg holds the requests and SUMO's greedy dispatcher: plain SUMO on it picks
+    up and drops off the run's persons (what sumo-gui then shows)."""
+    from cosim.run import run
+
+    d = user_files
+    scenario = load_scenario(EXAMPLES / "persons.toml", [
+        f"net={d / 'tiny.net.xml'}", f"demand.persons_file={EXAMPLES / 'persons.rou.xml'}",
+        "duration_s=900", "outputs.fcd=false", "outputs.edgedata=false"])
+    res = run(scenario, tmp_path / "runs")
+    assert res.status == "complete", res.summary.get("error")
+    cfg = ET.parse(res.run_dir / "replay.sumocfg").getroot()
+    assert cfg.find(".//route-files").get("value").endswith("requests.rou.xml")
+    assert cfg.find(".//device.taxi.dispatch-algorithm").get("value") == "greedy"
+    subprocess.run([sumo_binary("sumo"), "-c", str(res.run_dir / "replay.sumocfg"),
+                    "--tripinfo-output", str(tmp_path / "tripinfo.xml")], check=True,
+                   env=sumo_env(), capture_output=True, cwd=tmp_path)
+    info = tmp_path / "replay-tripinfo.xml"  # a replay's outputs are called replay-<name>
+    requests = {p.get("id") for p in ET.parse(res.run_dir / "requests.rou.xml").getroot()
+                .iter("person")}
+    rides = {p.get("id"): p.find("ride") for p in ET.parse(info).getroot().iter("personinfo")}
+    served = {pid for pid, ride in rides.items() if ride is not None
+              and ride.get("vehicle", "NULL").startswith("taxi")}
+    assert len(requests) > 10 and served and served <= requests
+    assert len(served) >= res.summary["completed"] // 2

@@ -351,3 +351,42 @@ def test_viewer_of_a_real_run_in_chromium(browser, grid_run, tmp_path):
     browser.execute_script("viewer.select(arguments[0])", i)
     assert state(browser)["planned_edges"] == R["planned"][i]
     browser.save_screenshot(str(tmp_path / "viewer-grid.png"))
+
+
+def test_view_of_a_run_on_its_own_network(grid_run, grid_net, tmp_path):
+    """No --network-dir: the page reads the network the run drove on (its scenario's net),
+    draws SUMO's edge shapes, puts riders halfway along them and keeps SUMO's own clock."""
+    import sumolib
+
+    run_dir, _ = grid_run
+    html = build_view([run_dir], tmp_path / "view.html")
+    data = page_data(html)
+    net = data["network"]
+    sumo_net = sumolib.net.readNet(str(grid_net))
+    assert len(net["shape"]) == len(net["ids"]) == len(sumo_net.getEdges())
+    for k in (0, len(net["ids"]) // 2):
+        shape = sumo_net.getEdge(net["ids"][k]).getShape()
+        assert net["shape"][k] == pytest.approx([v for xy in shape for v in xy], abs=0.06)
+        xy = np.array(shape)
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        half = seg.sum() / 2
+        j = int(np.searchsorted(np.cumsum(seg), half))
+        f = (half - (np.cumsum(seg)[j - 1] if j else 0)) / seg[j]
+        mid = xy[j] + f * (xy[j + 1] - xy[j])
+        assert (net["mx"][k], net["my"][k]) == pytest.approx(tuple(mid), abs=0.06)
+    assert data["runs"][0]["start_hour"] is None  # synthetic demand: SUMO's clock from 0
+    # the network file changed since the run: refused, with the reason
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["inputs"]["net"]
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    changed = tmp_path / "changed.net.xml"
+    changed.write_text(Path(grid_net).read_text() + "<!-- edited -->\n")
+    sc = json.loads((copy / "summary.json").read_text())
+    sc["scenario"]["net"] = str(changed)
+    (copy / "summary.json").write_text(json.dumps(sc))
+    from analysis.runs import RunError
+
+    with pytest.raises(RunError, match="has changed since run .* not the run's network"):
+        build_view([copy], tmp_path / "v2.html")
+    assert main(["view", str(copy), "--out", str(tmp_path / "v2.html")]) == 2

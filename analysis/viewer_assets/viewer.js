@@ -27,6 +27,12 @@
     minX = Math.min(minX, NET.jx[j]); maxX = Math.max(maxX, NET.jx[j]);
     minY = Math.min(minY, NET.jy[j]); maxY = Math.max(maxY, NET.jy[j]);
   }
+  for (const s of NET.shape || []) {
+    for (let k = 0; k < s.length; k += 2) {
+      minX = Math.min(minX, s[k]); maxX = Math.max(maxX, s[k]);
+      minY = Math.min(minY, s[k + 1]); maxY = Math.max(maxY, s[k + 1]);
+    }
+  }
   const view = {scale: 1, ox: 0, oy: 0};
   function fitView() {
     const w = map.clientWidth, h = map.clientHeight, pad = 20;
@@ -37,8 +43,22 @@
   }
   function toScreen(x, y) { return [view.ox + view.scale * x, view.oy - view.scale * y]; }
   function edgeMid(e) {
+    if (NET.mx) return [NET.mx[e], NET.my[e]];
     const a = NET.ef[e], b = NET.et[e];
     return [(NET.jx[a] + NET.jx[b]) / 2, (NET.jy[a] + NET.jy[b]) / 2];
+  }
+  // an edge as SUMO draws it (its shape), else straight between its junctions
+  function traceEdge(ctx, e) {
+    const s = NET.shape ? NET.shape[e] : null;
+    if (s && s.length >= 4) {
+      let p = toScreen(s[0], s[1]);
+      ctx.moveTo(p[0], p[1]);
+      for (let k = 2; k < s.length; k += 2) { p = toScreen(s[k], s[k + 1]); ctx.lineTo(p[0], p[1]); }
+      return;
+    }
+    const a = toScreen(NET.jx[NET.ef[e]], NET.jy[NET.ef[e]]);
+    const b = toScreen(NET.jx[NET.et[e]], NET.jy[NET.et[e]]);
+    ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]);
   }
 
   // -- state ------------------------------------------------------------------------------
@@ -77,11 +97,7 @@
     ctx.strokeStyle = colour; ctx.lineWidth = width; ctx.setLineDash(dash);
     ctx.lineCap = "round"; ctx.lineJoin = "round";
     ctx.beginPath();
-    for (const e of edges) {
-      const a = toScreen(NET.jx[NET.ef[e]], NET.jy[NET.ef[e]]);
-      const b = toScreen(NET.jx[NET.et[e]], NET.jy[NET.et[e]]);
-      ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]);
-    }
+    for (const e of edges) traceEdge(ctx, e);
     ctx.stroke();
     ctx.restore();
   }
@@ -91,11 +107,7 @@
     ctx.fillStyle = "#ffffff"; ctx.fillRect(0, 0, w, h);
     ctx.strokeStyle = "#c8c8c8"; ctx.lineWidth = 1;
     ctx.beginPath();
-    for (let e = 0; e < NET.ef.length; e++) {
-      const a = toScreen(NET.jx[NET.ef[e]], NET.jy[NET.ef[e]]);
-      const b = toScreen(NET.jx[NET.et[e]], NET.jy[NET.et[e]]);
-      ctx.moveTo(a[0], a[1]); ctx.lineTo(b[0], b[1]);
-    }
+    for (let e = 0; e < NET.ef.length; e++) traceEdge(ctx, e);
     ctx.stroke();
     const t = state.time_s, R = run.requests;
     const sel = state.selected;
@@ -239,8 +251,11 @@
   function draw() {
     state.time_s = times[state.frame];
     state.cursor_time_s = state.time_s;
-    const startH = run.start_hour || 0;
-    $("clock").textContent = `t = ${Math.round(state.time_s)} s (${fmtTime(state.time_s + 3600 * startH)})`;
+    // the run's own clock: a time of day where its requests carry one, else SUMO's time
+    const startH = run.start_hour;
+    $("clock").textContent = startH === null || startH === undefined
+      ? `t = ${Math.round(state.time_s)} s (SUMO time ${fmtTime(state.time_s)})`
+      : `t = ${Math.round(state.time_s)} s (${fmtTime(state.time_s + 3600 * startH)})`;
     drawMap();
     for (const c of document.querySelectorAll("canvas.chart")) drawChart(c);
     $("reqinfo").textContent = requestInfo();
