@@ -354,6 +354,60 @@ def _redirected_copy(path: Path, run_dir: Path) -> Path:
     return target
 
 
+#: attributes that name edges (lists: space-separated), lanes, and stopping places
+EDGE_ATTRIBUTES = ("edge", "from", "to", "edges", "via", "lane", "lanes")
+STOP_ATTRIBUTES = ("busStop", "trainStop", "containerStop", "chargingStation", "parkingArea")
+ID_REFERENCES = ("route", "type")
+
+
+def _outside(el, edges: set[str], gone: set[str]) -> bool:
+    """Whether the element (or one inside it) names an edge not in ``edges`` or an id in
+    ``gone`` (a stop or route left out before)."""
+    for node in el.iter():
+        for attr in EDGE_ATTRIBUTES:
+            for ref in (node.get(attr) or "").split():
+                edge = ref.rpartition("_")[0] if attr.startswith("lane") else ref
+                if edge and not edge.startswith(":") and edge not in edges:
+                    return True
+        for attr in (*STOP_ATTRIBUTES, *ID_REFERENCES):
+            if node.get(attr) in gone:
+                return True
+    return False
+
+
+def keep_to_component(paths: list[Path], component_net: Path, run_dir: Path) -> list[Path]:
+    """The user's route and additional files for a run that drives on the largest strongly
+    connected part of their network (``network.net.xml``): elements on edges outside it
+    (stops, detectors, POIs on lanes, routes, vehicles and their stops there) are left out, in
+    copies in ``run_dir/sumo_inputs`` (files without such elements are used as they are), and
+    counted in the log; SUMO would refuse the run otherwise."""
+    import xml.etree.ElementTree as ET
+
+    edges = {el.get("id", "") for _, el in ET.iterparse(component_net)
+             if el.tag == "edge" and el.get("function") != "internal"}
+    gone: set[str] = set()
+    out = []
+    for path in paths:
+        tree = ET.parse(path)
+        root = tree.getroot()
+        dropped = [el for el in list(root) if _outside(el, edges, gone)]
+        if not dropped:
+            out.append(path)
+            continue
+        for el in dropped:
+            root.remove(el)
+            if el.get("id"):
+                gone.add(el.get("id", ""))
+        log.warning("%s: %d element(s) on edges outside the part of the network the run "
+                    "drives on left out (%s)", path, len(dropped),
+                    ", ".join(sorted({el.tag for el in dropped})))
+        target = run_dir / USER_INPUTS_DIR / path.name
+        target.parent.mkdir(exist_ok=True)
+        tree.write(target, encoding="UTF-8", xml_declaration=True)
+        out.append(target)
+    return out
+
+
 def user_sumo_args(route_files: tuple[str, ...] | list[str],
                    additional_files: tuple[str, ...] | list[str],
                    extra_args: tuple[str, ...] | list[str],
@@ -363,11 +417,17 @@ def user_sumo_args(route_files: tuple[str, ...] | list[str],
     Nothing is written outside ``run_dir``: an additional file with detectors, mean data or
     calibrators that write files is used through a copy in ``run_dir/sumo_inputs`` whose
     outputs go into ``run_dir/sumo_outputs``, and so do the files of output and report
-    options in ``extra_args`` (``--summary-output x.xml`` → ``sumo_outputs/x.xml``)."""
+    options in ``extra_args`` (``--summary-output x.xml`` → ``sumo_outputs/x.xml``). On a
+    run that drives on part of the network, the files keep to it (:func:`keep_to_component`)."""
     out: list[str] = []
-    if route_files:
-        out += ["--route-files", ",".join(str(Path(p).resolve()) for p in route_files)]
     adds = [Path(p).resolve() for p in additional_files]
+    routes = [Path(p).resolve() for p in route_files]
+    component = run_dir / "network.net.xml" if run_dir is not None else None
+    if run_dir is not None and component is not None and component.is_file():
+        kept = keep_to_component([*adds, *routes], component, run_dir)
+        adds, routes = kept[:len(adds)], kept[len(adds):]
+    if routes:
+        out += ["--route-files", ",".join(str(p) for p in routes)]
     if run_dir is not None:
         adds = [_redirected_copy(p, run_dir) if _writes_outputs(p) else p for p in adds]
     if adds:

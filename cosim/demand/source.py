@@ -192,7 +192,9 @@ def _replayed(scenario: Scenario, net: Network, req_rng, dscen, net_path: Path |
     persons = read_persons(path)
     group = check_groups(persons, path)
     table = resolve_stops(persons, scenario.sumo.additional_files, path)
-    table, moved = move_to_taxi_edges(table, net, net_path, d.max_snap_m, run_dir)
+    # the geometry of the user's whole network: the run may drive on a part of it only
+    whole = Path(scenario.net) if scenario.net else net_path
+    table, moved = move_to_taxi_edges(table, net, whole, d.max_snap_m, run_dir)
     if table.empty:
         raise DemandError(f"no person of {path} has both ends within max_snap_m = "
                           f"{d.max_snap_m:g} m of an edge a taxi can use ({moved['dropped']})")
