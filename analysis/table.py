@@ -27,7 +27,7 @@ from analysis.runs import (
     is_recording_field,
     later_fields,
 )
-from cosim.schema import RunStatus
+from cosim.schema import RunStatus, baseline_label
 
 #: Table I of the paper (one run each; copied from SPEC.md): answer rate %, average waiting
 #: time s, shared orders, total shared distance km, total empty distance km.
@@ -363,6 +363,8 @@ def comparability_notes(runs: Sequence[Run]) -> list[str]:
                      "paper's (their own network, requests or SUMO files): the paper's numbers "
                      "are not shown beside them")
     notes += run_flags(runs)
+    labels = {r.policy: baseline_label(r.scenario) for r in runs}
+    notes += [f"{policy}: {label}" for policy, label in sorted(labels.items()) if label]
     durations = sorted({r.duration_s for r in runs})
     if paper and any(d != PAPER_DURATION_S for d in durations):
         notes.append("these runs simulate " + ", ".join(f"{d / 3600:.3g} h" for d in durations)

@@ -267,10 +267,9 @@ def sumo_setup(scenario: Scenario, net_path: Path, demand, run_dir: Path) -> lis
 
     (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
         scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
-        scenario.fleet.dropoff_duration_s))
+        scenario.fleet.dropoff_duration_s, scenario.sumo.taxi_params))
     dispatch = scenario.policy.sumo_dispatch or "traci"
-    extra = sumo_outputs.dispatch_options(scenario) + user_sumo_args(**vars(scenario.sumo),
-                                                                      run_dir=run_dir)
+    extra = sumo_outputs.dispatch_options(scenario) + user_sumo_args(scenario.sumo, run_dir)
 
     def command(additional: list[Path], more: list[str]) -> list[str]:
         return sumo_command(net_path, [run_dir / "taxi.add.xml", *additional],

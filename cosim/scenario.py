@@ -56,12 +56,19 @@ class Policy(StrEnum):
     SUMO_GREEDY = "sumo-greedy"
     SUMO_GREEDY_SHARED = "sumo-greedyShared"
     SUMO_ROUTE_EXTENSION = "sumo-routeExtension"
+    SUMO_GREEDY_CLOSEST = "sumo-greedyClosest"
 
     @property
     def sumo_dispatch(self) -> str | None:
         """SUMO's dispatch algorithm for a ``sumo-*`` baseline, else None (ours: ``traci``)."""
         return self.value.removeprefix("sumo-") if self.value.startswith("sumo-") else None
 
+
+#: what idle taxis do (SUMO's --device.taxi.idle-algorithm)
+IDLE_ALGORITHMS = ("randomCircling", "stop", "taxistand")
+#: device.taxi parameters the co-simulation writes itself (refused in sumo.taxi_params)
+OWNED_TAXI_PARAMS = ("has.taxi.device", "device.taxi.pickUpDuration",
+                     "device.taxi.dropOffDuration")
 
 #: the policies whose rides are planned by :class:`planner.RoutePlanner`
 PLANNING_POLICIES = frozenset({Policy.PROPOSED, Policy.PROPOSED_AWARE})
@@ -155,6 +162,12 @@ class SumoSettings:
     #: SUMO options passed through, e.g. ``["--lateral-resolution", "0.8"]``; the options the
     #: co-simulation sets itself are refused (:data:`cosim.world.OWNED_OPTIONS`)
     extra_args: tuple[str, ...] = ()
+    #: ``sumo-*`` baselines: SUMO's ``--device.taxi.dispatch-algorithm.params``
+    #: (``"key:value,key:value"``), merged with the ones set from sumo_dispatch (these win)
+    dispatch_params: str = ""
+    #: the taxis' ``device.taxi.*`` parameters (``["device.taxi.stands-rerouter=stands"]``),
+    #: written into their vType beside the ones the co-simulation sets
+    taxi_params: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -574,7 +587,9 @@ def validate(s: Scenario) -> Scenario:
     f = s.fleet
     _check(1 <= f.size <= 100000, "fleet.size", f.size, "at least 1 taxi (at most 100000)")
     _check(f.capacity in (1, 2), "fleet.capacity", f.capacity, "1 or 2 (pooling of two riders)")
-    _check(f.idle in ("randomCircling", "stop"), "fleet.idle", f.idle, "randomCircling or stop")
+    _check(f.idle in IDLE_ALGORITHMS, "fleet.idle", f.idle, ", ".join(IDLE_ALGORITHMS)
+           + " (taxistand: with a rerouter of the taxi stands in sumo.additional_files, named "
+           "by sumo.taxi_params device.taxi.stands-rerouter=ID)")
     _check(0 <= f.pickup_duration_s <= 3600, "fleet.pickup_duration_s", f.pickup_duration_s,
            "a time in [0, 3600] s")
     _check(0 <= f.dropoff_duration_s <= 3600, "fleet.dropoff_duration_s", f.dropoff_duration_s,
@@ -678,6 +693,23 @@ def validate(s: Scenario) -> Scenario:
         for name in ("route_files", "additional_files", "extra_args"):
             _check(not getattr(u, name), f"sumo.{name}", list(getattr(u, name)),
                    "nothing with world paper (no SUMO runs there); use world sumo or sumo-meso")
+    for i, item in enumerate(u.taxi_params):
+        key, eq, value = item.partition("=")
+        _check(bool(eq) and key.startswith("device.taxi.") and key not in OWNED_TAXI_PARAMS
+               and value != "" and '"' not in item and "<" not in item,
+               f"sumo.taxi_params[{i}]", item, "device.taxi.KEY=VALUE, a parameter of SUMO's "
+               f"taxi device other than {', '.join(OWNED_TAXI_PARAMS[1:])} (fleet.*)")
+    if f.idle == "taxistand":
+        _check(any(p.startswith("device.taxi.stands-rerouter=") for p in u.taxi_params)
+               and bool(u.additional_files), "fleet.idle", f.idle, "taxistand with sumo."
+               "taxi_params device.taxi.stands-rerouter=ID and the rerouter ID (with its "
+               "parkingAreaReroute stands) in sumo.additional_files")
+    if u.dispatch_params:
+        _check(s.policy.sumo_dispatch is not None, "sumo.dispatch_params", u.dispatch_params,
+               "empty unless the policy is one of SUMO's dispatchers (sumo-*)")
+        _check(all(":" in kv and kv.split(":", 1)[0].strip() for kv in
+                   u.dispatch_params.split(",")), "sumo.dispatch_params", u.dispatch_params,
+               "key:value pairs separated by ',' (SUMO's dispatch-algorithm.params)")
     if u.extra_args:
         from cosim.world import extra_args_problem
 

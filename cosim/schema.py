@@ -47,6 +47,26 @@ NUMERIC_COLUMNS = {
 INPUT_FILE_FIELDS = ("net", "demand.trips_csv", "demand.persons_file", "sumo.route_files",
                      "sumo.additional_files")
 
+def baseline_label(scenario: dict) -> str | None:
+    """How SUMO is configured for a ``sumo-*`` baseline (a resolved scenario as summary.json
+    holds it), for tables: "period 10 s, no T_w, ..."; None for our own policies."""
+    policy = str(scenario.get("policy", ""))
+    if not policy.startswith("sumo-"):
+        return None
+    sd = scenario.get("sumo_dispatch", {})
+    parts = [f"SUMO's {policy.removeprefix('sumo-')} dispatcher, period "
+             f"{float(sd.get('period_s', 10.0)):g} s",
+             "no T_w (SUMO bounds no wait; T_m still cancels)"]
+    if policy == "sumo-greedyShared":
+        alpha = float(scenario.get("matching", {}).get("alpha", 1.2))
+        parts.append(f"relLossThreshold {alpha - 1:g}, absLossThreshold "
+                     f"{float(sd.get('abs_loss_threshold_s', 300.0)):g} s")
+    params = scenario.get("sumo", {}).get("dispatch_params", "")
+    if params:
+        parts.append(f"params {params}")
+    return ", ".join(parts)
+
+
 #: the paper's five metrics, as summary.json names them
 METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")
 

@@ -60,12 +60,19 @@ def dispatch_options(scenario: Scenario) -> list[str]:
         return []
     sd = scenario.sumo_dispatch
     out = ["--device.taxi.dispatch-period", f"{sd.period_s:g}"]
+    params: dict[str, str] = {}
+    for kv in filter(None, scenario.sumo.dispatch_params.split(",")):
+        key, _, value = kv.partition(":")
+        params[key.strip()] = value.strip()
     if scenario.policy is Policy.SUMO_GREEDY_SHARED:
         # SUMO's pooling bound is a travel-time loss; α - 1 is the nearest to our distance α
+        params.update(relLossThreshold=f"{scenario.matching.alpha - 1:g}",
+                      absLossThreshold=f"{sd.abs_loss_threshold_s:g}")
+    if params:
         out += ["--device.taxi.dispatch-algorithm.params",
-                f"relLossThreshold:{scenario.matching.alpha - 1:g},"
-                f"absLossThreshold:{sd.abs_loss_threshold_s:g}"]
+                ",".join(f"{k}:{v}" for k, v in params.items())]
     return out
+
 
 
 def output_options(scenario: Scenario, run_dir: Path) -> tuple[list[Path], list[str]]:

@@ -185,14 +185,20 @@ def brake_gap_m(speed_mps: np.ndarray, decel_mps2: float, step_s: float) -> np.n
     return step_s * (steps * v - reduction * steps * (steps + 1) / 2)
 
 
-def taxi_additional_xml(capacity: int, pickup_s: float, dropoff_s: float) -> str:
-    """The taxi vehicle type: SUMO's taxi device, ``capacity`` seats, stop dwell times."""
+def taxi_additional_xml(capacity: int, pickup_s: float, dropoff_s: float,
+                        params: tuple[str, ...] | list[str] = ()) -> str:
+    """The taxi vehicle type: SUMO's taxi device, ``capacity`` seats, stop dwell times, and the
+    user's ``device.taxi.*`` parameters (``KEY=VALUE``, ``sumo.taxi_params``)."""
+    from xml.sax.saxutils import quoteattr
+
+    more = "".join(f"        <param key={quoteattr(k)} value={quoteattr(v)}/>\n"
+                   for k, _, v in (p.partition("=") for p in params))
     return f"""<additional>
     <vType id="{TAXI_TYPE}" vClass="taxi" personCapacity="{capacity}" color="yellow">
         <param key="has.taxi.device" value="true"/>
         <param key="device.taxi.pickUpDuration" value="{pickup_s}"/>
         <param key="device.taxi.dropOffDuration" value="{dropoff_s}"/>
-    </vType>
+{more}    </vType>
 </additional>
 """
 
@@ -408,11 +414,9 @@ def keep_to_component(paths: list[Path], component_net: Path, run_dir: Path) -> 
     return out
 
 
-def user_sumo_args(route_files: tuple[str, ...] | list[str],
-                   additional_files: tuple[str, ...] | list[str],
-                   extra_args: tuple[str, ...] | list[str],
-                   run_dir: Path | None = None) -> list[str]:
-    """The scenario's ``[sumo]`` section as command-line tokens for :func:`sumo_command`.
+def user_sumo_args(settings, run_dir: Path | None = None) -> list[str]:
+    """The scenario's ``[sumo]`` section (:class:`cosim.scenario.SumoSettings`: its route and
+    additional files and extra options) as command-line tokens for :func:`sumo_command`.
 
     Nothing is written outside ``run_dir``: an additional file with detectors, mean data or
     calibrators that write files is used through a copy in ``run_dir/sumo_inputs`` whose
@@ -420,8 +424,8 @@ def user_sumo_args(route_files: tuple[str, ...] | list[str],
     options in ``extra_args`` (``--summary-output x.xml`` → ``sumo_outputs/x.xml``). On a
     run that drives on part of the network, the files keep to it (:func:`keep_to_component`)."""
     out: list[str] = []
-    adds = [Path(p).resolve() for p in additional_files]
-    routes = [Path(p).resolve() for p in route_files]
+    adds = [Path(p).resolve() for p in settings.additional_files]
+    routes = [Path(p).resolve() for p in settings.route_files]
     component = run_dir / "network.net.xml" if run_dir is not None else None
     if run_dir is not None and component is not None and component.is_file():
         kept = keep_to_component([*adds, *routes], component, run_dir)
@@ -432,7 +436,7 @@ def user_sumo_args(route_files: tuple[str, ...] | list[str],
         adds = [_redirected_copy(p, run_dir) if _writes_outputs(p) else p for p in adds]
     if adds:
         out += ["--additional-files", ",".join(str(p) for p in adds)]
-    args = list(extra_args)
+    args = list(settings.extra_args)
     if run_dir is not None and args:
         options = sumo_options()
         i = 0

@@ -91,3 +91,60 @@ def test_replay_sumocfg_serves_the_run_s_requests(tmp_path, user_files):
               and ride.get("vehicle", "NULL").startswith("taxi")}
     assert len(requests) > 10 and served and served <= requests
     assert len(served) >= res.summary["completed"] // 2
+
+
+STANDS = """<additional>
+    <parkingArea id="stand1" lane="B1C1_0" startPos="50" endPos="150" roadsideCapacity="10"/>
+    <parkingArea id="stand2" lane="C2B2_0" startPos="50" endPos="150" roadsideCapacity="10"/>
+    <rerouter id="stands" edges="B1C1">
+        <interval begin="0" end="100000">
+            <parkingAreaReroute id="stand1"/>
+            <parkingAreaReroute id="stand2"/>
+        </interval>
+    </rerouter>
+</additional>
+"""
+
+
+@pytest.mark.parametrize("policy", ["shortest", "sumo-greedyClosest"])
+def test_taxistand_idling_and_greedy_closest(tmp_path, user_files, policy):
+    """fleet.idle = taxistand with the user's stands: idle taxis park at them (SUMO's stop
+    output says so), under our dispatch and under SUMO's greedyClosest."""
+    from cosim.run import run
+
+    d = user_files
+    stands = tmp_path / "stands.add.xml"
+    stands.write_text(STANDS)
+    scenario = load_scenario(EXAMPLES / "persons.toml", [
+        f"net={d / 'tiny.net.xml'}", f"demand.persons_file={EXAMPLES / 'persons.rou.xml'}",
+        f"policy={policy}", "fleet.idle=taxistand", f"sumo.additional_files={stands}",
+        "sumo.taxi_params=device.taxi.stands-rerouter=stands", "outputs.fcd=false",
+        "outputs.edgedata=false", "sumo.extra_args=--stop-output stops.xml"])
+    res = run(scenario, tmp_path / "runs")
+    assert res.status == "complete", res.summary.get("error")
+    assert 'key="device.taxi.stands-rerouter" value="stands"' in \
+        (res.run_dir / "taxi.add.xml").read_text()
+    parked = [s for s in ET.parse(res.run_dir / "sumo_outputs" / "stops.xml").getroot()
+              .iter("stopinfo") if s.get("parkingArea") in ("stand1", "stand2")]
+    assert {s.get("id") for s in parked} <= {f"taxi{i}" for i in range(scenario.fleet.size)}
+    assert parked and res.summary["completed"] > 10
+
+
+def test_dispatch_params_pass_through_and_are_refused_elsewhere():
+    from cosim.scenario import ScenarioError, scenario_to_dict
+    from cosim.schema import baseline_label
+    from cosim.sumo_outputs import dispatch_options
+
+    s = load_scenario(None, ["policy=sumo-greedyShared",
+                             "sumo.dispatch_params=routingMode:1,relLossThreshold:0.5"])
+    opts = dispatch_options(s)
+    params = opts[opts.index("--device.taxi.dispatch-algorithm.params") + 1].split(",")
+    # the user's routingMode passes; relLossThreshold comes from α (sumo_dispatch) and wins
+    assert params == ["routingMode:1", "relLossThreshold:0.2", "absLossThreshold:300"]
+    assert "params routingMode:1" in baseline_label(scenario_to_dict(s))
+    with pytest.raises(ScenarioError, match="sumo.dispatch_params"):
+        load_scenario(None, ["policy=shortest", "sumo.dispatch_params=routingMode:1"])
+    with pytest.raises(ScenarioError, match="fleet.idle = 'taxistand'"):
+        load_scenario(None, ["fleet.idle=taxistand"])
+    with pytest.raises(ScenarioError, match=r"sumo.taxi_params\[0\]"):
+        load_scenario(None, ["sumo.taxi_params=device.taxi.pickUpDuration=3"])
