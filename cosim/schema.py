@@ -9,8 +9,11 @@ from enum import StrEnum
 #: Scenario fields added after published runs were made, with the value those runs ran at (the
 #: field's default, tested equal to cosim.scenario's): the analysis fills them in, so an older run
 #: groups with newer runs at the default and apart from runs that set the field.
-ADDED_FIELD_DEFAULTS: dict[str, float | str] = {"demand.min_ride_m": 0.0,
-                                                "matching.order": "empty-first"}
+ADDED_FIELD_DEFAULTS: dict[str, float | str | tuple] = {
+    "demand.min_ride_m": 0.0, "matching.order": "empty-first",
+    # the [sumo] section: left out of scenario.toml and summary.json at its defaults
+    "sumo.route_files": (), "sumo.additional_files": (), "sumo.extra_args": (),
+    "sumo.dispatch_params": "", "sumo.taxi_params": ()}
 
 #: Columns each record must have (a subset of what cosim writes; extra columns are fine).
 COLUMNS = {

@@ -180,3 +180,20 @@ def test_compare_shows_the_paper_only_for_its_scenario(tmp_path):
     # the four runs of a user's comparison hash the same file contents
     ids = {s.run_id() for s in comparison_scenarios(mine).values()}
     assert len(ids) == 4
+
+
+def test_runs_with_and_without_user_files_are_never_one_group(tmp_path, world):
+    """A run with the user's route file and one without (whose summary has no [sumo] section
+    at all) are two rows, told apart by the route file (named with its digest)."""
+    plain = write_fake_run(tmp_path, world, "shortest", 1, duration_s=10800.0)
+    withbg = write_fake_run(tmp_path, world, "shortest", 2, duration_s=10800.0,
+                            sumo={"route_files": ["/data/bg.rou.xml"], "additional_files": [],
+                                  "extra_args": [], "dispatch_params": "", "taxi_params": []})
+    summary = json.loads((withbg / "summary.json").read_text())
+    summary["inputs"] = {"sumo.route_files": ["ab" * 32]}
+    (withbg / "summary.json").write_text(json.dumps(summary))
+    assert "sumo" not in json.loads((plain / "summary.json").read_text())["scenario"]
+    rows = build_table(require_runs(find_runs([tmp_path])))
+    assert sorted((r.seeds, r.variant) for r in rows) == [
+        ((1,), "sumo.route_files="), ((2,), "sumo.route_files=/data/bg.rou.xml #abababab")]
+    assert all(r.paper is None for r in rows if r.seeds == (2,))
