@@ -711,7 +711,7 @@ def validate(s: Scenario) -> Scenario:
                    u.dispatch_params.split(",")), "sumo.dispatch_params", u.dispatch_params,
                "key:value pairs separated by ',' (SUMO's dispatch-algorithm.params)")
     if u.extra_args:
-        from cosim.world import extra_args_problem
+        from cosim.sumo_options import extra_args_problem
 
         problem = extra_args_problem(list(u.extra_args))
         _check(problem is None, "sumo.extra_args", list(u.extra_args), str(problem))
