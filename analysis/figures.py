@@ -386,6 +386,10 @@ def simplified_edge_speeds(runs: Sequence[Run], network_dir=None, observed_csv=N
     interval of every run) are pooled into a vehicle-weighted mean speed; a simplified edge
     combines its links as length over travel time, Σ L / Σ (L / v), with L the link's
     ``data_length_m`` from ``edges.csv``, over the links that saw traffic."""
+    other = [r for r in runs if r.scenario.get("net")]
+    if other and network_dir is None:
+        raise RunError(f"the edge-speed figure compares with the observed Shenzhen speeds; run "
+                       f"{other[0].run_id} drove on its own network ({other[0].scenario['net']})")
     path = observed_csv_path(observed_csv)
     if not path.is_file():
         raise MissingInputError(f"{path} not found: the edge-speed figure needs the observed "
