@@ -68,7 +68,7 @@ class Policy(StrEnum):
 IDLE_ALGORITHMS = ("randomCircling", "stop", "taxistand")
 #: device.taxi parameters the co-simulation writes itself (refused in sumo.taxi_params)
 OWNED_TAXI_PARAMS = ("has.taxi.device", "device.taxi.pickUpDuration",
-                     "device.taxi.dropOffDuration")
+                     "device.taxi.dropOffDuration", "device.taxi.group")
 
 #: the policies whose rides are planned by :class:`planner.RoutePlanner`
 PLANNING_POLICIES = frozenset({Policy.PROPOSED, Policy.PROPOSED_AWARE})
@@ -698,7 +698,8 @@ def validate(s: Scenario) -> Scenario:
         _check(bool(eq) and key.startswith("device.taxi.") and key not in OWNED_TAXI_PARAMS
                and value != "" and '"' not in item and "<" not in item,
                f"sumo.taxi_params[{i}]", item, "device.taxi.KEY=VALUE, a parameter of SUMO's "
-               f"taxi device other than {', '.join(OWNED_TAXI_PARAMS[1:])} (fleet.*)")
+               f"taxi device other than {', '.join(OWNED_TAXI_PARAMS[1:])} (the durations "
+               "are fleet.*; the fleet is one group, the person file's)")
     if f.idle == "taxistand":
         _check(any(p.startswith("device.taxi.stands-rerouter=") for p in u.taxi_params)
                and bool(u.additional_files), "fleet.idle", f.idle, "taxistand with sumo."
