@@ -345,7 +345,9 @@ def user_sumo_args(settings, run_dir: Path | None = None) -> list[str]:
         while i < len(args):
             name, eq, value = args[i].lstrip("-").partition("=")
             opt = options.get(name)
-            if opt is not None and opt.type == "FILE" and opt.section in ("output", "report"):
+            if opt is not None and opt.type == "FILE" and (
+                    opt.section in ("output", "report") or opt.name.endswith("output")
+                    or opt.name.startswith("save-state")):
                 (run_dir / USER_OUTPUTS_DIR).mkdir(exist_ok=True)
                 if eq:
                     args[i] = f"--{opt.name}={run_dir / USER_OUTPUTS_DIR / Path(value).name}"

@@ -148,3 +148,15 @@ def test_dispatch_params_pass_through_and_are_refused_elsewhere():
         load_scenario(None, ["fleet.idle=taxistand"])
     with pytest.raises(ScenarioError, match=r"sumo.taxi_params\[0\]"):
         load_scenario(None, ["sumo.taxi_params=device.taxi.pickUpDuration=3"])
+
+
+def test_output_options_of_extra_args_land_in_the_run_folder(tmp_path):
+    from cosim.scenario import SumoSettings
+    from cosim.world import user_sumo_args
+
+    args = user_sumo_args(SumoSettings(extra_args=(
+        "--device.taxi.idle-algorithm.output", "../idle.xml", "--log=/elsewhere/log.txt",
+        "--weight-files", "w.xml", "--no-warnings")), tmp_path)
+    out = tmp_path / "sumo_outputs"
+    assert args == ["--device.taxi.idle-algorithm.output", str(out / "idle.xml"),
+                    f"--log={out / 'log.txt'}", "--weight-files", "w.xml", "--no-warnings"]
