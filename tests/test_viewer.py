@@ -390,3 +390,72 @@ def test_view_of_a_run_on_its_own_network(grid_run, grid_net, tmp_path):
     with pytest.raises(RunError, match="has changed since run .* not the run's network"):
         build_view([copy], tmp_path / "v2.html")
     assert main(["view", str(copy), "--out", str(tmp_path / "v2.html")]) == 2
+
+
+#: the page's script on a stub DOM (Node, no browser): a canvas context that records the points
+#: drawn with moveTo/lineTo, and every element the script reads
+NODE_HARNESS = r"""
+const fs = require("fs");
+const [page] = process.argv.slice(2);
+const text = fs.readFileSync(page, "utf8");
+const data = text.slice(text.indexOf(">", text.indexOf('id="viewer-data"')) + 1,
+                        text.indexOf("</script>", text.indexOf('id="viewer-data"')));
+const scriptStart = text.indexOf("<script>", text.indexOf('id="viewer-data"')) + 8;
+const script = text.slice(scriptStart, text.indexOf("</script>", scriptStart));
+const lines = [];
+function ctx() {
+  return new Proxy({}, {get: (t, k) => k === "moveTo" || k === "lineTo"
+    ? (x, y) => lines.push([x, y]) : k === "measureText" ? () => ({width: 10})
+    : k in t ? t[k] : () => {}, set: (t, k, v) => { t[k] = v; return true; }});
+}
+function element(id) {
+  return {id, textContent: id === "viewer-data" ? data : "", innerHTML: "", value: "", max: "0",
+          length: 1, dataset: {chart: "taxis", title: id}, clientWidth: 800, clientHeight: 600,
+          width: 0, height: 0, add() {}, addEventListener() {}, getContext: () => ctx(),
+          getBoundingClientRect: () => ({left: 0, top: 0})};
+}
+const els = {};
+global.document = {getElementById: (id) => (els[id] = els[id] || element(id)),
+                   querySelectorAll: () => [], body: {dataset: {}}};
+global.window = {devicePixelRatio: 1, addEventListener() {}};
+global.Option = function (a, b) { this.text = a; this.value = b; };
+eval(script);
+const v = window.viewer;
+v.setFrame(1);
+console.log(JSON.stringify({clock: els.clock.textContent, taxis: v.state.taxis_drawn,
+                            points: lines.length, first: lines.slice(0, 4),
+                            mid: v.edgeMid(0),
+                            shape0: v.data.network.shape ? v.toScreen(v.data.network.shape[0][0],
+                                                                    v.data.network.shape[0][1]) : null,
+                            junction0: v.toScreen(v.data.network.jx[v.data.network.ef[0]],
+                                                  v.data.network.jy[v.data.network.ef[0]])}));
+"""
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="no node to run the page's script")
+def test_page_script_draws_shapes_and_the_run_clock_without_a_browser(grid_run, tmp_path):
+    """The page's own script, run by Node on a stub DOM: it draws every point of SUMO's edge
+    shapes (not two per edge), puts edge 0's riders at the shape's middle and shows SUMO's
+    clock for a run whose requests carry no time of day."""
+    run_dir, tables = grid_run
+    html = build_view([run_dir], tmp_path / "view.html")
+    harness = tmp_path / "harness.js"
+    harness.write_text(NODE_HARNESS)
+    out = json.loads(subprocess.run(["node", str(harness), str(html)], check=True,
+                                    capture_output=True, text=True).stdout)
+    net = page_data(html)["network"]
+    shape_points = sum(len(s) // 2 for s in net["shape"])
+    assert out["points"] >= shape_points
+    # the network's first stroke starts where SUMO's shape of edge 0 starts (lanes beside the
+    # junction centres), not at its junction
+    assert out["first"][0] == pytest.approx(out["shape0"]) and \
+        out["first"][0] != pytest.approx(out["junction0"])
+    assert out["mid"] == [net["mx"][0], net["my"][0]]
+    assert out["clock"].startswith("t = ") and "SUMO time" in out["clock"]
+    assert out["taxis"] == 4
+    # the same run on its tables (no shapes): straight edges, two points each
+    flat = build_view([run_dir], tmp_path / "flat.html", tables)
+    out = json.loads(subprocess.run(["node", str(harness), str(flat)], check=True,
+                                    capture_output=True, text=True).stdout)
+    assert "shape" not in page_data(flat)["network"]
+    assert out["first"][0] == pytest.approx(out["junction0"])
