@@ -459,3 +459,17 @@ def test_page_script_draws_shapes_and_the_run_clock_without_a_browser(grid_run, 
                                     capture_output=True, text=True).stdout)
     assert "shape" not in page_data(flat)["network"]
     assert out["first"][0] == pytest.approx(out["junction0"])
+
+
+def test_viewer_of_a_run_on_its_own_network_in_chromium(browser, grid_run, tmp_path):
+    """The page of a run on a non-Shenzhen net, with no network tables given: it opens without
+    an error, draws the taxis and shows SUMO's clock."""
+    from selenium.webdriver.common.by import By
+
+    run_dir, _ = grid_run
+    html = build_view([run_dir], tmp_path / "own.html")
+    open_page(browser, html)
+    times = page_data(html)["runs"][0]["positions"]["t"]
+    browser.execute_script("viewer.setFrame(arguments[0])", len(times) - 1)
+    assert state(browser)["taxis_drawn"] == 4
+    assert "SUMO time" in browser.find_element(By.ID, "clock").text
