@@ -308,6 +308,20 @@ class Scenario:
         if noshare or self.matching.order is MatchOrder.EMPTY_FIRST:
             del matching["order"]
 
+    def _inputs_by_content(self, d: dict) -> None:
+        """Input files by their digests (under ``inputs``) instead of their paths, and the
+        ``[sumo]`` fields at their defaults left out (a field added later keeps the ids)."""
+        digests = input_digests(self)
+        for name in digests:
+            section, _, key = name.rpartition(".")
+            (d[section] if section else d)[key] = None  # the path: by content, below
+        if digests:
+            d["inputs"] = digests
+        if "sumo" in d:
+            base = {k: list(v) if isinstance(v, tuple) else v
+                    for k, v in dataclasses.asdict(SumoSettings()).items()}
+            d["sumo"] = {k: v for k, v in d["sumo"].items() if v != base[k]}
+
     def run_id(self) -> str:
         """Short stable hash of the resolved scenario. The settings of a world the run does not
         use are left out of it, and so is ``world`` itself when it is ``sumo``: runs of the SUMO
@@ -324,7 +338,7 @@ class Scenario:
         files are written) and ``routing`` (how distances are stored, not what they are) are
         left out; ``trips_columns`` unless a trip CSV is replayed,
         ``demand.persons_file`` and ``demand.min_ride_m`` when unset, and ``sumo_dispatch``
-        except for ``sumo-*``, ``sumo`` when it names no file and no option.
+        except for ``sumo-*``, and the ``sumo`` fields at their defaults.
 
         Input files (:data:`~cosim.schema.INPUT_FILE_FIELDS`: the network, the trip CSV, the
         person file, route and additional files) enter by what they contain, not by their path
@@ -332,12 +346,7 @@ class Scenario:
         id. A scenario that names no input file (the Shenzhen default: its network is the
         build of ``make net``, which the model version covers) keeps the id it always had."""
         d = scenario_to_dict(self)
-        digests = input_digests(self)
-        if digests:
-            for name in digests:
-                section, _, key = name.rpartition(".")
-                (d[section] if section else d)[key] = None  # the path: by content below
-            d["inputs"] = digests
+        self._inputs_by_content(d)
         del d["record_positions_s"]
         del d["outputs"]
         del d["routing"]
