@@ -793,7 +793,9 @@ class SumoMesoWorld(SumoWorld):
         veh = self._ts.vehicle
         try:
             for i, stop in enumerate(stops):
-                veh.insertStop(taxi_id, i, stop.lane.rsplit("_", 1)[0], stop.endPos, 0,
+                # on its own lane: lane 0 of an edge with a sidewalk is no taxi's
+                edge, _, lane = stop.lane.rpartition("_")
+                veh.insertStop(taxi_id, i, edge, stop.endPos, int(lane or 0),
                                stop.duration, stop.stopFlags, stop.startPos)
                 veh.setStopParameter(taxi_id, i, "actType", stop.actType)
         except self._ts.TraCIException as exc:

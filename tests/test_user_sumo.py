@@ -160,3 +160,22 @@ def test_output_options_of_extra_args_land_in_the_run_folder(tmp_path):
     out = tmp_path / "sumo_outputs"
     assert args == ["--device.taxi.idle-algorithm.output", str(out / "idle.xml"),
                     f"--log={out / 'log.txt'}", "--weight-files", "w.xml", "--no-warnings"]
+
+
+def test_meso_on_a_network_with_sidewalks(tmp_path):
+    """A network with sidewalks (lane 0 of every road is pedestrians' only): meso puts a taxi's
+    stops back on their own lane after a route change (on lane 0 SUMO refused them and the
+    taxi vanished at t = 109 s)."""
+    from cosim.run import run
+
+    net = tmp_path / "side.net.xml"
+    subprocess.run([sumo_binary("netconvert"), "--node-files", str(EXAMPLES / "tiny.nod.xml"),
+                    "--edge-files", str(EXAMPLES / "tiny.edg.xml"), "--proj.utm", "true",
+                    "--sidewalks.guess", "true", "--output-file", str(net)], check=True,
+                   env=sumo_env(), capture_output=True)
+    scenario = load_scenario(EXAMPLES / "persons.toml", [
+        f"net={net}", f"demand.persons_file={EXAMPLES / 'persons.rou.xml'}",
+        "world=sumo-meso", "outputs.fcd=false", "outputs.edgedata=false"])
+    res = run(scenario, tmp_path / "runs")
+    assert res.status == "complete", res.summary.get("error")
+    assert res.summary["completed"] > 10
