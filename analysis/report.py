@@ -13,8 +13,9 @@ import datetime as dt
 import importlib.metadata
 import logging
 import platform
-from html import escape
 from pathlib import Path
+
+from markupsafe import Markup
 
 from analysis.figures import all_figures
 from analysis.mfdcompare import compare_modes, format_comparison
@@ -74,19 +75,30 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def _runs_table(runs: list[Run]) -> str:
-    head = ["run", "policy", "fleet", "seed", "mode", "status", "requests", "completed",
+RUN_HEAD = ["run", "policy", "fleet", "seed", "mode", "status", "requests", "completed",
             "simulated h", "wall s"]
-    out = ["<table><thead><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr></thead><tbody>"]
+
+
+def _run_rows(runs: list[Run]) -> list[list[str]]:
+    """The cells of the report's table of runs (escaped by the template)."""
+    rows = []
     for r in runs:
         wall = r.timing.get("wall_time_s")
-        cells = [r.run_id, r.policy, r.fleet, r.seed, r.mode, r.status,
-                 r.summary.get("requests", ""), r.summary.get("completed", ""),
-                 f"{float(r.summary.get('simulated_s', r.duration_s)) / 3600:.2f}",
-                 f"{wall:.0f}" if isinstance(wall, int | float) else "–"]
-        out.append("<tr>" + "".join(f"<td>{escape(str(c))}</td>" for c in cells) + "</tr>")
-    out.append("</tbody></table>")
-    return "\n".join(out)
+        rows.append([str(c) for c in (
+            r.run_id, r.policy, r.fleet, r.seed, r.mode, r.status,
+            r.summary.get("requests", ""), r.summary.get("completed", ""),
+            f"{float(r.summary.get('simulated_s', r.duration_s)) / 3600:.2f}",
+            f"{wall:.0f}" if isinstance(wall, int | float) else "–")])
+    return rows
+
+
+def _template():
+    """The report's page (``analysis/report_assets/index.html.j2``), every value escaped."""
+    import jinja2
+
+    env = jinja2.Environment(loader=jinja2.PackageLoader("analysis", "report_assets"),
+                             autoescape=True, keep_trailing_newline=True)
+    return env.get_template("index.html.j2")
 
 
 def build_report(runs_dir: str | Path = DEFAULT_RUNS, out_dir: str | Path | None = None,
@@ -111,46 +123,25 @@ def build_report(runs_dir: str | Path = DEFAULT_RUNS, out_dir: str | Path | None
         cmp_text = format_comparison(compare_modes(list(everything)), "text")
     except RunError as exc:
         cmp_text = str(exc)
-    versions = package_versions()
-    varying = varying_fields(runs)
-    html = [
-        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-        "<title>Ride-pooling co-simulation: report</title>", f"<style>{CSS}</style></head><body>",
-        "<h1>Ride-pooling co-simulation: latest comparison</h1>",
-        f"<p>Generated {escape(dt.datetime.now().isoformat(timespec='seconds'))} from "
-        f"<code>{escape(str(runs_dir))}</code>: {len(runs)} run(s) whose scenarios differ "
-        f"only in {escape(', '.join(COMPARISON_FIELDS))} (of {len(everything)} usable run(s) "
-        "in the folder).</p>",
-        "<h2>Runs</h2>", _runs_table(runs),
-    ]
-    if run_set.skipped:
-        html.append("<p>Left out:</p><ul>" + "".join(
-            f"<li><code>{escape(p.name)}</code>: {escape(why)}</li>" for p, why in run_set.skipped)
-            + "</ul>")
-    html += ["<h2>Table I: ours beside the paper's</h2>", format_table(rows, "html", notes),
-             '<p>Also as <a href="table.csv">table.csv</a> and <a href="table.md">table.md</a>.'
-             "</p>", "<h2>Figures</h2>"]
+    figs = []
     for key, result in figures.items():
         if isinstance(result, str):
-            html.append(f'<p class="missing">Figure <b>{escape(key)}</b> not drawn: '
-                        f"{escape(result)}</p>")
+            figs.append({"key": key, "missing": result})
             continue
         png, svg = (p.relative_to(out).as_posix() for p in result)
-        html.append(f'<figure><img src="{escape(png)}" alt="{escape(key)}">'
-                    f"<figcaption>{escape(CAPTIONS.get(key, key))} "
-                    f'(<a href="{escape(svg)}">SVG</a>)</figcaption></figure>')
-    html += ["<h2>measured vs mfd travel times</h2>", f"<pre>{escape(cmp_text)}</pre>",
-             "<h2>Scenario</h2>",
-             "<p>Fields that differ between these runs: "
-             f"{escape(', '.join(varying) or 'none')}. The resolved scenario of "
-             f"<code>{escape(runs[0].run_id)}</code>:</p>"]
+        figs.append({"key": key, "png": png, "svg": svg, "caption": CAPTIONS.get(key, key)})
     toml = runs[0].path / "scenario.toml"
-    html.append(f"<pre>{escape(toml.read_text(encoding='utf-8'))}</pre>" if toml.is_file()
-                else f'<p class="missing">{escape(str(toml))} not found</p>')
-    html += ["<h2>Software</h2><table><tbody>"]
-    html += [f"<tr><td>{escape(k)}</td><td>{escape(v)}</td></tr>" for k, v in versions.items()]
-    html += ["</tbody></table>", "</body></html>"]
+    page = _template().render(
+        css=Markup(CSS), generated=dt.datetime.now().isoformat(timespec="seconds"),
+        runs_dir=str(runs_dir), runs=runs, usable=len(everything),
+        comparison_fields=COMPARISON_FIELDS, run_head=RUN_HEAD, run_rows=_run_rows(runs),
+        skipped=[(p.name, why) for p, why in run_set.skipped],
+        # format_table escapes its own cells
+        table_html=Markup(format_table(rows, "html", notes)), figures=figs,
+        comparison_text=cmp_text, varying=varying_fields(runs), first_run=runs[0].run_id,
+        scenario_toml=toml.read_text(encoding="utf-8") if toml.is_file() else None,
+        scenario_path=str(toml), versions=package_versions())
     index = out / "index.html"
-    index.write_text("\n".join(html) + "\n", encoding="utf-8")
+    index.write_text(page, encoding="utf-8")
     log.info("wrote %s", index)
     return index

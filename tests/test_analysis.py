@@ -296,6 +296,20 @@ def test_report_is_offline_html(tmp_path, world):
     assert (index.parent / "table.csv").is_file() and "4 run(s)" in html
 
 
+def test_report_escapes_what_it_shows(tmp_path, world):
+    """A left-out run's reason and the scenario text go through the template escaped."""
+    runs = tmp_path / "runs"
+    write_fake_comparison(runs, world, seeds=(1,))
+    bad = runs / "zz-bad"
+    bad.mkdir()
+    (bad / "summary.json").write_text('{"status": "<b>odd</b>"}')
+    index = build_report(runs, tmp_path / "report", world.network_dir, world.demand_dir,
+                         world.observed_csv)
+    html = index.read_text()
+    assert "<b>odd</b>" not in html and "&lt;b&gt;odd&lt;/b&gt;" in html
+    assert "<code>zz-bad</code>" in html and html.count("<table") >= 3
+
+
 def test_report_cli_without_runs(tmp_path, capsys):
     (tmp_path / "runs").mkdir()
     assert main(["report", "--runs", str(tmp_path / "runs")]) == 2
