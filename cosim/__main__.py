@@ -207,11 +207,34 @@ def _run(args, scenario, out) -> int:
         print(f"answer rate {s['answer_rate_pct']:.1f} %  avg wait {s['avg_wait_s']:.1f} s  "
               f"shared orders {s['shared_orders']}  shared {s['shared_km']:.1f} km  "
               f"empty {s['empty_km']:.1f} km  ({s['requests']} requests)")
+    for line in _tripinfo_lines(result):
+        print(line, file=sys.stderr if line.startswith("warning") else sys.stdout)
     if result.status == RunStatus.FAILED:
         lines = [ln for ln in str(s.get("error", "")).splitlines() if ln.strip()]
         print(f"error: the run failed: {lines[-1].strip() if lines else 'no detail'} "
               f"(traceback in {result.run_dir / 'summary.json'})", file=sys.stderr)
     return 0 if result.status == RunStatus.COMPLETE else 1
+
+
+def _tripinfo_lines(result) -> list[str]:
+    """SUMO's tripinfo read back against our records (world sumo, a complete run with
+    tripinfo.xml): one line, or a warning line per disagreement."""
+    from cosim.sumo_outputs import TRIPINFO, tripinfo_cross_check
+
+    scenario = result.summary.get("scenario", {})
+    if result.status != RunStatus.COMPLETE or scenario.get("world", "sumo") != "sumo" \
+            or not (result.run_dir / TRIPINFO).is_file():
+        return []
+    try:
+        problems = tripinfo_cross_check(result.run_dir)
+    except (OSError, ValueError, KeyError) as exc:
+        return [f"warning: tripinfo cross-check not made: {exc}"]
+    if not problems:
+        return ["tripinfo cross-check: SUMO's odometers, occupied distances and customers "
+                "agree with ours"]
+    return [f"warning: tripinfo cross-check: {p}" for p in problems[:5]] + (
+        [f"warning: tripinfo cross-check: {len(problems) - 5} more"] if len(problems) > 5
+        else [])
 
 
 def _input_notes(summary: dict) -> list[str]:

@@ -223,6 +223,36 @@ def read_tripinfo_taxis(path: Path) -> dict[str, dict[str, float]]:
     return out
 
 
+def tripinfo_cross_check(run_dir: Path, tolerance_m: float = 0.5) -> list[str]:
+    """SUMO's ``tripinfo.xml`` read back against our records of a finished run: every taxi in
+    both, its routeLength = our odometer (``taxi_distance.csv`` km_total) and its
+    occupiedDistance = our one- plus two-aboard distance within ``tolerance_m``, its customers
+    adding up to our completed rides. One line per disagreement (none: they agree)."""
+    import pandas as pd
+
+    taxis = read_tripinfo_taxis(run_dir / TRIPINFO)
+    ours = pd.read_csv(run_dir / "taxi_distance.csv").set_index("taxi")
+    out = []
+    if sorted(taxis) != sorted(ours.index.astype(str)):
+        out.append(f"taxis: tripinfo has {len(taxis)}, taxi_distance.csv {len(ours)}")
+    for taxi, t in taxis.items():
+        if taxi not in ours.index:
+            continue
+        row = ours.loc[taxi]
+        occupied = 1000 * (row.km_one_aboard + row.km_two_aboard)
+        for what, sumo, mine in (("routeLength", t["route_length_m"], 1000 * row.km_total),
+                                 ("occupiedDistance", t["occupiedDistance"], occupied)):
+            if abs(sumo - mine) > tolerance_m:
+                out.append(f"{taxi}: tripinfo {what} {sumo:.1f} m, ours {mine:.1f} m")
+                break
+    requests = pd.read_csv(run_dir / "requests.csv", usecols=["status"])
+    done = int((requests.status == "completed").sum())
+    customers = int(sum(t["customers"] for t in taxis.values()))
+    if customers != done:
+        out.append(f"customers: tripinfo {customers}, our completed rides {done}")
+    return out
+
+
 def speeds_agreement(edge_speeds_csv: Path, edgedata_xml: Path) -> dict[str, float]:
     """How ``edge_speeds.csv`` and ``edgedata.xml`` agree on the (interval, edge) pairs both
     have: their count, those only one has, the median and 90th percentile of the relative

@@ -91,6 +91,18 @@ def test_replay_sumocfg_serves_the_run_s_requests(tmp_path, user_files):
               and ride.get("vehicle", "NULL").startswith("taxi")}
     assert len(requests) > 10 and served and served <= requests
     assert len(served) >= res.summary["completed"] // 2
+    # SUMO's tripinfo read back against our records: they agree, and a record off by 2 m is told
+    import pandas as pd
+
+    from cosim.sumo_outputs import tripinfo_cross_check
+
+    assert tripinfo_cross_check(res.run_dir) == []
+    dist = pd.read_csv(res.run_dir / "taxi_distance.csv")
+    dist.loc[1, "km_total"] += 0.002
+    dist.to_csv(res.run_dir / "taxi_distance.csv", index=False)
+    assert tripinfo_cross_check(res.run_dir) == [
+        f"{dist.taxi[1]}: tripinfo routeLength {1000 * (dist.km_total[1] - 0.002):.1f} m, ours "
+        f"{1000 * dist.km_total[1]:.1f} m"]
 
 
 STANDS = """<additional>
