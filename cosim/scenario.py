@@ -444,10 +444,13 @@ def xml_file_problem(path: str) -> str | None:
     key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
     if key not in _XML_CHECKED:
         try:
+            problem = None
             with (gzip.open(p, "rb") if p.suffix == ".gz" else open(p, "rb")) as fh:
-                for _ in ET.iterparse(fh):
-                    pass
-            _XML_CHECKED[key] = None
+                for _, el in ET.iterparse(fh):
+                    if el.tag == "vType" and el.get("id") == "taxi":  # cosim.world.TAXI_TYPE
+                        problem = ("it defines a vType 'taxi', the name of the co-simulation's "
+                                   "taxi type: rename it")
+            _XML_CHECKED[key] = problem
         except ET.ParseError as exc:
             _XML_CHECKED[key] = f"not well-formed XML: {exc}"
         except (OSError, EOFError) as exc:

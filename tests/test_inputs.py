@@ -107,7 +107,10 @@ def test_unreadable_route_file_is_one_error(tmp_path):
     persons.write_text(PERSONS)
     bad = tmp_path / "bad.rou.xml"
     bad.write_text("<routes><vehicle id='v'></routes>\n")
-    for path, why in ((bad, "not well-formed"), (tmp_path / "none.rou.xml", "not found")):
+    taken = tmp_path / "taken.rou.xml"
+    taken.write_text('<routes><vType id="taxi"/></routes>\n')
+    for path, why in ((bad, "not well-formed"), (tmp_path / "none.rou.xml", "not found"),
+                      (taken, "defines a vType 'taxi'")):
         extra = f'[sumo]\nroute_files = ["{path}"]\n'
         with pytest.raises(ScenarioError, match=rf"sumo.route_files\[0\].*{why}"):
             load_scenario(_scenario_file(tmp_path, persons, extra))

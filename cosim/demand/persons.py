@@ -32,6 +32,7 @@ from cosim.demand.config import DemandError
 from cosim.demand.requests import VEHICLE_SUPPORT_TAGS, VEHICLE_TAGS, PersonFile
 from sumo_net.network import Network
 
+TAXI_TYPE = "taxi"  #: cosim.world.TAXI_TYPE (no world imported here)
 STOP_TAGS = ("busStop", "trainStop", "containerStop", "chargingStation", "parkingArea")
 STOP_PREFIX = "busStop:"
 WALKS_CSV = "walks.csv"
@@ -78,12 +79,17 @@ def check_groups(persons: PersonFile, path: Path) -> str:
 
 
 def move_to_taxi_edges(table: pd.DataFrame, net: Network, net_path: Path | None,
-                       max_walk_m: float, run_dir: Path | None) -> tuple[pd.DataFrame, dict]:
+                       max_walk_m: float, run_dir: Path | None,
+                       window_s: float = float("inf")) -> tuple[pd.DataFrame, dict]:
     """Ends on edges the run's taxis cannot use moved to the nearest one they can (within
     ``max_walk_m``), as SUMO walks such persons there; returns the table (unreachable persons
-    left out) and the report: moved, walk metres (mean, max), dropped by reason."""
+    left out) and the report: moved, walk metres (mean, max), dropped by reason. Persons
+    departing outside [0, ``window_s``) are left as they are (the replay drops them by time)."""
     index = net.edge_index
-    off = {col: ~table[col].str.strip().isin(index.keys()).to_numpy() for col in ("from", "to")}
+    depart = pd.to_numeric(table["depart"], errors="coerce").to_numpy()
+    inside = (depart >= 0) & (depart < window_s)
+    off = {col: ~table[col].str.strip().isin(index.keys()).to_numpy() & inside
+           for col in ("from", "to")}
     report: dict = {"moved_to_taxi_edge": 0, "dropped": {}}
     if not (off["from"].any() or off["to"].any()) or net_path is None:
         return table, report
@@ -161,6 +167,11 @@ def write_vehicle_routes(path: Path, run_dir: Path) -> Path:
     """The vehicles of a person file (with the vTypes and routes beside them) as a route file
     of the run."""
     root = ET.parse(path).getroot()
+    taken = [el.get("id") for el in root if el.tag == "vType" and el.get("id") == TAXI_TYPE]
+    if taken:
+        raise DemandError(f"person file {path} defines a vType {TAXI_TYPE!r}, the name of the "
+                          "co-simulation's taxi type: rename it (its vehicles are loaded as "
+                          "background traffic)")
     out = ET.Element("routes")
     for el in root:
         if el.tag in (*VEHICLE_TAGS, *VEHICLE_SUPPORT_TAGS):

@@ -194,7 +194,8 @@ def _replayed(scenario: Scenario, net: Network, req_rng, dscen, net_path: Path |
     table = resolve_stops(persons, scenario.sumo.additional_files, path)
     # the geometry of the user's whole network: the run may drive on a part of it only
     whole = Path(scenario.net) if scenario.net else net_path
-    table, moved = move_to_taxi_edges(table, net, whole, d.max_snap_m, run_dir)
+    table, moved = move_to_taxi_edges(table, net, whole, d.max_snap_m, run_dir,
+                                      scenario.duration_s)
     if table.empty:
         raise DemandError(f"no person of {path} has both ends within max_snap_m = "
                           f"{d.max_snap_m:g} m of an edge a taxi can use ({moved['dropped']})")
