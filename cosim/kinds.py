@@ -23,6 +23,7 @@ class Policy(StrEnum):
     SUMO_GREEDY = "sumo-greedy"
     SUMO_GREEDY_SHARED = "sumo-greedyShared"
     SUMO_ROUTE_EXTENSION = "sumo-routeExtension"
+    SUMO_GREEDY_CLOSEST = "sumo-greedyClosest"
 
     @property
     def sumo_dispatch(self) -> str | None:

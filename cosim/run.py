@@ -42,6 +42,7 @@ from cosim.routing import RoadGraph
 from cosim.scenario import (
     PROJECT_ROOT,
     Scenario,
+    input_record,
     scenario_to_dict,
     scenario_to_toml,
     sumo_dispatch,
@@ -390,7 +391,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
 
     t_setup = time.perf_counter()
     header = {"status": RunStatus.RUNNING, "model_version": MODEL_VERSION,
-              "scenario": scenario_to_dict(scenario)}
+              "scenario": scenario_to_dict(scenario), **input_record(scenario)}
     controller = None
     component = None
     try:
@@ -453,7 +454,8 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
               # the part of the loop spent inside the world's steps (SUMO or the paper world)
               "world_step_time_s": getattr(controller.world, "step_wall_s", None)}
     extra = {"failed_checks": failed, "error": error,
-             "network": component.to_dict() if component is not None else None}
+             "network": component.to_dict() if component is not None else None,
+             **input_record(scenario)}
     if demand.replay is not None:
         extra["replay"] = demand.replay
     try:

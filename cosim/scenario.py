@@ -17,7 +17,9 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import re
+import shlex
 import tomllib
 import types
 import typing
@@ -37,6 +39,7 @@ from cosim.kinds import (  # noqa: F401  (re-exported: the scenario's names)
     WorldKind,
     sumo_dispatch,
 )
+from cosim.schema import INPUT_FILE_FIELDS
 from sumo_net.shortest import PathSettings
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -50,6 +53,13 @@ class ScenarioError(ValueError):
     """A scenario field has a value that is not allowed."""
 
 
+#: what idle taxis do (SUMO's --device.taxi.idle-algorithm)
+IDLE_ALGORITHMS = ("randomCircling", "stop", "taxistand")
+#: device.taxi parameters the co-simulation writes itself (refused in sumo.taxi_params)
+OWNED_TAXI_PARAMS = ("has.taxi.device", "device.taxi.pickUpDuration",
+                     "device.taxi.dropOffDuration", "device.taxi.group")
+
+#: ``[planner]`` fields only ``proposed-aware`` reads (left out of other policies' run ids)
 AWARE_FIELDS = ("detour_price_per_km", "aware_attraction", "replan_interval_s")
 #: ``[planner]`` match-model fields and their defaults, left out of run ids at the default
 MATCH_MODEL_DEFAULTS = {"competition": "paper", "competition_spread_s": 60.0,
@@ -98,6 +108,26 @@ class SumoDispatchSettings:
     #: greedyShared: largest time loss in s a shared ride may cost either rider (SUMO: 300);
     #: the relative loss is α − 1 (the nearest SUMO has to our distance budget α)
     abs_loss_threshold_s: float = 300.0
+
+
+@dataclass(frozen=True)
+class SumoSettings:
+    """The rest of a SUMO user's scenario (the SUMO worlds only): their own route and
+    additional files and SUMO options, passed to SUMO beside what the co-simulation writes."""
+
+    #: background vehicles, flows and routes (SUMO's ``--route-files``), loaded as they are
+    route_files: tuple[str, ...] = ()
+    #: stops, taxi stands, detectors, calibrators (SUMO's ``--additional-files``)
+    additional_files: tuple[str, ...] = ()
+    #: SUMO options passed through, e.g. ``["--lateral-resolution", "0.8"]``; the options the
+    #: co-simulation sets itself are refused (:data:`cosim.world.OWNED_OPTIONS`)
+    extra_args: tuple[str, ...] = ()
+    #: ``sumo-*`` baselines: SUMO's ``--device.taxi.dispatch-algorithm.params``
+    #: (``"key:value,key:value"``), merged with the ones set from sumo_dispatch (these win)
+    dispatch_params: str = ""
+    #: the taxis' ``device.taxi.*`` parameters (``["device.taxi.stands-rerouter=stands"]``),
+    #: written into their vType beside the ones the co-simulation sets
+    taxi_params: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -219,6 +249,7 @@ class Scenario:
     trips_columns: TripColumns = field(default_factory=TripColumns)
     outputs: OutputSettings = field(default_factory=OutputSettings)
     sumo_dispatch: SumoDispatchSettings = field(default_factory=SumoDispatchSettings)
+    sumo: SumoSettings = field(default_factory=SumoSettings)
     #: distance tables: all-pairs matrices, or above ``on_demand_above_edges`` edges rows on
     #: demand in an LRU cache of ``cache_mb`` per table (same results; sumo_net/shortest.py)
     routing: PathSettings = field(default_factory=PathSettings)
@@ -251,6 +282,20 @@ class Scenario:
         if noshare or self.matching.partial_radius is PartialRadius.NONE:
             del matching["partial_radius"]
 
+    def _inputs_by_content(self, d: dict) -> None:
+        """Input files by their digests (under ``inputs``) instead of their paths, and the
+        ``[sumo]`` fields at their defaults left out (a field added later keeps the ids)."""
+        digests = input_digests(self)
+        for name in digests:
+            section, _, key = name.rpartition(".")
+            (d[section] if section else d)[key] = None  # the path: by content, below
+        if digests:
+            d["inputs"] = digests
+        if "sumo" in d:
+            base = {k: list(v) if isinstance(v, tuple) else v
+                    for k, v in dataclasses.asdict(SumoSettings()).items()}
+            d["sumo"] = {k: v for k, v in d["sumo"].items() if v != base[k]}
+
     def run_id(self) -> str:
         """Short stable hash of the resolved scenario. The settings of a world the run does not
         use are left out of it, and so is ``world`` itself when it is ``sumo``: runs of the SUMO
@@ -269,8 +314,15 @@ class Scenario:
         files are written) and ``routing`` (how distances are stored, not what they are) are
         left out; ``trips_columns`` unless a trip CSV is replayed,
         ``demand.persons_file`` and ``demand.min_ride_m`` when unset, and ``sumo_dispatch``
-        except for ``sumo-*``."""
+        except for ``sumo-*``, and the ``sumo`` fields at their defaults.
+
+        Input files (:data:`~cosim.schema.INPUT_FILE_FIELDS`: the network, the trip CSV, the
+        person file, route and additional files) enter by what they contain, not by their path
+        (:func:`input_digests`): an edited file gives a new id, the same file elsewhere the same
+        id. A scenario that names no input file (the Shenzhen default: its network is the
+        build of ``make net``, which the model version covers) keeps the id it always had."""
         d = scenario_to_dict(self)
+        self._inputs_by_content(d)
         del d["record_positions_s"]
         del d["outputs"]
         del d["routing"]
@@ -306,7 +358,7 @@ class Scenario:
             d["policy_source_sha256"] = source_digest(self.policy)
             name = label(self.policy)
         else:
-            name = self.policy.value
+            name = str(self.policy)
         blob = json.dumps(d, sort_keys=True).encode()
         digest = hashlib.sha256(blob).hexdigest()[:10]
         return f"{self.name}-{name}-s{self.seed}-{digest}"
@@ -316,7 +368,96 @@ _SECTIONS = {"demand": DemandSettings, "fleet": FleetSettings, "matching": Match
              "planner": PlannerSettings, "travel_time": TravelTimeSettings,
              "background": BackgroundSettings, "paper_world": PaperWorldSettings,
              "trips_columns": TripColumns, "outputs": OutputSettings,
-             "sumo_dispatch": SumoDispatchSettings, "routing": PathSettings}
+             "sumo_dispatch": SumoDispatchSettings, "sumo": SumoSettings,
+             "routing": PathSettings}
+
+
+#: sections scenario_to_dict (so scenario.toml and summary.json) leaves out at their defaults
+OMITTED_AT_DEFAULT = {"sumo": SumoSettings()}
+
+#: (resolved path, size, mtime in ns) → sha256 of the file's bytes (hashed once a process)
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def file_digest(path: str | Path) -> str:
+    """sha256 of the file's bytes, or ``missing`` / ``unreadable`` (the run then refuses it)."""
+    try:
+        st = os.stat(path)
+        key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+        if key not in _DIGESTS:
+            h = hashlib.sha256()
+            with open(path, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            _DIGESTS[key] = h.hexdigest()
+        return _DIGESTS[key]
+    except FileNotFoundError:
+        return "missing"
+    except OSError:
+        return "unreadable"
+
+
+def input_files(s: Scenario) -> dict[str, list[str]]:
+    """The input files the scenario names (dotted field → paths), unset fields left out."""
+    out: dict[str, list[str]] = {}
+    for name in INPUT_FILE_FIELDS:
+        section, _, key = name.rpartition(".")
+        value = getattr(getattr(s, section) if section else s, key)
+        paths = [value] if isinstance(value, str) else list(value)
+        if any(paths):
+            out[name] = [p for p in paths if p]
+    return out
+
+
+_XML_CHECKED: dict[tuple[str, int, int], str | None] = {}
+
+
+def xml_file_problem(path: str) -> str | None:
+    """Why SUMO could not read ``path`` as an XML file (None: it can); .gz files unpacked."""
+    import gzip
+    import xml.etree.ElementTree as ET
+
+    p = Path(path)
+    if p.is_dir():
+        return "it is a directory"
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        return "not found"
+    except OSError as exc:
+        return f"cannot be read: {exc.strerror}"
+    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _XML_CHECKED:
+        try:
+            problem = None
+            with (gzip.open(p, "rb") if p.suffix == ".gz" else open(p, "rb")) as fh:
+                for _, el in ET.iterparse(fh):
+                    if el.tag == "vType" and el.get("id") == "taxi":  # cosim.world.TAXI_TYPE
+                        problem = ("it defines a vType 'taxi', the name of the co-simulation's "
+                                   "taxi type: rename it")
+            _XML_CHECKED[key] = problem
+        except ET.ParseError as exc:
+            _XML_CHECKED[key] = f"not well-formed XML: {exc}"
+        except (OSError, EOFError) as exc:
+            _XML_CHECKED[key] = f"cannot be read: {getattr(exc, 'strerror', None) or exc}"
+    return _XML_CHECKED[key]
+
+
+def input_record(s: Scenario) -> dict:
+    """``{"inputs": input_digests(s)}`` for summary.json, or ``{}`` when no input file is named
+    (the Shenzhen default's summary.json stays as it was)."""
+    digests = input_digests(s)
+    return {"inputs": digests} if digests else {}
+
+
+def input_digests(s: Scenario) -> dict[str, str | list[str]]:
+    """sha256 of every input file the scenario names (a list for the list fields, in order);
+    empty for a scenario that names none. What summary.json keeps under ``inputs``."""
+    out: dict[str, str | list[str]] = {}
+    for name, paths in input_files(s).items():
+        digests = [file_digest(p) for p in paths]
+        out[name] = digests if name.startswith("sumo.") else digests[0]
+    return out
 
 
 def _check(cond: bool, name: str, value, allowed: str) -> None:
@@ -337,6 +478,8 @@ def _coerce(name: str, value, typ):
             allowed = ", ".join(m.value for m in typ)
             raise ScenarioError(f"scenario field {name} = {value!r}: expected one of {allowed}") \
                 from None
+    if origin is tuple and typing.get_args(typ)[0] is str:
+        return _strings(name, value)
     if origin is tuple:
         if isinstance(value, str):
             value = [v for v in value.strip("[]").replace(",", " ").split() if v]
@@ -413,6 +556,17 @@ def _check_policy(s: Scenario) -> Scenario:
     return dataclasses.replace(s, policy_settings=coerced)
 
 
+def _strings(name: str, value) -> tuple[str, ...]:
+    """A list of strings; on the command line, shell words (``--set sumo.extra_args="--a 1"``)."""
+    if isinstance(value, str):
+        try:
+            value = shlex.split(value)
+        except ValueError as exc:
+            raise ScenarioError(f"scenario field {name} = {value!r}: {exc}") from None
+    _check(isinstance(value, list | tuple), name, value, "a list of strings")
+    return tuple(_coerce(f"{name}[{i}]", v, str) for i, v in enumerate(value))
+
+
 def _int_or_float(text: str) -> int | float:
     try:
         return int(text)
@@ -484,7 +638,9 @@ def validate(s: Scenario) -> Scenario:
     f = s.fleet
     _check(1 <= f.size <= 100000, "fleet.size", f.size, "at least 1 taxi (at most 100000)")
     _check(f.capacity in (1, 2), "fleet.capacity", f.capacity, "1 or 2 (pooling of two riders)")
-    _check(f.idle in ("randomCircling", "stop"), "fleet.idle", f.idle, "randomCircling or stop")
+    _check(f.idle in IDLE_ALGORITHMS, "fleet.idle", f.idle, ", ".join(IDLE_ALGORITHMS)
+           + " (taxistand: with a rerouter of the taxi stands in sumo.additional_files, named "
+           "by sumo.taxi_params device.taxi.stands-rerouter=ID)")
     _check(0 <= f.pickup_duration_s <= 3600, "fleet.pickup_duration_s", f.pickup_duration_s,
            "a time in [0, 3600] s")
     _check(0 <= f.dropoff_duration_s <= 3600, "fleet.dropoff_duration_s", f.dropoff_duration_s,
@@ -575,6 +731,42 @@ def validate(s: Scenario) -> Scenario:
     if sumo_dispatch(s.policy) is not None:
         _check(s.world is WorldKind.SUMO, "world", s.world.value,
                f"sumo with policy {s.policy} (SUMO's own dispatcher)")
+    u = s.sumo
+    for name in ("route_files", "additional_files"):
+        for i, path in enumerate(getattr(u, name)):
+            _check(path.strip() != "" and "," not in path, f"sumo.{name}[{i}]", path,
+                   "a file path without ',' (SUMO splits file lists on it)")
+        for i, path in enumerate(getattr(u, name)):
+            problem = xml_file_problem(path)
+            _check(problem is None, f"sumo.{name}[{i}]", path, f"a readable SUMO XML file "
+                   f"({problem})")
+    if s.world is WorldKind.PAPER:
+        for name in ("route_files", "additional_files", "extra_args"):
+            _check(not getattr(u, name), f"sumo.{name}", list(getattr(u, name)),
+                   "nothing with world paper (no SUMO runs there); use world sumo or sumo-meso")
+    for i, item in enumerate(u.taxi_params):
+        key, eq, value = item.partition("=")
+        _check(bool(eq) and key.startswith("device.taxi.") and key not in OWNED_TAXI_PARAMS
+               and value != "" and '"' not in item and "<" not in item,
+               f"sumo.taxi_params[{i}]", item, "device.taxi.KEY=VALUE, a parameter of SUMO's "
+               f"taxi device other than {', '.join(OWNED_TAXI_PARAMS[1:])} (the durations "
+               "are fleet.*; the fleet is one group, the person file's)")
+    if f.idle == "taxistand":
+        _check(any(p.startswith("device.taxi.stands-rerouter=") for p in u.taxi_params)
+               and bool(u.additional_files), "fleet.idle", f.idle, "taxistand with sumo."
+               "taxi_params device.taxi.stands-rerouter=ID and the rerouter ID (with its "
+               "parkingAreaReroute stands) in sumo.additional_files")
+    if u.dispatch_params:
+        _check(sumo_dispatch(s.policy) is not None, "sumo.dispatch_params", u.dispatch_params,
+               "empty unless the policy is one of SUMO's dispatchers (sumo-*)")
+        _check(all(":" in kv and kv.split(":", 1)[0].strip() for kv in
+                   u.dispatch_params.split(",")), "sumo.dispatch_params", u.dispatch_params,
+               "key:value pairs separated by ',' (SUMO's dispatch-algorithm.params)")
+    if u.extra_args:
+        from cosim.sumo_options import extra_args_problem
+
+        problem = extra_args_problem(list(u.extra_args))
+        _check(problem is None, "sumo.extra_args", list(u.extra_args), str(problem))
     w = s.paper_world
     _check(w.speed in ("mfd", "fixed"), "paper_world.speed", w.speed, "mfd or fixed")
     _check(0 <= w.background_accumulation <= 1e7, "paper_world.background_accumulation",
@@ -620,7 +812,9 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
 
 
 def scenario_to_dict(s: Scenario) -> dict:
-    """Plain dict of the scenario (enums as their values), for TOML/JSON output and hashing."""
+    """Plain dict of the scenario (enums as their values), for TOML/JSON output and hashing.
+    The sections of :data:`OMITTED_AT_DEFAULT` are left out at their defaults (runs made
+    before they existed keep their scenario.toml and summary.json byte for byte)."""
     def plain(v):
         if isinstance(v, Enum):
             return v.value
@@ -633,6 +827,8 @@ def scenario_to_dict(s: Scenario) -> dict:
         if f.name == "policy_settings":  # only when the policy has some (older runs lack it)
             if v:
                 out[f.name] = dict(v)
+            continue
+        if f.name in OMITTED_AT_DEFAULT and v == OMITTED_AT_DEFAULT[f.name]:
             continue
         out[f.name] = ({g.name: plain(getattr(v, g.name)) for g in dataclasses.fields(v)}
                        if dataclasses.is_dataclass(v) else plain(v))

@@ -14,11 +14,13 @@ from pathlib import Path
 #: Scenario fields added after published runs were made, with the value those runs ran at (the
 #: field's default, tested equal to cosim.scenario's): the analysis fills them in, so an older run
 #: groups with newer runs at the default and apart from runs that set the field.
-ADDED_FIELD_DEFAULTS: dict[str, float | str] = {"demand.min_ride_m": 0.0,
-                                                "matching.order": "empty-first",
-                                                "demand.wind_down_s": 0.0,
-                                                "matching.partial_search": "nearest-feasible",
-                                                "matching.partial_radius": "none"}
+ADDED_FIELD_DEFAULTS: dict[str, float | str | tuple] = {
+    "demand.min_ride_m": 0.0, "matching.order": "empty-first",
+    "demand.wind_down_s": 0.0, "matching.partial_search": "nearest-feasible",
+    "matching.partial_radius": "none",
+    # the [sumo] section: left out of scenario.toml and summary.json at its defaults
+    "sumo.route_files": (), "sumo.additional_files": (), "sumo.extra_args": (),
+    "sumo.dispatch_params": "", "sumo.taxi_params": ()}
 
 #: Columns each record must have (a subset of what cosim writes; extra columns are fine).
 COLUMNS = {
@@ -49,6 +51,31 @@ NUMERIC_COLUMNS = {
     "taxi_distance.csv": ["km_empty", "km_one_aboard", "km_two_aboard", "km_total",
                           "odometer_km"],
 }
+
+#: scenario fields (dotted) that name input files: a run id hashes what each file contains, and
+#: summary.json keeps the digests under ``inputs`` (only for runs that set one of them)
+INPUT_FILE_FIELDS = ("net", "demand.trips_csv", "demand.persons_file", "sumo.route_files",
+                     "sumo.additional_files")
+
+def baseline_label(scenario: dict) -> str | None:
+    """How SUMO is configured for a ``sumo-*`` baseline (a resolved scenario as summary.json
+    holds it), for tables: "period 10 s, no T_w, ..."; None for our own policies."""
+    policy = str(scenario.get("policy", ""))
+    if not policy.startswith("sumo-"):
+        return None
+    sd = scenario.get("sumo_dispatch", {})
+    parts = [f"SUMO's {policy.removeprefix('sumo-')} dispatcher, period "
+             f"{float(sd.get('period_s', 10.0)):g} s",
+             "no T_w (SUMO bounds no wait; T_m still cancels)"]
+    if policy == "sumo-greedyShared":
+        alpha = float(scenario.get("matching", {}).get("alpha", 1.2))
+        parts.append(f"relLossThreshold {alpha - 1:g}, absLossThreshold "
+                     f"{float(sd.get('abs_loss_threshold_s', 300.0)):g} s")
+    params = scenario.get("sumo", {}).get("dispatch_params", "")
+    if params:
+        parts.append(f"params {params}")
+    return ", ".join(parts)
+
 
 #: the paper's five metrics, as summary.json names them
 METRICS = ("answer_rate_pct", "avg_wait_s", "shared_orders", "shared_km", "empty_km")

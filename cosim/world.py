@@ -36,6 +36,7 @@ stage, stops and teleports work.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import operator
@@ -46,7 +47,18 @@ from typing import Protocol
 
 import numpy as np
 
+from cosim.sumo_options import (
+    _BOOL_WORDS,
+    DEFAULT_OPTIONS,
+    FILE_LISTS,
+    OWNED_OPTIONS,
+    extra_args_problem,
+    parse_sumo_args,
+    sumo_options,
+)
 from sumo_net.binaries import sumo_binary, sumo_home
+
+__all__ = ["DEFAULT_OPTIONS", "OWNED_OPTIONS", "extra_args_problem", "parse_sumo_args"]
 
 log = logging.getLogger(__name__)
 
@@ -191,23 +203,197 @@ def brake_gap_m(speed_mps: np.ndarray, decel_mps2: float, step_s: float) -> np.n
     return step_s * (steps * v - reduction * steps * (steps + 1) / 2)
 
 
-def taxi_additional_xml(capacity: int, pickup_s: float, dropoff_s: float) -> str:
-    """The taxi vehicle type: SUMO's taxi device, ``capacity`` seats, stop dwell times."""
+def taxi_additional_xml(capacity: int, pickup_s: float, dropoff_s: float,
+                        params: tuple[str, ...] | list[str] = ()) -> str:
+    """The taxi vehicle type: SUMO's taxi device, ``capacity`` seats, stop dwell times, and the
+    user's ``device.taxi.*`` parameters (``KEY=VALUE``, ``sumo.taxi_params``)."""
+    from xml.sax.saxutils import quoteattr
+
+    more = "".join(f"        <param key={quoteattr(k)} value={quoteattr(v)}/>\n"
+                   for k, _, v in (p.partition("=") for p in params))
     return f"""<additional>
     <vType id="{TAXI_TYPE}" vClass="taxi" personCapacity="{capacity}" color="yellow">
         <param key="has.taxi.device" value="true"/>
         <param key="device.taxi.pickUpDuration" value="{pickup_s}"/>
         <param key="device.taxi.dropOffDuration" value="{dropoff_s}"/>
-    </vType>
+{more}    </vType>
 </additional>
 """
+
+
+#: elements of additional files whose ``file`` attribute SUMO writes (detectors, mean data,
+#: probes), and the ``output`` attribute of calibrators
+OUTPUT_ELEMENTS = frozenset({
+    "e1Detector", "inductionLoop", "e2Detector", "laneAreaDetector", "e3Detector",
+    "entryExitDetector", "instantInductionLoop", "edgeData", "laneData", "edgeRelations",
+    "tazRelations", "routeProbe", "vTypeProbe"})
+CALIBRATOR_ELEMENTS = frozenset({"calibrator", "routeProbe"})
+#: attributes of additional files that name files SUMO reads (kept pointing at them)
+INPUT_ATTRIBUTES = {"include": "href", "rerouter": "file", "variableSpeedSign": "file"}
+#: where a run keeps copies of the user's additional files that write outputs
+USER_INPUTS_DIR = "sumo_inputs"
+#: where a run's SUMO outputs asked for by the user's files or options go
+USER_OUTPUTS_DIR = "sumo_outputs"
+
+
+def _writes_outputs(path: Path) -> bool:
+    import xml.etree.ElementTree as ET
+
+    for _, el in ET.iterparse(path):
+        if (el.tag in OUTPUT_ELEMENTS and el.get("file")) or \
+                (el.tag in CALIBRATOR_ELEMENTS and el.get("output")):
+            return True
+    return False
+
+
+def _redirected_copy(path: Path, run_dir: Path) -> Path:
+    """A copy of the additional file ``path`` in the run folder whose outputs go into
+    ``run_dir/sumo_outputs`` (by their file names) and whose inputs still name the user's
+    files (absolute paths); SUMO would otherwise write them beside the user's file."""
+    import xml.etree.ElementTree as ET
+
+    tree = ET.parse(path)
+    outputs = run_dir / USER_OUTPUTS_DIR
+    outputs.mkdir(exist_ok=True)
+    for el in tree.getroot().iter():
+        for attr in (["file"] if el.tag in OUTPUT_ELEMENTS else []) + \
+                (["output"] if el.tag in CALIBRATOR_ELEMENTS else []):
+            if el.get(attr):
+                el.set(attr, str(outputs / Path(el.get(attr, "")).name))
+        attr = INPUT_ATTRIBUTES.get(el.tag, "")
+        if attr and el.get(attr):
+            el.set(attr, str((path.parent / el.get(attr, "")).resolve()))
+    target = run_dir / USER_INPUTS_DIR / path.name
+    target.parent.mkdir(exist_ok=True)
+    tree.write(target, encoding="UTF-8", xml_declaration=True)
+    return target
+
+
+#: attributes that name edges (lists: space-separated), lanes, and stopping places
+EDGE_ATTRIBUTES = ("edge", "from", "to", "edges", "via", "lane", "lanes")
+STOP_ATTRIBUTES = ("busStop", "trainStop", "containerStop", "chargingStation", "parkingArea")
+ID_REFERENCES = ("route", "type")
+
+
+def _outside(el, edges: set[str], gone: set[str]) -> bool:
+    """Whether the element (or one inside it) names an edge not in ``edges`` or an id in
+    ``gone`` (a stop or route left out before)."""
+    for node in el.iter():
+        for attr in EDGE_ATTRIBUTES:
+            for ref in (node.get(attr) or "").split():
+                edge = ref.rpartition("_")[0] if attr.startswith("lane") else ref
+                if edge and not edge.startswith(":") and edge not in edges:
+                    return True
+        for attr in (*STOP_ATTRIBUTES, *ID_REFERENCES):
+            if node.get(attr) in gone:
+                return True
+    return False
+
+
+def keep_to_component(paths: list[Path], component_net: Path, run_dir: Path) -> list[Path]:
+    """The user's route and additional files for a run that drives on the largest strongly
+    connected part of their network (``network.net.xml``): elements on edges outside it
+    (stops, detectors, POIs on lanes, routes, vehicles and their stops there) are left out, in
+    copies in ``run_dir/sumo_inputs`` (files without such elements are used as they are), and
+    counted in the log; SUMO would refuse the run otherwise."""
+    import xml.etree.ElementTree as ET
+
+    edges = {el.get("id", "") for _, el in ET.iterparse(component_net)
+             if el.tag == "edge" and el.get("function") != "internal"}
+    gone: set[str] = set()
+    out = []
+    for path in paths:
+        tree = ET.parse(path)
+        root = tree.getroot()
+        dropped = [el for el in list(root) if _outside(el, edges, gone)]
+        if not dropped:
+            out.append(path)
+            continue
+        for el in dropped:
+            root.remove(el)
+            if el.get("id"):
+                gone.add(el.get("id", ""))
+        log.warning("%s: %d element(s) on edges outside the part of the network the run "
+                    "drives on left out (%s)", path, len(dropped),
+                    ", ".join(sorted({el.tag for el in dropped})))
+        target = run_dir / USER_INPUTS_DIR / path.name
+        target.parent.mkdir(exist_ok=True)
+        tree.write(target, encoding="UTF-8", xml_declaration=True)
+        out.append(target)
+    return out
+
+
+def user_sumo_args(settings, run_dir: Path | None = None) -> list[str]:
+    """The scenario's ``[sumo]`` section (:class:`cosim.scenario.SumoSettings`: its route and
+    additional files and extra options) as command-line tokens for :func:`sumo_command`.
+
+    Nothing is written outside ``run_dir``: an additional file with detectors, mean data or
+    calibrators that write files is used through a copy in ``run_dir/sumo_inputs`` whose
+    outputs go into ``run_dir/sumo_outputs``, and so do the files of output and report
+    options in ``extra_args`` (``--summary-output x.xml`` → ``sumo_outputs/x.xml``). On a
+    run that drives on part of the network, the files keep to it (:func:`keep_to_component`)."""
+    out: list[str] = []
+    adds = [Path(p).resolve() for p in settings.additional_files]
+    routes = [Path(p).resolve() for p in settings.route_files]
+    component = run_dir / "network.net.xml" if run_dir is not None else None
+    if run_dir is not None and component is not None and component.is_file():
+        kept = keep_to_component([*adds, *routes], component, run_dir)
+        adds, routes = kept[:len(adds)], kept[len(adds):]
+    if routes:
+        out += ["--route-files", ",".join(str(p) for p in routes)]
+    if run_dir is not None:
+        adds = [_redirected_copy(p, run_dir) if _writes_outputs(p) else p for p in adds]
+    if adds:
+        out += ["--additional-files", ",".join(str(p) for p in adds)]
+    args = list(settings.extra_args)
+    if run_dir is not None and args:
+        options = sumo_options()
+        i = 0
+        while i < len(args):
+            name, eq, value = args[i].lstrip("-").partition("=")
+            opt = options.get(name)
+            if opt is not None and opt.type == "FILE" and (
+                    opt.section in ("output", "report") or opt.name.endswith("output")
+                    or opt.name.startswith("save-state")):
+                (run_dir / USER_OUTPUTS_DIR).mkdir(exist_ok=True)
+                if eq:
+                    args[i] = f"--{opt.name}={run_dir / USER_OUTPUTS_DIR / Path(value).name}"
+                elif i + 1 < len(args):
+                    args[i + 1] = str(run_dir / USER_OUTPUTS_DIR / Path(args[i + 1]).name)
+                    i += 1
+            i += 1
+    return out + args
 
 
 def sumo_command(net: Path, additional: list[Path], routes: list[Path], seed: int,
                  step_length_s: float, idle: str, extra: list[str] | None = None,
                  dispatch: str = "traci") -> list[str]:
     """SUMO's command line, one token per element; ``dispatch`` is the taxi device's dispatch
-    algorithm (``traci``: the controller dispatches)."""
+    algorithm (``traci``: the controller dispatches). In ``extra``, ``--route-files`` and
+    ``--additional-files`` add their files to the run's own (the user's files after ours: SUMO
+    reads them in order), and an option of :data:`DEFAULT_OPTIONS` replaces our value."""
+    files: dict[str, list[str]] = {"additional-files": [str(p) for p in additional],
+                                   "route-files": [str(p) for p in routes]}
+    defaults = dict(DEFAULT_OPTIONS)
+    rest: list[str] = []
+    tokens = list(extra or [])
+    i = 0
+    while i < len(tokens):
+        name, eq, value = tokens[i].lstrip("-").partition("=")
+        if tokens[i].startswith("--") and name in (*FILE_LISTS, *DEFAULT_OPTIONS):
+            nxt = tokens[i + 1] if i + 1 < len(tokens) else ""
+            if not eq and (DEFAULT_OPTIONS.get(name) != "true" or nxt.lower() in _BOOL_WORDS):
+                i += 1
+                value = nxt
+            elif not eq:  # a bare boolean
+                value = "true"
+            if name in FILE_LISTS:
+                files[name] += [v for v in value.split(",") if v]
+            else:
+                defaults[name] = value
+        else:
+            rest.append(tokens[i])
+        i += 1
     cmd = [
         sumo_binary("sumo"),
         "--net-file", str(net),
@@ -215,17 +401,13 @@ def sumo_command(net: Path, additional: list[Path], routes: list[Path], seed: in
         "--step-length", str(step_length_s),
         "--device.taxi.dispatch-algorithm", dispatch,
         "--device.taxi.idle-algorithm", idle,
-        "--no-step-log", "true",
-        "--no-warnings", "true",
-        "--duration-log.disable", "true",
-        "--time-to-teleport", "300",
-        "--collision.action", "warn",
     ]
-    if additional:
-        cmd += ["--additional-files", ",".join(str(p) for p in additional)]
-    if routes:
-        cmd += ["--route-files", ",".join(str(p) for p in routes)]
-    return cmd + (extra or [])
+    for name, value in defaults.items():
+        cmd += [f"--{name}", value]
+    for name in FILE_LISTS:
+        if files[name]:
+            cmd += [f"--{name}", ",".join(files[name])]
+    return cmd + rest
 
 
 #: sumo-gui starts at once, closes at the end and opens large enough to see the taxis
@@ -235,6 +417,28 @@ GUI_OPTIONS = ["--start", "true", "--quit-on-end", "true", "--window-size", "120
 def gui_command(command: list[str]) -> list[str]:
     """The same command line for ``sumo-gui``: its binary, started at once, closed at the end."""
     return [sumo_binary("sumo-gui"), *command[1:], *GUI_OPTIONS]
+
+
+@contextlib.contextmanager
+def _proj_environment():
+    """PROJ_LIB/PROJ_DATA of the wheel's PROJ database while a SUMO child starts (as the
+    wheel's own launchers set them; without them sumo-gui prints "Cannot find proj.db" and
+    shows no geo-coordinates); the process's own environment is restored after."""
+    import os
+
+    from sumo_net.binaries import sumo_env
+
+    saved = {k: os.environ.get(k) for k in ("PROJ_LIB", "PROJ_DATA")}
+    env = sumo_env()
+    os.environ.update({k: env[k] for k in saved if k in env})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 class SumoWorld:
@@ -265,7 +469,11 @@ class SumoWorld:
         self._taxis: list[str] = []
         self.teleports = 0
         try:
-            ts.start(command)
+            if gui:  # sumo-gui is a child process: it finds PROJ's data through the environment
+                with _proj_environment():
+                    ts.start(command)
+            else:
+                ts.start(command)
         except ts.TraCIException as exc:
             raise SumoError(f"SUMO did not start: {exc}") from exc
         except Exception as exc:  # libsumo raises a plain error for bad command lines
@@ -597,7 +805,9 @@ class SumoMesoWorld(SumoWorld):
         veh = self._ts.vehicle
         try:
             for i, stop in enumerate(stops):
-                veh.insertStop(taxi_id, i, stop.lane.rsplit("_", 1)[0], stop.endPos, 0,
+                # on its own lane: lane 0 of an edge with a sidewalk is no taxi's
+                edge, _, lane = stop.lane.rpartition("_")
+                veh.insertStop(taxi_id, i, edge, stop.endPos, int(lane or 0),
                                stop.duration, stop.stopFlags, stop.startPos)
                 veh.setStopParameter(taxi_id, i, "actType", stop.actType)
         except self._ts.TraCIException as exc:

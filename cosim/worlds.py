@@ -23,6 +23,7 @@ from cosim.world import (
     World,
     sumo_command,
     taxi_additional_xml,
+    user_sumo_args,
 )
 from sumo_net.network import Network, load_network
 
@@ -96,9 +97,9 @@ def sumo_setup(scenario: Scenario, net_path: Path, demand, run_dir: Path) -> lis
 
     (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
         scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
-        scenario.fleet.dropoff_duration_s))
+        scenario.fleet.dropoff_duration_s, scenario.sumo.taxi_params))
     dispatch = sumo_dispatch(scenario.policy) or "traci"
-    extra = sumo_outputs.dispatch_options(scenario)
+    extra = sumo_outputs.dispatch_options(scenario) + user_sumo_args(scenario.sumo, run_dir)
 
     def command(additional: list[Path], more: list[str]) -> list[str]:
         return sumo_command(net_path, [run_dir / "taxi.add.xml", *additional],

@@ -351,3 +351,125 @@ def test_viewer_of_a_real_run_in_chromium(browser, grid_run, tmp_path):
     browser.execute_script("viewer.select(arguments[0])", i)
     assert state(browser)["planned_edges"] == R["planned"][i]
     browser.save_screenshot(str(tmp_path / "viewer-grid.png"))
+
+
+def test_view_of_a_run_on_its_own_network(grid_run, grid_net, tmp_path):
+    """No --network-dir: the page reads the network the run drove on (its scenario's net),
+    draws SUMO's edge shapes, puts riders halfway along them and keeps SUMO's own clock."""
+    import sumolib
+
+    run_dir, _ = grid_run
+    html = build_view([run_dir], tmp_path / "view.html")
+    data = page_data(html)
+    net = data["network"]
+    sumo_net = sumolib.net.readNet(str(grid_net))
+    assert len(net["shape"]) == len(net["ids"]) == len(sumo_net.getEdges())
+    for k in (0, len(net["ids"]) // 2):
+        shape = sumo_net.getEdge(net["ids"][k]).getShape()
+        assert net["shape"][k] == pytest.approx([v for xy in shape for v in xy], abs=0.06)
+        xy = np.array(shape)
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        half = seg.sum() / 2
+        j = int(np.searchsorted(np.cumsum(seg), half))
+        f = (half - (np.cumsum(seg)[j - 1] if j else 0)) / seg[j]
+        mid = xy[j] + f * (xy[j + 1] - xy[j])
+        assert (net["mx"][k], net["my"][k]) == pytest.approx(tuple(mid), abs=0.06)
+    assert data["runs"][0]["start_hour"] is None  # synthetic demand: SUMO's clock from 0
+    # the network file changed since the run: refused, with the reason
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["inputs"]["net"]
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    changed = tmp_path / "changed.net.xml"
+    changed.write_text(Path(grid_net).read_text() + "<!-- edited -->\n")
+    sc = json.loads((copy / "summary.json").read_text())
+    sc["scenario"]["net"] = str(changed)
+    (copy / "summary.json").write_text(json.dumps(sc))
+    from analysis.runs import RunError
+
+    with pytest.raises(RunError, match="has changed since run .* not the run's network"):
+        build_view([copy], tmp_path / "v2.html")
+    assert main(["view", str(copy), "--out", str(tmp_path / "v2.html")]) == 2
+
+
+#: the page's script on a stub DOM (Node, no browser): a canvas context that records the points
+#: drawn with moveTo/lineTo, and every element the script reads
+NODE_HARNESS = r"""
+const fs = require("fs");
+const [page] = process.argv.slice(2);
+const text = fs.readFileSync(page, "utf8");
+const data = text.slice(text.indexOf(">", text.indexOf('id="viewer-data"')) + 1,
+                        text.indexOf("</script>", text.indexOf('id="viewer-data"')));
+const scriptStart = text.indexOf("<script>", text.indexOf('id="viewer-data"')) + 8;
+const script = text.slice(scriptStart, text.indexOf("</script>", scriptStart));
+const lines = [];
+function ctx() {
+  return new Proxy({}, {get: (t, k) => k === "moveTo" || k === "lineTo"
+    ? (x, y) => lines.push([x, y]) : k === "measureText" ? () => ({width: 10})
+    : k in t ? t[k] : () => {}, set: (t, k, v) => { t[k] = v; return true; }});
+}
+function element(id) {
+  return {id, textContent: id === "viewer-data" ? data : "", innerHTML: "", value: "", max: "0",
+          length: 1, dataset: {chart: "taxis", title: id}, clientWidth: 800, clientHeight: 600,
+          width: 0, height: 0, add() {}, addEventListener() {}, getContext: () => ctx(),
+          getBoundingClientRect: () => ({left: 0, top: 0})};
+}
+const els = {};
+global.document = {getElementById: (id) => (els[id] = els[id] || element(id)),
+                   querySelectorAll: () => [], body: {dataset: {}}};
+global.window = {devicePixelRatio: 1, addEventListener() {}};
+global.Option = function (a, b) { this.text = a; this.value = b; };
+eval(script);
+const v = window.viewer;
+v.setFrame(1);
+console.log(JSON.stringify({clock: els.clock.textContent, taxis: v.state.taxis_drawn,
+                            points: lines.length, first: lines.slice(0, 4),
+                            mid: v.edgeMid(0),
+                            shape0: v.data.network.shape ? v.toScreen(v.data.network.shape[0][0],
+                                                                    v.data.network.shape[0][1]) : null,
+                            junction0: v.toScreen(v.data.network.jx[v.data.network.ef[0]],
+                                                  v.data.network.jy[v.data.network.ef[0]])}));
+"""
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="no node to run the page's script")
+def test_page_script_draws_shapes_and_the_run_clock_without_a_browser(grid_run, tmp_path):
+    """The page's own script, run by Node on a stub DOM: it draws every point of SUMO's edge
+    shapes (not two per edge), puts edge 0's riders at the shape's middle and shows SUMO's
+    clock for a run whose requests carry no time of day."""
+    run_dir, tables = grid_run
+    html = build_view([run_dir], tmp_path / "view.html")
+    harness = tmp_path / "harness.js"
+    harness.write_text(NODE_HARNESS)
+    out = json.loads(subprocess.run(["node", str(harness), str(html)], check=True,
+                                    capture_output=True, text=True).stdout)
+    net = page_data(html)["network"]
+    shape_points = sum(len(s) // 2 for s in net["shape"])
+    assert out["points"] >= shape_points
+    # the network's first stroke starts where SUMO's shape of edge 0 starts (lanes beside the
+    # junction centres), not at its junction
+    assert out["first"][0] == pytest.approx(out["shape0"]) and \
+        out["first"][0] != pytest.approx(out["junction0"])
+    assert out["mid"] == [net["mx"][0], net["my"][0]]
+    assert out["clock"].startswith("t = ") and "SUMO time" in out["clock"]
+    assert out["taxis"] == 4
+    # the same run on its tables (no shapes): straight edges, two points each
+    flat = build_view([run_dir], tmp_path / "flat.html", tables)
+    out = json.loads(subprocess.run(["node", str(harness), str(flat)], check=True,
+                                    capture_output=True, text=True).stdout)
+    assert "shape" not in page_data(flat)["network"]
+    assert out["first"][0] == pytest.approx(out["junction0"])
+
+
+def test_viewer_of_a_run_on_its_own_network_in_chromium(browser, grid_run, tmp_path):
+    """The page of a run on a non-Shenzhen net, with no network tables given: it opens without
+    an error, draws the taxis and shows SUMO's clock."""
+    from selenium.webdriver.common.by import By
+
+    run_dir, _ = grid_run
+    html = build_view([run_dir], tmp_path / "own.html")
+    open_page(browser, html)
+    times = page_data(html)["runs"][0]["positions"]["t"]
+    browser.execute_script("viewer.setFrame(arguments[0])", len(times) - 1)
+    assert state(browser)["taxis_drawn"] == 4
+    assert "SUMO time" in browser.find_element(By.ID, "clock").text
