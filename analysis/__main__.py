@@ -4,6 +4,7 @@
   python -m analysis figures RUN_DIR...      every figure as PNG and SVG
   python -m analysis mfd-compare RUN_DIR...  measured vs mfd travel times
   python -m analysis detours RUN_DIR...      riders' detours; simple vs drivable shortest routes
+  python -m analysis headroom RUN_DIR... [--json]   what partial taxis could have added, clairvoyant
   python -m analysis calibration RUN_DIR...  the plans' predicted J against pooled or not, binned
   python -m analysis calibration RUN_DIR... --fit --save FIT.json   fit the match model's correction
   python -m analysis calibration RUN_DIR... --model FIT.json        the paper's and the fitted J
@@ -81,6 +82,14 @@ def main(argv: list[str] | None = None) -> int:
                                        "shortest routes of the plans")
     _runs_arg(d)
     d.add_argument("--network-dir", type=Path, help="network tables (default build/shenzhen)")
+    hr = sub.add_parser("headroom", help="the clairvoyant headroom: answer-rate points partially "
+                                         "occupied taxis could have added knowing the future "
+                                         "requests (docs/design.md, Headroom)")
+    _runs_arg(hr)
+    hr.add_argument("--network-dir", type=Path,
+                    help="network tables (default: the run's own network, else build/shenzhen)")
+    hr.add_argument("--json", action="store_true",
+                    help='print one JSON object: {"headroom_points": ..., "unanswered": ..., ...}')
     cb = sub.add_parser("calibration", help="predicted J of every plan against whether its taxi "
                                             "was pooled before the drop-off, binned")
     _runs_arg(cb)
@@ -194,6 +203,8 @@ def _dispatch(args) -> int:
 
         print(format_detours(detour_table(runs, args.network_dir)), end="")
         return 0
+    if args.command == "headroom":
+        return _headroom(args, runs)
     if args.command == "calibration":
         return _calibration(args, runs)
     if args.command == "mfd-compare":
@@ -212,6 +223,20 @@ def _dispatch(args) -> int:
         else:
             print(f"{key}: {result[0]} {result[1]}")
     return 1 if bad else 0
+
+
+def _headroom(args, runs) -> int:
+    import json
+
+    from analysis.headroom import format_headroom, headroom_json, headroom_table
+    from cosim.schema import jsonable
+
+    rows, per_run = headroom_table(runs, args.network_dir)
+    if args.json:
+        print(json.dumps(jsonable(headroom_json(rows, per_run)), indent=2))
+    else:
+        print(format_headroom(rows), end="")
+    return 0
 
 
 def _calibration(args, runs) -> int:

@@ -1,0 +1,477 @@
+"""The clairvoyant headroom of pooling: ``python -m analysis headroom RUN_OR_STUDY [--json]``.
+
+How many of the requests a run left unanswered could partially occupied taxis have taken, had
+they known the future requests and driven their riders, within the riders' detour rule, to where
+those requests would appear? Definition (docs/design.md, "Headroom"), from run outputs alone:
+
+- **Requests B**: the run's unanswered requests (``requests.csv`` status ``cancelled`` or
+  ``waiting_at_end``: never matched) that share. (``zero_length`` requests are unanswered but
+  no taxi can serve them.)
+- **Partial spells A**: a rider who shares, was picked up and never shared the car
+  (``shared`` false; status ``completed`` or ``riding_at_end``): from the pick-up on, their taxi
+  was partially occupied (``TaxiState.is_partial``) and could have taken a second rider. A spell
+  whose rider did share used the taxi's second seat, so it adds nothing.
+- **Could have**: some walk of the taxi from A's pick-up, driven at the network speed v(t)
+  (``network.csv`` ``planner_speed_mps``: the speed the controller itself turns T_w into the
+  matching radius with; in the paper world the world's one speed, exactly), brings it to the
+  end of an edge e (a junction) at a time t in [r_B, r_B + T_m) (cut at the run's end) with e
+  within v·T_w of B's pick-up (the matcher's pick-up limit as a distance), and the matcher's
+  pooling check passes for both riders there: the drop-off order is the shorter one, rider A's
+  ride (``matching.detour_rule``: cumulative: A's whole ride ≤ α × A's direct distance;
+  remaining: A's ride from e ≤ α × A's shortest distance from e, and A's solo route within α ×
+  direct), B's ride ≤ α × B's direct distance. The walk is relaxed to "any length from the
+  shortest one up", so the metres ridden at e are max(s(r_B), a(e)), s(t) the metres driven
+  from A's pick-up to t and a(e) the shortest way from A's pick-up to e (an upper bound of what
+  walks of exact lengths allow).
+- **The bound**: the maximum one-to-one matching of requests B to spells A over those pairs
+  (:func:`scipy.sparse.csgraph.maximum_bipartite_matching`): each spell takes at most one more
+  rider (capacity 2), each request one taxi; in answer-rate points, 100 × matched / requests.
+
+It is first-order: a pooled detour costs its taxi the time it would have spent on its next
+jobs, and the bound ignores that. **``free``** is tighter: only pairs whose pooled ride ends, at
+v, in time for the taxi's next pick-up in the run (then driving there) and delivers both riders
+by the run's end, so that the rest of the run could have gone as it did.
+
+Distances are the run's network's edge graph as the run measures them (end of an edge to the end
+of another through its connections, internal lanes included; stops at the world's positions on
+their edges: mid-edge in SUMO, the edge's junctions in the paper world); a run whose recorded
+direct distances the network does not reproduce is refused.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra, maximum_bipartite_matching
+
+from analysis.network import DEFAULT_NETWORK_DIR, edge_indices, load_network
+from analysis.runs import Run, RunError, scenario_key
+from analysis.table import POLICY_ORDER, MeanCI, Metric, mean_ci
+from sumo_net.network import Network, NetworkError
+from sumo_net.network import load_network as load_net_file
+
+#: where a rider waits and alights, as a fraction of the pick-up and drop-off edge's length, per
+#: world (``World.pickup_fraction`` / ``dropoff_fraction``; tests/test_headroom.py checks them
+#: against cosim's worlds)
+STOP_FRACTIONS = {"paper": (0.0, 1.0), "sumo": (0.5, 0.5), "sumo-meso": (0.5, 0.5)}
+#: statuses of requests never matched to a taxi
+UNANSWERED = ("cancelled", "waiting_at_end", "zero_length")
+#: statuses of riders picked up
+PICKED_UP = ("completed", "riding_at_end")
+#: a rider's recorded direct distance and the network's may differ by this much (m; the run keeps
+#: its tables in float32)
+DIRECT_TOLERANCE_M = 1.0
+_EPS = 1e-6
+
+HEADROOM_METRICS: tuple[Metric, ...] = (
+    Metric("answer_rate_pct", "answer rate (%)", ".2f"),
+    Metric("unanswered", "unanswered requests", ".1f"),
+    Metric("unanswered_pct", "unanswered (% of requests)", ".2f"),
+    Metric("candidates_pct", "unanswered that share (% of requests)", ".2f"),
+    Metric("spells", "partial spells (rider never pooled)", ".0f"),
+    Metric("reachable_pct", "unanswered some spell could take (% of requests)", ".2f"),
+    Metric("headroom_points", "headroom, first-order (points)", ".2f"),
+    Metric("headroom_free_points", "headroom, displacing nothing (points)", ".2f"),
+)
+
+
+class Roads:
+    """Edge-graph distances of one network: ``dist[a, b]`` metres from the end of edge a to the
+    end of edge b through the connections (internal lanes included), as cosim.routing has them,
+    and points (edge, position) in between."""
+
+    def __init__(self, net: Network):
+        self.net = net
+        n = net.n_edges
+        w = np.maximum(net.edge_length_m[net.conn_to] + net.conn_length_m, 1e-3)
+        graph = sp.csr_matrix((w, (net.conn_from, net.conn_to)), shape=(n, n))
+        self.dist = dijkstra(graph, directed=True)
+        self.dist_t = np.ascontiguousarray(self.dist.T)  # rows: from every edge's end to one
+        self.length = net.edge_length_m.astype(float)
+        # the shortest way from the end of each edge round the block back to its end
+        self.cycle = np.full(n, np.inf)
+        np.minimum.at(self.cycle, net.conn_from, w + self.dist[net.conn_to, net.conn_from])
+
+    def between(self, a, pa, b, pb) -> np.ndarray:
+        """Metres from position ``pa`` on edge ``a`` to ``pb`` on ``b`` (element-wise; a point
+        behind on the same edge is reached round the block), as ``RoadGraph.ride_lengths``."""
+        a, b = np.broadcast_arrays(np.asarray(a, dtype=int), np.asarray(b, dtype=int))
+        pa, pb = np.broadcast_arrays(np.asarray(pa, float), np.asarray(pb, float))
+        out = np.array((self.length[a] - pa) + self.dist[a, b] - (self.length[b] - pb), float)
+        own = a == b
+        if own.any():
+            ahead = (pb - pa)[own]
+            out[own] = np.where(ahead >= 0, ahead, ahead + self.cycle[a[own]])
+        return out
+
+    def to_ends(self, a: int, pa: float) -> np.ndarray:
+        """Metres from position ``pa`` on edge ``a`` to the end of every edge."""
+        return (self.length[a] - pa) + self.dist[a]
+
+    def from_ends(self, b: int, pb: float) -> np.ndarray:
+        """Metres from the end of every edge to position ``pb`` on edge ``b``."""
+        out = self.dist_t[b] - (self.length[b] - pb)
+        out[b] = pb - self.length[b] if pb >= self.length[b] else \
+            pb - self.length[b] + self.cycle[b]
+        return out
+
+
+def paper_roads_network(net: Network, lengths: np.ndarray) -> Network:
+    """``net`` as the paper world drives it: every turn allowed (U-turns included), connections
+    of length 0, edges of ``lengths`` (cosim.paper_world.as_paper_network)."""
+    out_by_junction: dict[int, list[int]] = {}
+    for e, j in enumerate(net.edge_from.tolist()):
+        out_by_junction.setdefault(j, []).append(e)
+    cf = [e for e, j in enumerate(net.edge_to.tolist()) for _ in out_by_junction.get(j, [])]
+    ct = [o for j in net.edge_to.tolist() for o in out_by_junction.get(j, [])]
+    return Network(net.junction_ids, net.junction_xy, net.edge_ids, net.edge_from, net.edge_to,
+                   np.asarray(lengths, float), net.edge_speed_mps, net.edge_lanes,
+                   np.array(cf, dtype=int), np.array(ct, dtype=int), np.zeros(len(cf)),
+                   source=f"paper world on {net.source}")
+
+
+@functools.lru_cache(maxsize=2)
+def _roads(where: str, world: str) -> Roads:
+    path = Path(where)
+    try:
+        net = load_network(path, "the headroom") if path.is_dir() and \
+            (path / "edges.csv").is_file() else load_net_file(path)
+    except NetworkError as exc:
+        raise RunError(f"the headroom cannot read the network {path}: {exc}") from None
+    if world == "paper":
+        data = net.edge_data_length_m
+        net = paper_roads_network(net, data if data is not None and path.is_dir()
+                                  else net.edge_length_m)
+    return Roads(net)
+
+
+def run_roads(run: Run, network_dir: str | Path | None = None) -> Roads:
+    """The network the run drove on: its own ``network.net.xml`` (a network reduced to its
+    largest strongly connected part), else the scenario's ``net``, else ``network_dir`` (default
+    build/shenzhen); in the paper world with every turn allowed and, on the Shenzhen tables, the
+    data's link lengths, as ``cosim.paper_world`` builds it."""
+    if run.world not in STOP_FRACTIONS:
+        raise RunError(f"{run.path}: world {run.world!r}: the headroom knows the worlds "
+                       f"{', '.join(STOP_FRACTIONS)}")
+    own = run.path / "network.net.xml"
+    net = str(run.scenario.get("net", "") or "")
+    if own.is_file():
+        where = own
+    elif net and network_dir is None:
+        where = Path(net)
+    else:
+        where = Path(network_dir) if network_dir else DEFAULT_NETWORK_DIR
+    return _roads(str(where), run.world)
+
+
+def speed_profile(network_csv: pd.DataFrame, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Times (s) and the metres X(t) driven since t = 0 at ``planner_speed_mps``, the speed of
+    each row holding from its time to the next row's (the first row's also before it)."""
+    t = network_csv.time_s.to_numpy(float)
+    v = network_csv.planner_speed_mps.to_numpy(float)
+    ok = np.isfinite(t) & np.isfinite(v) & (v > 0)
+    if not ok.any():
+        raise RunError(f"{path}: no positive planner_speed_mps: the headroom needs the "
+                       "network speed")
+    t, v = t[ok], v[ok]
+    times = np.concatenate([[0.0], t, [t[-1] + 1e9]])
+    speeds = np.concatenate([[v[0]], v, [v[-1]]])
+    x = np.concatenate([[0.0], np.cumsum(speeds[:-1] * np.diff(times))])
+    return times, x
+
+
+@dataclass(frozen=True)
+class Spell:
+    """A rider A picked up who shares and never shared the car: their taxi's partial spell."""
+
+    trip: str
+    taxi: str
+    pickup_s: float
+    origin: tuple[int, float]  #: A's pick-up (edge, position m)
+    destination: tuple[int, float]
+    direct_m: float
+    #: the taxi's next pick-up in the run after A's: its time (s) and place, or None (none, or
+    #: not picked up by the end)
+    next_pickup: tuple[float, int, float] | None = None
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """An unanswered request B that shares."""
+
+    trip: str
+    request_s: float
+    origin: tuple[int, float]
+    destination: tuple[int, float]
+    direct_m: float
+
+
+@dataclass(frozen=True)
+class Rules:
+    """The matcher's settings the bound reads (scenario ``matching``) and the run's end."""
+
+    alpha: float
+    max_wait_s: float  #: T_w
+    max_pool_s: float  #: T_m
+    remaining: bool  #: matching.detour_rule = remaining
+    end_s: float  #: the run's end (simulated seconds)
+
+
+@dataclass(frozen=True)
+class Pair:
+    """A spell that could have taken a request: the metres A had ridden when B was picked up
+    (``ride_a_at_pickup_m``), whether A is dropped first, and both drop-offs, in metres driven
+    since t = 0 at v (to compare with X(t))."""
+
+    spell: int
+    candidate: int
+    ride_a_at_pickup_m: float
+    a_first: bool
+    free: bool
+
+
+def feasible_pairs(roads: Roads, spells: Sequence[Spell], candidates: Sequence[Candidate],
+                   rules: Rules, times: np.ndarray, x: np.ndarray) -> list[Pair]:
+    """Every (spell, request) pair of the bound (module docstring), with whether it is ``free``."""
+    if not spells or not candidates:
+        return []
+    r_b = np.array([c.request_s for c in candidates])
+    x_req = np.interp(r_b, times, x)
+    x_end = float(np.interp(rules.end_s, times, x))
+    x_close = np.interp(np.minimum(r_b + rules.max_pool_s, rules.end_s), times, x)
+    v_req = np.interp(r_b, times[1:], np.diff(x) / np.diff(times))  # speed at the request
+    radius = v_req * rules.max_wait_s
+    ob = np.array([c.origin[0] for c in candidates], dtype=int)
+    pb = np.array([c.origin[1] for c in candidates])
+    db = np.array([c.destination[0] for c in candidates], dtype=int)
+    qb = np.array([c.destination[1] for c in candidates])
+    direct_b = np.array([c.direct_m for c in candidates])
+    from_ends_b = {}  # B's pick-up from every edge's end, computed once per B
+
+    pairs: list[Pair] = []
+    for i, s in enumerate(spells):
+        x_pick_a = float(np.interp(s.pickup_s, times, x))
+        s0 = np.maximum(x_req - x_pick_a, 0.0)  # metres driven from A's pick-up by r_B
+        s1 = x_close - x_pick_a  # ... by the end of B's window
+        live = np.nonzero((s1 > 0) & (s0 <= rules.alpha * s.direct_m))[0]
+        if not len(live):
+            continue
+        (oa, pa), (da, qa) = s.origin, s.destination
+        # where the taxi can be: the end of every edge, and A's pick-up itself (last element)
+        a_reach = np.append(roads.to_ends(oa, pa), 0.0)  # shortest metres from A's pick-up
+        to_da = np.append(roads.from_ends(da, qa), s.direct_m)  # from there to A's drop-off
+        k = live
+        b_to_da = roads.between(ob[k], pb[k], da, qa)
+        da_to_db = roads.between(da, qa, db[k], qb[k])
+        db_to_da = roads.between(db[k], qb[k], da, qa)
+        b_to_db = direct_b[k]
+        a_first = b_to_da + da_to_db <= b_to_db + db_to_da
+        tail_a = np.where(a_first, b_to_da, b_to_db + db_to_da)  # B's pick-up to A's drop-off
+        ride_b = np.where(a_first, b_to_da + da_to_db, b_to_db)
+        tail_all = np.where(a_first, b_to_da + da_to_db, b_to_db + db_to_da)
+        ok_b = ride_b <= rules.alpha * direct_b[k] + _EPS
+        for row, j in enumerate(k.tolist()):
+            if not ok_b[row]:
+                continue
+            if j not in from_ends_b:
+                from_ends_b[j] = roads.from_ends(int(ob[j]), float(pb[j]))
+            to_b = np.append(from_ends_b[j], roads.between(oa, pa, ob[j], pb[j]))
+            ridden = np.maximum(s0[j], a_reach)
+            mask = (a_reach < s1[j]) & (to_b <= radius[j] + _EPS) \
+                & (ridden + to_da <= rules.alpha * s.direct_m + _EPS)
+            if rules.remaining:
+                mask &= to_b + tail_a[row] <= rules.alpha * to_da + _EPS
+            else:
+                mask &= ridden + to_b + tail_a[row] <= rules.alpha * s.direct_m + _EPS
+            if not mask.any():
+                continue
+            at_pickup = float((ridden + to_b)[mask].min())
+            done = x_pick_a + at_pickup + float(tail_all[row])  # the second drop-off, in X
+            last = (da, qa) if not a_first[row] else (int(db[j]), float(qb[j]))
+            free = done <= x_end + _EPS
+            if free and s.next_pickup is not None:
+                t_next, e_next, p_next = s.next_pickup
+                free = done + float(roads.between(last[0], last[1], e_next, p_next)) \
+                    <= float(np.interp(t_next, times, x)) + _EPS
+            pairs.append(Pair(i, j, at_pickup, bool(a_first[row]), free))
+    return pairs
+
+
+def max_matching(n_spells: int, n_candidates: int, edges: Sequence[tuple[int, int]]) -> int:
+    """Size of a maximum one-to-one matching of candidates (rows) to spells (columns)."""
+    if not edges:
+        return 0
+    rows, cols = zip(*edges, strict=True)
+    graph = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)),
+                          shape=(n_candidates, n_spells))
+    match = maximum_bipartite_matching(graph, perm_type="column")
+    return int((match >= 0).sum())
+
+
+def _bool(col: pd.Series) -> np.ndarray:
+    return col.astype(str).str.lower().isin(("true", "1", "1.0")).to_numpy()
+
+
+def read_run(run: Run, roads: Roads) -> tuple[pd.DataFrame, list[Spell], list[Candidate]]:
+    """requests.csv, the run's partial spells and its unanswered sharing requests, with every
+    recorded direct distance checked against the network's."""
+    req = run.read_csv("requests.csv", "the headroom")
+    need = ["origin_edge", "destination_edge", "shares", "taxi"]
+    missing = [c for c in need if c not in req.columns]
+    if missing:
+        raise RunError(f"{run.path / 'requests.csv'} lacks the column(s) {', '.join(missing)}: "
+                       "the headroom needs them")
+    fp, fd = STOP_FRACTIONS[run.world]
+    where = f"{run.path / 'requests.csv'}"
+    o = edge_indices(roads.net, req.origin_edge.astype(str), where)
+    d = edge_indices(roads.net, req.destination_edge.astype(str), where)
+    po, qd = fp * roads.length[o], fd * roads.length[d]
+    status = req.status.astype(str).to_numpy()
+    served = status != "zero_length"
+    direct = req.direct_distance_m.to_numpy(float)
+    computed = roads.between(o, po, d, qd)
+    check = served & np.isfinite(direct)
+    off = np.abs(computed[check] - direct[check]) > DIRECT_TOLERANCE_M + 1e-4 * direct[check]
+    if off.any():
+        k = int(np.nonzero(check)[0][np.argmax(off)])
+        raise RunError(f"{where}: {int(off.sum())} of {int(check.sum())} requests' "
+                       f"direct_distance_m are not the network's (e.g. {req.request_id.iloc[k]}: "
+                       f"{direct[k]:.1f} m recorded, {computed[k]:.1f} m on {roads.net.source}): "
+                       "the headroom needs the run's network (--network-dir), and runs of model "
+                       "version 3 or later (one distance)")
+    shares, shared = _bool(req.shares), _bool(req.shared)
+    taxi = req.taxi.fillna("").astype(str).to_numpy()
+    pick = req.pickup_time_s.to_numpy(float)
+    spells_at = np.nonzero(shares & ~shared & np.isin(status, PICKED_UP) & np.isfinite(pick))[0]
+    # each taxi's jobs (match time, request row), for the next job after a spell's pick-up
+    match_t = req.match_time_s.to_numpy(float)
+    jobs: dict[str, list[tuple[float, int]]] = {}
+    for m in np.nonzero(np.isfinite(match_t) & (taxi != ""))[0].tolist():
+        jobs.setdefault(taxi[m], []).append((float(match_t[m]), m))
+    spells = []
+    for k in spells_at.tolist():
+        later = sorted(j for j in jobs.get(taxi[k], []) if j[0] > pick[k])
+        nxt = None
+        if later:  # picked up in the run, or to be reached by its end
+            m = later[0][1]
+            nxt = (float(pick[m]) if np.isfinite(pick[m]) else run.duration_s, int(o[m]),
+                   float(po[m]))
+        spells.append(Spell(str(req.request_id.iloc[k]), taxi[k], float(pick[k]),
+                            (int(o[k]), float(po[k])), (int(d[k]), float(qd[k])),
+                            float(direct[k]), nxt))
+    cand_at = np.nonzero(shares & np.isin(status, ("cancelled", "waiting_at_end")))[0]
+    candidates = [Candidate(str(req.request_id.iloc[k]), float(req.request_time_s.iloc[k]),
+                            (int(o[k]), float(po[k])), (int(d[k]), float(qd[k])),
+                            float(direct[k])) for k in cand_at.tolist()]
+    return req, spells, candidates
+
+
+def rules_of(run: Run) -> Rules:
+    m = run.scenario.get("matching", {})
+    return Rules(float(m.get("alpha", 1.2)), float(m.get("max_wait_s", 300.0)),
+                 float(m.get("max_pool_s", 60.0)),
+                 str(m.get("detour_rule", "cumulative")) == "remaining",
+                 float(run.summary.get("simulated_s") or run.duration_s))
+
+
+def run_headroom(run: Run, network_dir: str | Path | None = None) -> dict:
+    """One run's headroom figures (:data:`HEADROOM_METRICS` and the counts behind them)."""
+    roads = run_roads(run, network_dir)
+    req, spells, candidates = read_run(run, roads)
+    net_csv = run.read_csv("network.csv", "the headroom")
+    times, x = speed_profile(net_csv, run.path / "network.csv")
+    pairs = feasible_pairs(roads, spells, candidates, rules_of(run), times, x)
+    n = len(req)
+    status = req.status.astype(str)
+    unanswered = int(status.isin(UNANSWERED).sum())
+    matched = max_matching(len(spells), len(candidates), [(p.candidate, p.spell) for p in pairs])
+    free = max_matching(len(spells), len(candidates),
+                        [(p.candidate, p.spell) for p in pairs if p.free])
+    reachable = len({p.candidate for p in pairs})
+    pct = 100.0 / n if n else math.nan
+    completed = int((status == "completed").sum())
+    return {"run_id": run.run_id, "policy": run.policy, "world": run.world, "seed": run.seed,
+            "fleet": run.fleet, "requests": n, "completed": completed,
+            "answer_rate_pct": completed * pct, "unanswered": unanswered,
+            "unanswered_pct": unanswered * pct, "candidates": len(candidates),
+            "candidates_pct": len(candidates) * pct, "spells": len(spells),
+            "feasible_pairs": len(pairs), "reachable": reachable, "reachable_pct": reachable * pct,
+            "headroom_requests": matched, "headroom_points": matched * pct,
+            "headroom_free_requests": free, "headroom_free_points": free * pct}
+
+
+@dataclass(frozen=True)
+class HeadroomRow:
+    policy: str
+    fleet: int
+    seeds: tuple[int, ...]
+    values: dict[str, MeanCI]
+    variant: str = ""
+
+
+def headroom_table(runs: Sequence[Run], network_dir: str | Path | None = None
+                   ) -> tuple[list[HeadroomRow], list[dict]]:
+    """One row per policy × fleet × scenario variant (mean and 95 % CI over seeds), and each
+    run's figures."""
+    groups: dict[tuple, list[dict]] = {}
+    per_run = []
+    for r in runs:
+        fig = run_headroom(r, network_dir)
+        per_run.append(fig)
+        key = (r.policy, r.fleet, scenario_key(r, ("policy", "fleet.size", "seed")))
+        groups.setdefault(key, []).append(fig)
+    fields = {key: json.loads(key[2]) for key in groups}
+    differ = sorted({n for f in fields.values() for n in f
+                     if len({json.dumps(g.get(n), default=str) for g in fields.values()}) > 1})
+    rows = [HeadroomRow(policy, fleet, tuple(sorted(f["seed"] for f in members)),
+                        {m.key: mean_ci([f[m.key] for f in members]) for m in HEADROOM_METRICS},
+                        ", ".join(f"{n}={fields[key].get(n, 'unset')}" for n in differ))
+            for key, members in groups.items() for policy, fleet, _ in [key]]
+    rows.sort(key=lambda t: (POLICY_ORDER.get(t.policy, 9), t.fleet, t.variant))
+    return rows, per_run
+
+
+def format_headroom(rows: Sequence[HeadroomRow]) -> str:
+    """Fixed-width text: one line per figure, one column per group."""
+    heads = [f"{r.policy} {r.fleet}" + (f" [{r.variant}]" if r.variant else "")
+             + f" (n={len(r.seeds)})" for r in rows]
+    width = max(len(m.heading) for m in HEADROOM_METRICS)
+    cells = [[r.values[m.key].format(m.fmt) for r in rows] for m in HEADROOM_METRICS]
+    colw = [max(len(h), *(len(c[k]) for c in cells)) for k, h in enumerate(heads)]
+    lines = ["  ".join([" " * width] + [h.rjust(w) for h, w in zip(heads, colw, strict=True)])]
+    for m, row in zip(HEADROOM_METRICS, cells, strict=True):
+        lines.append("  ".join([m.heading.ljust(width)]
+                               + [c.rjust(w) for c, w in zip(row, colw, strict=True)]))
+    lines.append("mean ± 95 % CI half-width over seeds. Headroom: answer-rate points that "
+                 "partially occupied taxis could have added knowing the future requests "
+                 "(first-order: ignores what a detour costs the taxi's later jobs; "
+                 "\"displacing nothing\": the pooled ride ends in time for the taxi's next "
+                 "pick-up); docs/design.md, \"Headroom\"")
+    return "\n".join(lines) + "\n"
+
+
+def headroom_json(rows: Sequence[HeadroomRow], per_run: Sequence[dict]) -> dict:
+    """One run: its figures; several: ``groups`` (mean and CI half-width) and ``runs``."""
+    if len(per_run) == 1:
+        return dict(per_run[0])
+    groups = []
+    for r in rows:
+        g: dict = {"policy": r.policy, "fleet": r.fleet, "variant": r.variant,
+                   "seeds": list(r.seeds)}
+        for m in HEADROOM_METRICS:
+            g[m.key] = r.values[m.key].mean
+            g[f"{m.key}_ci95"] = r.values[m.key].half_width
+        groups.append(g)
+    out: dict = {}
+    if len(groups) == 1:
+        out.update({k: v for k, v in groups[0].items()})
+    out.update({"groups": groups, "runs": list(per_run)})
+    return out

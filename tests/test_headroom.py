@@ -1,0 +1,431 @@
+"""The clairvoyant headroom (analysis/headroom.py): a line of junctions with a bound worked out
+by hand (and zero where no taxi could have reached), the free (displacing nothing) boundary, a
+brute-force check against every walk a taxi could drive on a small grid, the matching against
+exhaustive search, and the command line with its bad inputs."""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.__main__ import main
+from analysis.headroom import (
+    STOP_FRACTIONS,
+    Candidate,
+    Roads,
+    Rules,
+    Spell,
+    feasible_pairs,
+    max_matching,
+    paper_roads_network,
+    speed_profile,
+)
+from cosim.records import NETWORK_COLUMNS, REQUEST_COLUMNS
+from sumo_net.network import Network
+
+V = 10.0  # m/s
+
+
+def line_network(n: int = 11, spacing: float = 1000.0) -> Network:
+    """Junctions 0..n-1 on a line, ``spacing`` apart; edges l<k>f (k-1 → k) and l<k>r."""
+    ef, et, ids = [], [], []
+    for k in range(1, n):
+        ef += [k - 1, k]
+        et += [k, k - 1]
+        ids += [f"l{k}f", f"l{k}r"]
+    m = len(ids)
+    base = Network(np.array([f"j{i}" for i in range(n)], dtype=object),
+                   np.column_stack([np.arange(n) * spacing, np.zeros(n)]),
+                   np.array(ids, dtype=object), np.array(ef), np.array(et), np.full(m, spacing),
+                   np.full(m, 13.9), np.ones(m, dtype=int), np.zeros(0, dtype=int),
+                   np.zeros(0, dtype=int), np.zeros(0), edge_data_length_m=np.full(m, spacing))
+    return paper_roads_network(base, base.edge_length_m)
+
+
+def out_of(j: int, toward: int) -> tuple[int, float]:
+    """A paper-world pick-up at junction j: the start of the line's edge from j toward
+    ``toward`` (the first link of the rider's shortest path)."""
+    return (2 * (j + 1) - 2, 0.0) if toward > j else (2 * j - 1, 0.0)
+
+
+def into(j: int, coming_from: int) -> tuple[int, float]:
+    """A paper-world drop-off at junction j: the end of the line's edge into j from the side of
+    ``coming_from`` (the last link of the rider's shortest path)."""
+    return (2 * j - 2, 1000.0) if coming_from < j else (2 * (j + 1) - 1, 1000.0)
+
+
+def const_speed(v: float = V):
+    return speed_profile(pd.DataFrame({"time_s": [60.0], "planner_speed_mps": [v]}), Path("x"))
+
+
+def line_case(max_wait_s: float = 50.0, next_pickup=None):
+    """Two spells and four requests on the line (docstring of test_line_bound)."""
+    net = line_network()
+    roads = Roads(net)
+    s1 = Spell("A1", "t1", 0.0, out_of(0, 6), into(6, 0), 6000.0, next_pickup)
+    s2 = Spell("A2", "t2", 0.0, out_of(2, 8), into(8, 2), 6000.0)
+    c1 = Candidate("C1", 400.0, out_of(4, 7), into(7, 4), 3000.0)
+    c2 = Candidate("C2", 100.0, out_of(1, 0), into(0, 1), 1000.0)
+    c3 = Candidate("C3", 5000.0, out_of(9, 10), into(10, 9), 1000.0)  # after both budgets
+    c4 = Candidate("C4", 0.0, out_of(10, 9), into(9, 10), 1000.0)  # too far in T_m
+    rules = Rules(alpha=1.5, max_wait_s=max_wait_s, max_pool_s=60.0, remaining=False,
+                  end_s=10800.0)
+    return roads, [s1, s2], [c1, c2, c3, c4], rules
+
+
+def test_line_bound():
+    """v = 10 m/s, junctions 1 km apart, T_w = 50 s (500 m: a taxi must be at B's junction),
+    T_m = 60 s, α = 1.5 (A's budget 9 km). As in the paper world, a rider boards at the start of
+    the first link of their shortest path and alights at the end of its last (so a drop-off at
+    6 from the left is reached through 5 → 6). A1 is picked up at junction 0 at t = 0 for
+    junction 6, A2 at junction 2 for junction 8.
+    C1 (t = 400 s, 4 → 7): A1 reaches 4 at 400 s, ride at pick-up 4 km, A first (4→6→7: 3 km;
+    B first 4→7→5→6: 6 km), A rides 4 + 2 = 6 km, B 3 km ≤ 4.5: yes. A2 has driven 4 km by
+    then (relaxed: round trips), B first (4→7→8: 4 km; A first 4→8→6→7: 7 km), A rides
+    4 + 3 + 1 = 8 km ≤ 9: yes.
+    C2 (t = 100 s, 1 → 0): A1 at 1 at 100 s, B first (1→0→6 = 7 km), A rides 1 + 1 + 6 = 8 km:
+    yes; A2 (first along 2 → 3) cannot be at 1 before 300 s: no.
+    C3 comes after both budgets; C4's junction 10 km away cannot be reached within T_m.
+    So the pairs are C1–A1, C1–A2, C2–A1 and the maximum matching is 2 (greedy C1–A1 gives 1)."""
+    roads, spells, cands, rules = line_case()
+    pairs = feasible_pairs(roads, spells, cands, rules, *const_speed())
+    got = {(cands[p.candidate].trip, spells[p.spell].trip): p for p in pairs}
+    assert set(got) == {("C1", "A1"), ("C1", "A2"), ("C2", "A1")}
+    assert got["C1", "A1"].ride_a_at_pickup_m == pytest.approx(4000.0)
+    assert got["C1", "A1"].a_first and not got["C1", "A2"].a_first
+    assert got["C2", "A1"].ride_a_at_pickup_m == pytest.approx(1000.0)
+    assert max_matching(2, 4, [(p.candidate, p.spell) for p in pairs]) == 2
+    assert max_matching(2, 4, [(0, 0)]) == 1
+
+
+def test_line_zero_where_nothing_reaches():
+    """Only C3 and C4 (nobody could reach them): no pair, bound 0."""
+    roads, spells, cands, rules = line_case()
+    pairs = feasible_pairs(roads, spells, cands[2:], rules, *const_speed())
+    assert pairs == []
+    assert max_matching(len(spells), 2, []) == 0
+
+
+def test_pickup_limit_edge():
+    """B at t = 0 at junction 3 (→ 4): A1 stands at junction 0 at t = 0, 3 km away. B first
+    (3→4→6 = 3 km), A rides 0 + 3 + 1 + 2 = 6 km ≤ 9: feasible iff T_w·v ≥ 3 km."""
+    roads, spells, _, _ = line_case()
+    c = Candidate("C5", 0.0, out_of(3, 4), into(4, 3), 1000.0)
+    for t_w, n in ((300.0, 1), (299.0, 0)):
+        rules = Rules(1.5, t_w, 60.0, False, 10800.0)
+        assert len(feasible_pairs(roads, spells[:1], [c], rules, *const_speed())) == n
+
+
+@pytest.mark.parametrize("t_next, free", [(800.0, True), (799.0, False), (None, True)])
+def test_free_needs_the_next_pickup_in_time(t_next, free):
+    """C2–A1 ends at A's drop-off (junction 6) after 1 + 1 + 6 = 8 km, at t = 800 s: free iff the
+    taxi's next pick-up in the run, at junction 6, was at 800 s or later (or there was none)."""
+    nxt = None if t_next is None else (t_next, *out_of(6, 9))
+    roads, spells, cands, rules = line_case(next_pickup=nxt)
+    pairs = feasible_pairs(roads, spells[:1], [cands[1]], rules, *const_speed())
+    assert len(pairs) == 1 and pairs[0].free is free
+
+
+def test_stop_fractions_are_the_worlds():
+    from cosim.paper_world import PaperWorld
+    from cosim.world import SumoMesoWorld, SumoWorld
+
+    assert STOP_FRACTIONS["paper"] == (PaperWorld.pickup_fraction, PaperWorld.dropoff_fraction)
+    for world, cls in (("sumo", SumoWorld), ("sumo-meso", SumoMesoWorld)):
+        assert STOP_FRACTIONS[world] == (cls.pickup_fraction, cls.dropoff_fraction)
+
+
+# -- brute force on a small grid with turn restrictions and mid-edge stops ------------------------
+def grid_network(nx: int = 4, ny: int = 4, spacing: float = 300.0, via: float = 8.0) -> Network:
+    """A grid, every turn but the U-turn allowed, internal lanes ``via`` m (SUMO-like)."""
+    jid = {(i, j): k for k, (i, j) in enumerate(itertools.product(range(nx), range(ny)))}
+    ef, et = [], []
+    for (i, j), a in jid.items():
+        for di, dj in ((1, 0), (0, 1)):
+            b = jid.get((i + di, j + dj))
+            if b is not None:
+                ef += [a, b]
+                et += [b, a]
+    m = len(ef)
+    rng = np.random.default_rng(3)
+    length = spacing * rng.uniform(0.8, 1.2, m)
+    cf, ct = [], []
+    for e in range(m):
+        for f in range(m):
+            if ef[f] == et[e] and et[f] != ef[e]:
+                cf.append(e)
+                ct.append(f)
+    n = len(jid)
+    xy = np.array([(i * spacing, j * spacing) for (i, j) in jid], dtype=float)
+    return Network(np.array([f"j{k}" for k in range(n)], dtype=object), xy,
+                   np.array([f"e{k}" for k in range(m)], dtype=object), np.array(ef),
+                   np.array(et), length, np.full(m, 13.9), np.ones(m, dtype=int),
+                   np.array(cf), np.array(ct), np.full(len(cf), via))
+
+
+def _dijkstra_points(net: Network, a: int, pa: float, b: int, pb: float) -> float:
+    """Metres from (a, pa) to (b, pb), by a plain Dijkstra over edges (independent of Roads)."""
+    if a == b and pb >= pa:
+        return pb - pa
+    succ: dict[int, list[tuple[int, float]]] = {}
+    for e, f, c in zip(net.conn_from, net.conn_to, net.conn_length_m, strict=True):
+        succ.setdefault(int(e), []).append((int(f), float(c)))
+    best = {a: net.edge_length_m[a] - pa}  # metres to the end of each edge
+    heap = [(best[a], a)]
+    out = np.inf
+    while heap:
+        d, e = heapq.heappop(heap)
+        if d > best.get(e, np.inf):
+            continue
+        for f, c in succ.get(e, []):
+            if f == b:
+                out = min(out, d + c + pb)
+            nd = d + c + net.edge_length_m[f]
+            if nd < best.get(f, np.inf):
+                best[f] = nd
+                heapq.heappush(heap, (nd, f))
+    return out
+
+
+def brute_force_pairs(net: Network, spells, cands, rules: Rules) -> set[tuple[int, int]]:
+    """Every walk a taxi could drive from A's pick-up at V without stopping, checked at A's
+    pick-up and at every edge end it reaches at a time in B's window, as the matcher would."""
+    succ: dict[int, list[tuple[int, float]]] = {}
+    for e, f, c in zip(net.conn_from, net.conn_to, net.conn_length_m, strict=True):
+        succ.setdefault(int(e), []).append((int(f), float(c)))
+    d = functools_cache(net)
+    out = set()
+    for i, s in enumerate(spells):
+        budget = rules.alpha * s.direct_m
+        oa, pa = s.origin
+        # (position, metres driven) of every walk prefix up to A's budget
+        states = [((oa, pa), 0.0)]
+        stack = [(oa, net.edge_length_m[oa] - pa)]
+        while stack:
+            e, driven = stack.pop()
+            if driven > budget:
+                continue
+            states.append(((e, float(net.edge_length_m[e])), driven))
+            for f, c in succ.get(e, []):
+                stack.append((f, driven + c + net.edge_length_m[f]))
+        for j, c in enumerate(cands):
+            for (e, pos), driven in states:
+                t = s.pickup_s + driven / V
+                if pos == pa and e == oa and driven == 0.0:
+                    t = max(s.pickup_s, c.request_s)  # standing at A's pick-up as A boards
+                    if t > s.pickup_s:
+                        continue
+                if not (c.request_s <= t < c.request_s + rules.max_pool_s):
+                    continue
+                to_b = d(e, pos, *c.origin)
+                if to_b > V * rules.max_wait_s + 1e-6:
+                    continue
+                b_da, da_db = d(*c.origin, *s.destination), d(*s.destination, *c.destination)
+                b_db, db_da = d(*c.origin, *c.destination), d(*c.destination, *s.destination)
+                a_first = b_da + da_db <= b_db + db_da
+                rest_a = to_b + (b_da if a_first else b_db + db_da)
+                ride_b = b_da + da_db if a_first else b_db
+                if rules.remaining:  # from here, and A's solo route within α × direct
+                    here_da = d(e, pos, *s.destination)
+                    ok_a = rest_a <= rules.alpha * here_da + 1e-6 \
+                        and driven + here_da <= budget + 1e-6
+                else:
+                    ok_a = driven + rest_a <= budget + 1e-6
+                if ok_a and ride_b <= rules.alpha * c.direct_m + 1e-6:
+                    out.add((i, j))
+                    break
+    return out
+
+
+def functools_cache(net: Network):
+    memo: dict = {}
+
+    def d(a, pa, b, pb):
+        key = (a, pa, b, pb)
+        if key not in memo:
+            memo[key] = _dijkstra_points(net, int(a), float(pa), int(b), float(pb))
+        return memo[key]
+    return d
+
+
+def random_case(seed: int, n_spells: int = 10, n_cands: int = 14):
+    net = grid_network()
+    rng = np.random.default_rng(seed)
+    m = net.n_edges
+
+    def point():
+        e = int(rng.integers(m))
+        return e, 0.5 * float(net.edge_length_m[e])
+    spells, cands = [], []
+    d = functools_cache(net)
+    while len(spells) < n_spells:
+        o, t = point(), point()
+        if o[0] != t[0]:
+            spells.append(Spell(f"A{len(spells)}", f"t{len(spells)}", float(rng.uniform(0, 200)),
+                                o, t, d(*o, *t)))
+    while len(cands) < n_cands:
+        o, t = point(), point()
+        if o[0] != t[0]:
+            cands.append(Candidate(f"B{len(cands)}", float(rng.uniform(0, 250)), o, t, d(*o, *t)))
+    return net, spells, cands
+
+
+@pytest.mark.parametrize("remaining", [False, True])
+@pytest.mark.parametrize("seed", range(5))
+def test_brute_force_walks(seed, remaining):
+    """On a 4×4 grid without U-turns, mid-edge stops: every pair some real walk makes feasible is
+    in the bound (the bound relaxes walk lengths), and where B was requested before A's pick-up
+    (no metres to burn) the bound is exactly the walks'."""
+    net, spells, cands = random_case(seed)
+    rules = Rules(alpha=1.5, max_wait_s=60.0, max_pool_s=60.0, remaining=remaining,
+                  end_s=10800.0)
+    roads = Roads(net)
+    got = {(p.spell, p.candidate) for p in
+           feasible_pairs(roads, spells, cands, rules, *const_speed())}
+    walks = brute_force_pairs(net, spells, cands, rules)
+    assert walks <= got
+    early = {(i, j) for i in range(len(spells)) for j in range(len(cands))
+             if cands[j].request_s <= spells[i].pickup_s}
+    assert got & early == walks & early
+    assert len(got) > 0  # the case is not empty
+
+
+def test_roads_against_plain_dijkstra():
+    net = grid_network()
+    roads = Roads(net)
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        a, b = (int(x) for x in rng.integers(net.n_edges, size=2))
+        pa, pb = (float(x) for x in rng.uniform(0, 200, size=2))
+        assert float(roads.between(a, pa, b, pb)) == pytest.approx(
+            _dijkstra_points(net, a, pa, b, pb), abs=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_matching_against_exhaustive_search(seed):
+    rng = np.random.default_rng(seed)
+    n_s, n_c = int(rng.integers(1, 6)), int(rng.integers(1, 6))
+    edges = [(c, s) for c in range(n_c) for s in range(n_s) if rng.random() < 0.35]
+    best = 0
+    for k in range(min(n_s, n_c), 0, -1):
+        if any(len({s for _, s in combo}) == k and len({c for c, _ in combo}) == k
+               for combo in itertools.combinations(edges, k)):
+            best = k
+            break
+    assert max_matching(n_s, n_c, edges) == best
+
+
+# -- the command line on a run folder --------------------------------------------------------
+def write_line_tables(directory: Path) -> Path:
+    net = line_network()
+    directory.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame({"id": net.junction_ids, "lon": 114.0, "lat": 22.5,
+                  "x_m": net.junction_xy[:, 0], "y_m": net.junction_xy[:, 1]}
+                 ).to_csv(directory / "junctions.csv", index=False)
+    pd.DataFrame({"id": net.edge_ids, "from": net.junction_ids[net.edge_from],
+                  "to": net.junction_ids[net.edge_to], "length_m": net.edge_length_m,
+                  "data_length_m": net.edge_length_m, "class_code": 49002, "lanes": 1,
+                  "speed_limit_mps": 13.9}).to_csv(directory / "edges.csv", index=False)
+    # the SUMO build's connections: none needed, the paper world allows every turn
+    pd.DataFrame({"from_edge": [], "to_edge": [], "via_length_m": []}
+                 ).to_csv(directory / "connections.csv", index=False)
+    return directory
+
+
+def write_line_run(root: Path, seed: int = 1, direct_c1: float = 3000.0) -> Path:
+    """The line case as a paper-world run: A1, A2 completed alone, C1, C2, C3, C4 cancelled,
+    one rider served by an empty taxi (so 7 requests)."""
+    net = line_network()
+    eid = net.edge_ids
+
+    def row(rid, t, o, d, direct, status, taxi="", pick=np.nan, drop=np.nan, shared=False):
+        return {c: np.nan for c in REQUEST_COLUMNS} | {
+            "request_id": rid, "request_time_s": t, "origin_junction": f"j{o}",
+            "destination_junction": f"j{d}", "origin_edge": eid[out_of(o, d)[0]],
+            "destination_edge": eid[into(d, o)[0]], "shares": True, "status": status,
+            "taxi": taxi, "match_time_s": pick, "pickup_time_s": pick, "dropoff_time_s": drop,
+            "shared": shared, "direct_distance_m": direct, "partial_stage_steps": 0}
+    rows = [row("A1", 0.0, 0, 6, 6000.0, "completed", "t1", 0.0, 600.0),
+            row("A2", 0.0, 2, 8, 6000.0, "completed", "t2", 0.0, 600.0),
+            row("C1", 400.0, 4, 7, direct_c1, "cancelled"),
+            row("C2", 100.0, 1, 0, 1000.0, "cancelled"),
+            row("C3", 5000.0, 9, 10, 1000.0, "cancelled"),
+            row("C4", 0.0, 10, 9, 1000.0, "cancelled"),
+            row("E", 2000.0, 5, 3, 2000.0, "completed", "t3", 2010.0, 2210.0)]
+    run = root / f"run-s{seed}"
+    run.mkdir(parents=True)
+    pd.DataFrame(rows, columns=REQUEST_COLUMNS).to_csv(run / "requests.csv", index=False)
+    net_rows = [{c: 0 for c in NETWORK_COLUMNS} | {"time_s": t, "planner_speed_mps": V}
+                for t in range(60, 10860, 60)]
+    pd.DataFrame(net_rows, columns=NETWORK_COLUMNS).to_csv(run / "network.csv", index=False)
+    scenario = {"name": "line", "net": "", "duration_s": 10800.0, "seed": seed,
+                "policy": "shortest", "world": "paper", "fleet": {"size": 3, "capacity": 2},
+                "matching": {"alpha": 1.5, "max_wait_s": 50.0, "max_pool_s": 60.0,
+                             "detour_rule": "cumulative"}}
+    (run / "summary.json").write_text(json.dumps(
+        {"status": "complete", "model_version": 6, "scenario": scenario, "policy": "shortest",
+         "seed": seed, "fleet": 3, "simulated_s": 10800.0}))
+    return run
+
+
+def test_cli_json_on_a_run(tmp_path, capsys):
+    tables = write_line_tables(tmp_path / "net")
+    run = write_line_run(tmp_path / "runs")
+    assert main(["headroom", str(run), "--network-dir", str(tables), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["headroom_points"] == pytest.approx(100.0 * 2 / 7)
+    # E, served alone, is a spell too (too early for any of the requests)
+    assert out["unanswered"] == 4 and out["candidates"] == 4 and out["spells"] == 3
+    assert out["feasible_pairs"] == 3 and out["reachable"] == 2
+    # A1's and A2's taxis have no next job: both pairs of the matching end by the run's end
+    assert out["headroom_free_points"] == pytest.approx(100.0 * 2 / 7)
+
+
+def test_cli_study_ci_over_seeds(tmp_path, capsys):
+    tables = write_line_tables(tmp_path / "net")
+    for seed in (1, 2, 3):
+        write_line_run(tmp_path / "study", seed)
+    assert main(["headroom", str(tmp_path / "study"), "--network-dir", str(tables),
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["headroom_points"] == pytest.approx(100.0 * 2 / 7)
+    assert out["headroom_points_ci95"] == pytest.approx(0.0)
+    assert out["seeds"] == [1, 2, 3] and len(out["runs"]) == 3
+    assert main(["headroom", str(tmp_path / "study"), "--network-dir", str(tables)]) == 0
+    text = capsys.readouterr().out
+    assert "headroom, first-order (points)" in text and "28.57 ± 0.00" in text
+
+
+def _one_error(capsys, argv) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ")
+    return err[0]
+
+
+def test_cli_bad_inputs(tmp_path, capsys):
+    tables = write_line_tables(tmp_path / "net")
+    empty = tmp_path / "empty"
+    (empty / "sub").mkdir(parents=True)
+    assert "neither a run directory" in _one_error(capsys, ["headroom", str(empty)])
+    # a run recorded before requests.csv had the stop edges
+    old = write_line_run(tmp_path / "old")
+    req = pd.read_csv(old / "requests.csv").drop(columns=["origin_edge"])
+    req.to_csv(old / "requests.csv", index=False)
+    assert "lacks the column(s) origin_edge" in _one_error(
+        capsys, ["headroom", str(old), "--network-dir", str(tables)])
+    # direct distances another network's (or an older model version's)
+    other = write_line_run(tmp_path / "other", direct_c1=3100.0)
+    assert "direct_distance_m are not the network's" in _one_error(
+        capsys, ["headroom", str(other), "--network-dir", str(tables)])
+    # a restored run keeps no records
+    restored = write_line_run(tmp_path / "restored")
+    (restored / "requests.csv").unlink()
+    assert "requests.csv not found" in _one_error(
+        capsys, ["headroom", str(restored), "--network-dir", str(tables)])
