@@ -18,6 +18,11 @@ Per run:
   m) and the share of plans that got the shortest drivable route because no simple route fits
   the budget. Only plans made at pick-up count (``plans.csv`` ``kind``; ``proposed-aware``
   also re-plans mid-ride).
+- **routes against the shortest** (``plans.csv``, every policy that plans): the share of the
+  routes planned at pick-up that are longer than the shortest simple route between the same
+  edges (by more than 0.1 m: a route of the shortest length is a shortest route), the mean and
+  95th percentile of planned / shortest length over those plans, and the share of re-plans
+  (``proposed-aware``'s ``kind`` ``replan`` and ``replan_kept``) that send a new route.
 - **partial-taxi stage** (model version 3, ``requests.csv``): the share of requests that
   reached it (no empty taxi within T_w), the partial taxis they found (mean, at the last step
   with one), the share of those failing rider A's α check and B's, and the median of the best
@@ -28,9 +33,11 @@ Groups are policy × fleet × the other scenario fields, as in the table; mean �
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,6 +58,12 @@ DETOUR_METRICS: tuple[Metric, ...] = (
     Metric("planned_ride_over_direct", "plans: Σ planned ride / Σ direct", ".3f"),
     Metric("plan_slack_m_median", "plans: slack left, median (m)", ".0f"),
     Metric("plans_no_simple_fit_pct", "plans: no simple route fits (%)", ".1f"),
+    *(ROUTE_METRICS := (
+        Metric("route_differs_pct", "routes: planned longer than shortest (%)", ".1f"),
+        Metric("route_ratio_mean", "routes: planned / shortest, mean", ".4f"),
+        Metric("route_ratio_p95", "routes: planned / shortest, p95", ".4f"),
+        Metric("replans_changing_pct", "routes: re-plans that change the route (%)", ".1f"),
+    )),
     Metric("partial_stage_pct", "partial stage: requests reaching it (%)", ".1f"),
     Metric("partial_taxis_mean", "partial stage: partial taxis, mean", ".2f"),
     Metric("partial_failed_a_pct", "partial stage: taxis failing A's α (%)", ".1f"),
@@ -79,6 +92,7 @@ def run_detours(run: Run, net) -> dict[str, float]:
         out["alone_over_alpha_tol_pct"] = 100.0 * float(over.mean())
     out.update(_partial_stage(req))
     plans = run.read_csv("plans.csv", "the detour figures")
+    out.update(route_figures(plans))
     if "kind" in plans:  # proposed-aware's re-plans start mid-ride: the pick-up plans only
         plans = plans[plans.kind.fillna("pickup") == "pickup"]
     if "planned_ride_m" in plans and len(plans):
@@ -111,6 +125,57 @@ def run_detours(run: Run, net) -> dict[str, float]:
     return out
 
 
+#: a planned route longer than the shortest by more than this differs from it (m)
+ROUTE_TOLERANCE_M = 0.1
+
+
+def route_figures(plans) -> dict[str, float]:
+    """The route figures of :data:`ROUTE_METRICS` from a run's ``plans.csv`` (NaN where there is
+    nothing to count: no plan at pick-up, no re-plan)."""
+    out = {m.key: math.nan for m in ROUTE_METRICS}
+    kind = plans["kind"].fillna("pickup").astype(str) if "kind" in plans else None
+    first = plans if kind is None else plans[kind == "pickup"]
+    first = first[first.shortest_length_m > 0]
+    if len(first):
+        ratio = (first.length_m / first.shortest_length_m).to_numpy(float)
+        longer = first.length_m > first.shortest_length_m + ROUTE_TOLERANCE_M
+        out["route_differs_pct"] = 100.0 * float(longer.mean())
+        out["route_ratio_mean"] = float(ratio.mean())
+        out["route_ratio_p95"] = float(np.percentile(ratio, 95))
+    if kind is not None:
+        sent, kept = int((kind == "replan").sum()), int((kind == "replan_kept").sum())
+        if sent + kept:
+            out["replans_changing_pct"] = 100.0 * sent / (sent + kept)
+    return out
+
+
+def route_table(runs: Sequence[Run]) -> tuple[list[DetourRow], int]:
+    """:data:`ROUTE_METRICS` per policy × fleet × scenario variant (mean, 95 % CI over seeds)
+    from the runs that keep their ``plans.csv``, and how many runs did not (restored ones)."""
+    have = [r for r in runs if (r.path / "plans.csv").is_file()]
+    figures = {r.path: route_figures(r.read_csv("plans.csv", "the route figures")) for r in have}
+    return _grouped(have, lambda r: figures[r.path], ROUTE_METRICS), len(runs) - len(have)
+
+
+def format_routes_csv(rows: Sequence[DetourRow]) -> str:
+    """The route table as CSV (``routes.csv`` of a published study)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["policy", "fleet", "variant", "n_seeds",
+                *[c for m in ROUTE_METRICS for c in (m.key, f"{m.key}_ci95")]])
+    for r in rows:
+        cells = []
+        for m in ROUTE_METRICS:
+            v = r.values[m.key]
+            cells += [_num(v.mean), _num(v.half_width)]
+        w.writerow([r.policy, r.fleet, r.variant, len(r.seeds), *cells])
+    return buf.getvalue()
+
+
+def _num(x: float) -> str:
+    return "" if x is None or not math.isfinite(x) else f"{x:.6g}"
+
+
 def _partial_stage(req) -> dict[str, float]:
     """The partial-taxi stage figures of :data:`DETOUR_METRICS` (none before model version 3)."""
     if "partial_stage_steps" not in req or not len(req):
@@ -140,15 +205,22 @@ class DetourRow:
 def detour_table(runs: Sequence[Run], network_dir: str | Path | None = None) -> list[DetourRow]:
     """One row per policy × fleet × scenario variant: mean and CI over seeds."""
     net = load_network(network_dir, "the detour figures")
+    return _grouped(runs, lambda r: run_detours(r, net), DETOUR_METRICS)
+
+
+def _grouped(runs: Sequence[Run], figures: Callable[[Run], dict[str, float]],
+             metrics: Sequence[Metric]) -> list[DetourRow]:
+    """Each run's ``figures`` grouped by policy × fleet × the other scenario fields (mean and CI
+    over seeds), a group's variant naming the fields that tell the groups apart."""
     groups: dict[tuple, list[tuple[Run, dict]]] = {}
     for r in runs:
         key = (r.policy, r.fleet, scenario_key(r, ("policy", "fleet.size", "seed")))
-        groups.setdefault(key, []).append((r, run_detours(r, net)))
+        groups.setdefault(key, []).append((r, figures(r)))
     fields = {key: json.loads(key[2]) for key in groups}
     differ = sorted({n for f in fields.values() for n in f
                      if len({json.dumps(g.get(n), default=str) for g in fields.values()}) > 1})
     rows = [DetourRow(policy, fleet, tuple(sorted(r.seed for r, _ in members)),
-                      {m.key: mean_ci([v[m.key] for _, v in members]) for m in DETOUR_METRICS},
+                      {m.key: mean_ci([v[m.key] for _, v in members]) for m in metrics},
                       ", ".join(f"{n}={fields[key].get(n, 'unset')}" for n in differ))
             for key, members in groups.items() for policy, fleet, _ in [key]]
     rows.sort(key=lambda t: (POLICY_ORDER.get(t.policy, 9), t.fleet, t.variant))

@@ -129,7 +129,8 @@ def test_publish_writes_the_tables_and_results_md_renders_them(tmp_path, capsys)
                 "--command", "python -m cosim sweep --config studies/ablation.toml"]) == 0
     out = docs / "studies" / "ablation"
     assert {p.name for p in out.iterdir()} == {"table.csv", "paired.csv", "ablation.csv",
-                                               "ablation_pairs.csv", "source.json", "runs.jsonl"}
+                                               "ablation_pairs.csv", "source.json", "runs.jsonl",
+                                               "routes.csv"}
     src = json.loads((out / "source.json").read_text())
     assert src["runs_used"] == 27 and src["grid_points"] == 28
     # every row minus proposed, then minus shortest (proposed itself left out of the latter)
