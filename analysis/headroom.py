@@ -139,7 +139,7 @@ def paper_roads_network(net: Network, lengths: np.ndarray) -> Network:
 
 
 @functools.lru_cache(maxsize=2)
-def _roads(where: str, world: str) -> Roads:
+def _roads(where: str, world: str, data_lengths: bool) -> Roads:
     path = Path(where)
     try:
         net = load_network(path, "the headroom") if path.is_dir() and \
@@ -148,7 +148,7 @@ def _roads(where: str, world: str) -> Roads:
         raise RunError(f"the headroom cannot read the network {path}: {exc}") from None
     if world == "paper":
         data = net.edge_data_length_m
-        net = paper_roads_network(net, data if data is not None and path.is_dir()
+        net = paper_roads_network(net, data if data is not None and data_lengths
                                   else net.edge_length_m)
     return Roads(net)
 
@@ -169,7 +169,8 @@ def run_roads(run: Run, network_dir: str | Path | None = None) -> Roads:
         where = Path(net)
     else:
         where = Path(network_dir) if network_dir else DEFAULT_NETWORK_DIR
-    return _roads(str(where), run.world)
+    # the paper world on its own network (no scenario net) drives the data's link lengths
+    return _roads(str(where), run.world, not net and not own.is_file())
 
 
 def speed_profile(network_csv: pd.DataFrame, path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -247,7 +248,8 @@ def feasible_pairs(roads: Roads, spells: Sequence[Spell], candidates: Sequence[C
     x_req = np.interp(r_b, times, x)
     x_end = float(np.interp(rules.end_s, times, x))
     x_close = np.interp(np.minimum(r_b + rules.max_pool_s, rules.end_s), times, x)
-    v_req = np.interp(r_b, times[1:], np.diff(x) / np.diff(times))  # speed at the request
+    seg = np.clip(np.searchsorted(times, r_b, side="right") - 1, 0, len(times) - 2)
+    v_req = (np.diff(x) / np.diff(times))[seg]  # the speed at the request
     radius = v_req * rules.max_wait_s
     ob = np.array([c.origin[0] for c in candidates], dtype=int)
     pb = np.array([c.origin[1] for c in candidates])

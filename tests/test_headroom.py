@@ -429,3 +429,20 @@ def test_cli_bad_inputs(tmp_path, capsys):
     (restored / "requests.csv").unlink()
     assert "requests.csv not found" in _one_error(
         capsys, ["headroom", str(restored), "--network-dir", str(tables)])
+
+
+def test_speed_profile_holds_each_row_to_the_next():
+    """planner_speed_mps 10 m/s at t = 60 s, 20 m/s at 120 s: 10 m/s until 120 s (and before the
+    first row), then 20 m/s; the pick-up limit is v at the request × T_w."""
+    times, x = speed_profile(pd.DataFrame({"time_s": [60.0, 120.0],
+                                           "planner_speed_mps": [10.0, 20.0]}), Path("x"))
+    assert np.interp([30.0, 120.0, 130.0], times, x) == pytest.approx([300.0, 1200.0, 1400.0])
+    roads, spells, _, _ = line_case()
+    # A1 picked up at junction 0 at t = 0 (for 6); B at junction 3 (→ 4) at 130 s, window to
+    # 190 s: A1 has driven 1.4 km by 130 s and 2.6 km by 190 s, so it cannot be at 3 (3 km) in
+    # time, but at 2 (2 km, at 160 s) it is within T_w × v = 50 s × 20 m/s = 1 km of B (at
+    # 10 m/s it would not be): A has ridden 2 + 1 km at B's pick-up, B first, A rides 6 km
+    c = Candidate("C6", 130.0, out_of(3, 4), into(4, 3), 1000.0)
+    pairs = feasible_pairs(roads, spells[:1], [c], Rules(1.5, 50.0, 60.0, False, 10800.0),
+                           times, x)
+    assert len(pairs) == 1 and pairs[0].ride_a_at_pickup_m == pytest.approx(3000.0)
