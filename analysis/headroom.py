@@ -80,6 +80,8 @@ HEADROOM_METRICS: tuple[Metric, ...] = (
     Metric("reachable_pct", "unanswered some spell could take (% of requests)", ".2f"),
     Metric("headroom_points", "headroom, first-order (points)", ".2f"),
     Metric("headroom_free_points", "headroom, displacing nothing (points)", ".2f"),
+    Metric("swappable_pct", "answered by an empty taxi, a spell could have (% of requests)",
+           ".2f"),
 )
 
 
@@ -322,9 +324,11 @@ def _bool(col: pd.Series) -> np.ndarray:
     return col.astype(str).str.lower().isin(("true", "1", "1.0")).to_numpy()
 
 
-def read_run(run: Run, roads: Roads) -> tuple[pd.DataFrame, list[Spell], list[Candidate]]:
-    """requests.csv, the run's partial spells and its unanswered sharing requests, with every
-    recorded direct distance checked against the network's."""
+def read_run(run: Run, roads: Roads
+             ) -> tuple[pd.DataFrame, list[Spell], list[Candidate], list[Candidate]]:
+    """requests.csv, the run's partial spells, its unanswered sharing requests and the sharing
+    requests an empty taxi answered, with every recorded direct distance checked against the
+    network's."""
     req = run.read_csv("requests.csv", "the headroom")
     need = ["origin_edge", "destination_edge", "shares", "taxi"]
     missing = [c for c in need if c not in req.columns]
@@ -369,11 +373,21 @@ def read_run(run: Run, roads: Roads) -> tuple[pd.DataFrame, list[Spell], list[Ca
         spells.append(Spell(str(req.request_id.iloc[k]), taxi[k], float(pick[k]),
                             (int(o[k]), float(po[k])), (int(d[k]), float(qd[k])),
                             float(direct[k]), nxt))
+    def as_candidate(k: int) -> Candidate:
+        return Candidate(str(req.request_id.iloc[k]), float(req.request_time_s.iloc[k]),
+                         (int(o[k]), float(po[k])), (int(d[k]), float(qd[k])), float(direct[k]))
     cand_at = np.nonzero(shares & np.isin(status, ("cancelled", "waiting_at_end")))[0]
-    candidates = [Candidate(str(req.request_id.iloc[k]), float(req.request_time_s.iloc[k]),
-                            (int(o[k]), float(po[k])), (int(d[k]), float(qd[k])),
-                            float(direct[k])) for k in cand_at.tolist()]
-    return req, spells, candidates
+    candidates = [as_candidate(k) for k in cand_at.tolist()]
+    # requests an empty taxi answered: picked up, and not a second rider (no one else in their
+    # taxi between its pick-up and drop-off when they were matched)
+    drop = req.dropoff_time_s.to_numpy(float)
+    drop = np.where(np.isfinite(drop), drop, np.inf)
+    aboard: dict[str, list[tuple[int, float, float]]] = {}
+    for k in np.nonzero(np.isfinite(pick) & (taxi != ""))[0].tolist():
+        aboard.setdefault(taxi[k], []).append((k, float(pick[k]), float(drop[k])))
+    first = [k for k in np.nonzero(shares & np.isfinite(pick) & (taxi != ""))[0].tolist()
+             if not any(m != k and p <= match_t[k] < q for m, p, q in aboard[taxi[k]])]
+    return req, spells, candidates, [as_candidate(k) for k in first]
 
 
 def rules_of(run: Run) -> Rules:
@@ -387,10 +401,17 @@ def rules_of(run: Run) -> Rules:
 def run_headroom(run: Run, network_dir: str | Path | None = None) -> dict:
     """One run's headroom figures (:data:`HEADROOM_METRICS` and the counts behind them)."""
     roads = run_roads(run, network_dir)
-    req, spells, candidates = read_run(run, roads)
+    req, spells, candidates, answered = read_run(run, roads)
     net_csv = run.read_csv("network.csv", "the headroom")
     times, x = speed_profile(net_csv, run.path / "network.csv")
-    pairs = feasible_pairs(roads, spells, candidates, rules_of(run), times, x)
+    rules = rules_of(run)
+    pairs = feasible_pairs(roads, spells, candidates, rules, times, x)
+    # the room for what the bound leaves out the other way: requests an empty taxi served that
+    # a spell (another rider's) could have taken, freeing that taxi
+    swaps = [p for p in feasible_pairs(roads, spells, answered, rules, times, x)
+             if spells[p.spell].trip != answered[p.candidate].trip]
+    swappable = max_matching(len(spells), len(answered),
+                             [(p.candidate, p.spell) for p in swaps])
     n = len(req)
     status = req.status.astype(str)
     unanswered = int(status.isin(UNANSWERED).sum())
@@ -407,7 +428,9 @@ def run_headroom(run: Run, network_dir: str | Path | None = None) -> dict:
             "candidates_pct": len(candidates) * pct, "spells": len(spells),
             "feasible_pairs": len(pairs), "reachable": reachable, "reachable_pct": reachable * pct,
             "headroom_requests": matched, "headroom_points": matched * pct,
-            "headroom_free_requests": free, "headroom_free_points": free * pct}
+            "headroom_free_requests": free, "headroom_free_points": free * pct,
+            "answered_by_empty": len(answered), "swappable": swappable,
+            "swappable_pct": swappable * pct}
 
 
 @dataclass(frozen=True)

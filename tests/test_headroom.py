@@ -340,7 +340,8 @@ def write_line_tables(directory: Path) -> Path:
 
 def write_line_run(root: Path, seed: int = 1, direct_c1: float = 3000.0) -> Path:
     """The line case as a paper-world run: A1, A2 completed alone, C1, C2, C3, C4 cancelled,
-    one rider served by an empty taxi (so 7 requests)."""
+    E and F served by empty taxis, F being C2 answered; P1 by an empty taxi too, P2 pooled
+    with P1 (so 10 requests)."""
     net = line_network()
     eid = net.edge_ids
 
@@ -357,7 +358,10 @@ def write_line_run(root: Path, seed: int = 1, direct_c1: float = 3000.0) -> Path
             row("C2", 100.0, 1, 0, 1000.0, "cancelled"),
             row("C3", 5000.0, 9, 10, 1000.0, "cancelled"),
             row("C4", 0.0, 10, 9, 1000.0, "cancelled"),
-            row("E", 2000.0, 5, 3, 2000.0, "completed", "t3", 2010.0, 2210.0)]
+            row("E", 2000.0, 5, 3, 2000.0, "completed", "t3", 2010.0, 2210.0),
+            row("F", 100.0, 1, 0, 1000.0, "completed", "t4", 150.0, 250.0),
+            row("P1", 3000.0, 5, 3, 2000.0, "completed", "t5", 3010.0, 3300.0, shared=True),
+            row("P2", 3050.0, 4, 3, 1000.0, "completed", "t5", 3100.0, 3300.0, shared=True)]
     run = root / f"run-s{seed}"
     run.mkdir(parents=True)
     pd.DataFrame(rows, columns=REQUEST_COLUMNS).to_csv(run / "requests.csv", index=False)
@@ -379,12 +383,15 @@ def test_cli_json_on_a_run(tmp_path, capsys):
     run = write_line_run(tmp_path / "runs")
     assert main(["headroom", str(run), "--network-dir", str(tables), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["headroom_points"] == pytest.approx(100.0 * 2 / 7)
-    # E, served alone, is a spell too (too early for any of the requests)
-    assert out["unanswered"] == 4 and out["candidates"] == 4 and out["spells"] == 3
-    assert out["feasible_pairs"] == 3 and out["reachable"] == 2
+    assert out["headroom_points"] == pytest.approx(100.0 * 2 / 10)
+    # E and F, served alone, are spells too: E too late for every request; F, picked up at
+    # junction 1 at 150 s for 0, could have taken C2 (same trip, in its window) as well
+    assert out["unanswered"] == 4 and out["candidates"] == 4 and out["spells"] == 4
+    assert out["feasible_pairs"] == 4 and out["reachable"] == 2
     # A1's and A2's taxis have no next job: both pairs of the matching end by the run's end
-    assert out["headroom_free_points"] == pytest.approx(100.0 * 2 / 7)
+    assert out["headroom_free_points"] == pytest.approx(100.0 * 2 / 10)
+    # every served rider but P2 came by an empty taxi; A1's spell could have taken F (as C2)
+    assert out["answered_by_empty"] == 5 and out["swappable"] == 1
 
 
 def test_cli_study_ci_over_seeds(tmp_path, capsys):
@@ -394,12 +401,12 @@ def test_cli_study_ci_over_seeds(tmp_path, capsys):
     assert main(["headroom", str(tmp_path / "study"), "--network-dir", str(tables),
                  "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["headroom_points"] == pytest.approx(100.0 * 2 / 7)
+    assert out["headroom_points"] == pytest.approx(100.0 * 2 / 10)
     assert out["headroom_points_ci95"] == pytest.approx(0.0)
     assert out["seeds"] == [1, 2, 3] and len(out["runs"]) == 3
     assert main(["headroom", str(tmp_path / "study"), "--network-dir", str(tables)]) == 0
     text = capsys.readouterr().out
-    assert "headroom, first-order (points)" in text and "28.57 ± 0.00" in text
+    assert "headroom, first-order (points)" in text and "20.00 ± 0.00" in text
 
 
 def _one_error(capsys, argv) -> str:
