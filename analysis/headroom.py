@@ -30,7 +30,10 @@ those requests would appear? Definition (docs/design.md, "Headroom"), from run o
 It is first-order: a pooled detour costs its taxi the time it would have spent on its next
 jobs, and the bound ignores that. **``free``** is tighter: only pairs whose pooled ride ends, at
 v, in time for the taxi's next pick-up in the run (then driving there) and delivers both riders
-by the run's end, so that the rest of the run could have gone as it did.
+by the run's end, so that the rest of the run could have gone as it did. It also leaves out what
+pooling frees: **``chain``** lets a spell take a request an empty taxi answered, and that taxi,
+standing where it was freed, one unanswered request within v·T_w while the first would have kept
+it busy (:func:`chain_flow`, :func:`freed_arcs`).
 
 Distances are the run's network's edge graph as the run measures them (end of an edge to the end
 of another through its connections, internal lanes included; stops at the world's positions on
@@ -50,10 +53,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra, maximum_bipartite_matching
+from scipy.sparse.csgraph import dijkstra, maximum_bipartite_matching, maximum_flow
 
 from analysis.network import DEFAULT_NETWORK_DIR, edge_indices, load_network
-from analysis.runs import Run, RunError, scenario_key
+from analysis.runs import Run, RunError, read_record, scenario_key
 from analysis.table import POLICY_ORDER, MeanCI, Metric, mean_ci
 from sumo_net.network import Network, NetworkError
 from sumo_net.network import load_network as load_net_file
@@ -82,6 +85,7 @@ HEADROOM_METRICS: tuple[Metric, ...] = (
     Metric("headroom_free_points", "headroom, displacing nothing (points)", ".2f"),
     Metric("swappable_pct", "answered by an empty taxi, a spell could have (% of requests)",
            ".2f"),
+    Metric("headroom_chain_points", "headroom with freed empty taxis (points)", ".2f"),
 )
 
 
@@ -309,6 +313,71 @@ def feasible_pairs(roads: Roads, spells: Sequence[Spell], candidates: Sequence[C
     return pairs
 
 
+def freed_arcs(roads: Roads, rec: RunRecords, swappable: Sequence[int], positions: pd.DataFrame,
+               rules: Rules, times: np.ndarray, x: np.ndarray) -> list[tuple[int, int]]:
+    """(answered request, unanswered request) pairs such that the empty taxi that served the
+    first, had a spell taken it instead, was within v·T_w of the second's pick-up where it was
+    freed, at a time in the second's window while the first kept it busy in the run (from its
+    match to its drop-off, or the taxi's next match if sooner; after that the taxi was free in
+    the run anyway, and no empty taxi reached the second). The freed taxi stays where it was:
+    driving an empty taxi towards a request to come is a gain of dispatch open to every idle
+    taxi, not of pooling. Where it was: within what it drove at v from the end of its edge at
+    its last ``positions.csv`` record before the match (the end: nearer than any point of the edge along
+    the road) to the match; a request matched before the first record frees no known place."""
+    if not rec.unanswered or not len(swappable):
+        return []
+    u_o = np.array([c.origin[0] for c in rec.unanswered], dtype=int)
+    u_p = np.array([c.origin[1] for c in rec.unanswered])
+    r_u = np.array([c.request_s for c in rec.unanswered])
+    seg = np.clip(np.searchsorted(times, r_u, side="right") - 1, 0, len(times) - 2)
+    radius = (np.diff(x) / np.diff(times))[seg] * rules.max_wait_s
+    index = roads.net.edge_index
+    at = positions[positions.edge.astype(str).isin(index.keys())]
+    by_taxi = {t: (g.time_s.to_numpy(float), g.edge.astype(str).to_numpy())
+               for t, g in at.sort_values("time_s").groupby("taxi")}
+    arcs = []
+    for r in swappable:
+        taxi, match_s, free_until = rec.answered_by[r]
+        if taxi not in by_taxi:
+            continue
+        t_rec, e_rec = by_taxi[taxi]
+        k = int(np.searchsorted(t_rec, match_s, side="right")) - 1
+        if k < 0:
+            continue
+        e0, tau0 = index[e_rec[k]], float(t_rec[k])
+        latest = np.minimum(np.minimum(r_u + rules.max_pool_s, free_until), rules.end_s)
+        live = latest > np.maximum(r_u, match_s)
+        reach = roads.between(np.full(len(u_o), e0), roads.length[e0], u_o, u_p)
+        budget = float(np.interp(match_s, times, x) - np.interp(tau0, times, x)) + radius
+        arcs += [(r, int(u)) for u in np.nonzero(live & (reach <= budget + _EPS))[0]]
+    return arcs
+
+
+def chain_flow(n_spells: int, n_answered: int, n_unanswered: int,
+               direct: Sequence[tuple[int, int]], swaps: Sequence[tuple[int, int]],
+               freed: Sequence[tuple[int, int]]) -> int:
+    """The most unanswered requests answered when each spell takes one more rider, either an
+    unanswered request (``direct``: spell, unanswered) or a request an empty taxi answered
+    (``swaps``: spell, answered), whose taxi, freed, may take one unanswered request (``freed``:
+    answered, unanswered): a maximum flow, each request and spell used once."""
+    if not direct and not freed:
+        return 0
+    # nodes: source, spells, answered (in, out), unanswered, sink
+    s0, a_in, a_out = 1, 1 + n_spells, 1 + n_spells + n_answered
+    u0 = a_out + n_answered
+    sink = u0 + n_unanswered
+    arcs = [(0, s0 + i) for i in range(n_spells)]
+    arcs += [(s0 + i, u0 + u) for i, u in direct]
+    arcs += [(s0 + i, a_in + r) for i, r in swaps]
+    arcs += [(a_in + r, a_out + r) for r in range(n_answered)]
+    arcs += [(a_out + r, u0 + u) for r, u in freed]
+    arcs += [(u0 + u, sink) for u in range(n_unanswered)]
+    rows, cols = zip(*sorted(set(arcs)), strict=True)
+    graph = sp.csr_matrix((np.ones(len(rows), dtype=np.int32), (rows, cols)),
+                          shape=(sink + 1, sink + 1))
+    return int(maximum_flow(graph, 0, sink).flow_value)
+
+
 def max_matching(n_spells: int, n_candidates: int, edges: Sequence[tuple[int, int]]) -> int:
     """Size of a maximum one-to-one matching of candidates (rows) to spells (columns)."""
     if not edges:
@@ -324,11 +393,23 @@ def _bool(col: pd.Series) -> np.ndarray:
     return col.astype(str).str.lower().isin(("true", "1", "1.0")).to_numpy()
 
 
-def read_run(run: Run, roads: Roads
-             ) -> tuple[pd.DataFrame, list[Spell], list[Candidate], list[Candidate]]:
-    """requests.csv, the run's partial spells, its unanswered sharing requests and the sharing
-    requests an empty taxi answered, with every recorded direct distance checked against the
-    network's."""
+@dataclass(frozen=True)
+class RunRecords:
+    """What the bound reads of a run's requests.csv."""
+
+    requests: pd.DataFrame
+    spells: list[Spell]
+    candidates: list[Candidate]  #: unanswered requests that share
+    unanswered: list[Candidate]  #: every unanswered request a taxi could serve
+    answered: list[Candidate]  #: sharing requests an empty taxi answered
+    #: per answered request: its taxi, match time and the end of what it kept the taxi busy
+    #: with (its drop-off, the taxi's next match if sooner, or the run's end), s
+    answered_by: list[tuple[str, float, float]]
+
+
+def read_run(run: Run, roads: Roads) -> RunRecords:
+    """The run's partial spells, its unanswered requests and the sharing requests an empty taxi
+    answered, with every recorded direct distance checked against the network's."""
     req = run.read_csv("requests.csv", "the headroom")
     need = ["origin_edge", "destination_edge", "shares", "taxi"]
     missing = [c for c in need if c not in req.columns]
@@ -376,8 +457,9 @@ def read_run(run: Run, roads: Roads
     def as_candidate(k: int) -> Candidate:
         return Candidate(str(req.request_id.iloc[k]), float(req.request_time_s.iloc[k]),
                          (int(o[k]), float(po[k])), (int(d[k]), float(qd[k])), float(direct[k]))
-    cand_at = np.nonzero(shares & np.isin(status, ("cancelled", "waiting_at_end")))[0]
-    candidates = [as_candidate(k) for k in cand_at.tolist()]
+    open_ = np.isin(status, ("cancelled", "waiting_at_end"))
+    candidates = [as_candidate(k) for k in np.nonzero(shares & open_)[0].tolist()]
+    unanswered = [as_candidate(k) for k in np.nonzero(open_)[0].tolist()]
     # requests an empty taxi answered: picked up, and not a second rider (no one else in their
     # taxi between its pick-up and drop-off when they were matched)
     drop = req.dropoff_time_s.to_numpy(float)
@@ -387,7 +469,12 @@ def read_run(run: Run, roads: Roads
         aboard.setdefault(taxi[k], []).append((k, float(pick[k]), float(drop[k])))
     first = [k for k in np.nonzero(shares & np.isfinite(pick) & (taxi != ""))[0].tolist()
              if not any(m != k and p <= match_t[k] < q for m, p, q in aboard[taxi[k]])]
-    return req, spells, candidates, [as_candidate(k) for k in first]
+    by = []
+    for k in first:  # busy with it until its drop-off, or the taxi's next match if sooner
+        after = [t for t, m in jobs.get(taxi[k], []) if t > match_t[k] and m != k]
+        by.append((taxi[k], float(match_t[k]),
+                   min(float(drop[k]), min(after, default=np.inf), run.duration_s)))
+    return RunRecords(req, spells, candidates, unanswered, [as_candidate(k) for k in first], by)
 
 
 def rules_of(run: Run) -> Rules:
@@ -401,17 +488,27 @@ def rules_of(run: Run) -> Rules:
 def run_headroom(run: Run, network_dir: str | Path | None = None) -> dict:
     """One run's headroom figures (:data:`HEADROOM_METRICS` and the counts behind them)."""
     roads = run_roads(run, network_dir)
-    req, spells, candidates, answered = read_run(run, roads)
+    rec = read_run(run, roads)
+    req, spells, candidates, answered = rec.requests, rec.spells, rec.candidates, rec.answered
     net_csv = run.read_csv("network.csv", "the headroom")
     times, x = speed_profile(net_csv, run.path / "network.csv")
     rules = rules_of(run)
     pairs = feasible_pairs(roads, spells, candidates, rules, times, x)
-    # the room for what the bound leaves out the other way: requests an empty taxi served that
-    # a spell (another rider's) could have taken, freeing that taxi
+    # what the bound leaves out the other way: requests an empty taxi served that a spell (another
+    # rider's) could have taken, freeing that taxi for an unanswered request
     swaps = [p for p in feasible_pairs(roads, spells, answered, rules, times, x)
              if spells[p.spell].trip != answered[p.candidate].trip]
     swappable = max_matching(len(spells), len(answered),
                              [(p.candidate, p.spell) for p in swaps])
+    chain = math.nan
+    if (run.path / "positions.csv").is_file():
+        freed = freed_arcs(roads, rec, sorted({p.candidate for p in swaps}),
+                           read_record(run.path / "positions.csv", ["time_s", "taxi", "edge"]),
+                           rules, times, x)
+        u_of = {c.trip: u for u, c in enumerate(rec.unanswered)}
+        chain = float(chain_flow(len(spells), len(answered), len(rec.unanswered),
+                                 [(p.spell, u_of[candidates[p.candidate].trip]) for p in pairs],
+                                 [(p.spell, p.candidate) for p in swaps], freed))
     n = len(req)
     status = req.status.astype(str)
     unanswered = int(status.isin(UNANSWERED).sum())
@@ -430,7 +527,8 @@ def run_headroom(run: Run, network_dir: str | Path | None = None) -> dict:
             "headroom_requests": matched, "headroom_points": matched * pct,
             "headroom_free_requests": free, "headroom_free_points": free * pct,
             "answered_by_empty": len(answered), "swappable": swappable,
-            "swappable_pct": swappable * pct}
+            "swappable_pct": swappable * pct, "headroom_chain_requests": chain,
+            "headroom_chain_points": chain * pct}
 
 
 @dataclass(frozen=True)
@@ -479,7 +577,9 @@ def format_headroom(rows: Sequence[HeadroomRow]) -> str:
                  "partially occupied taxis could have added knowing the future requests "
                  "(first-order: ignores what a detour costs the taxi's later jobs; "
                  "\"displacing nothing\": the pooled ride ends in time for the taxi's next "
-                 "pick-up); docs/design.md, \"Headroom\"")
+                 "pick-up; \"with freed empty taxis\": a spell may instead take a request an "
+                 "empty taxi answered, freeing it for an unanswered one); docs/design.md, "
+                 "\"Headroom\"")
     return "\n".join(lines) + "\n"
 
 

@@ -392,6 +392,7 @@ def test_cli_json_on_a_run(tmp_path, capsys):
     assert out["headroom_free_points"] == pytest.approx(100.0 * 2 / 10)
     # every served rider but P2 came by an empty taxi; A1's spell could have taken F (as C2)
     assert out["answered_by_empty"] == 5 and out["swappable"] == 1
+    assert out["headroom_chain_points"] is None  # the run has no positions.csv
 
 
 def test_cli_study_ci_over_seeds(tmp_path, capsys):
@@ -453,3 +454,39 @@ def test_speed_profile_holds_each_row_to_the_next():
     pairs = feasible_pairs(roads, spells[:1], [c], Rules(1.5, 50.0, 60.0, False, 10800.0),
                            times, x)
     assert len(pairs) == 1 and pairs[0].ride_a_at_pickup_m == pytest.approx(3000.0)
+
+
+def test_chain_flow_by_hand():
+    """Spell 0 can take unanswered U0 directly or answered R0, whose freed taxi can take U1;
+    spell 1 can take only U0. Spell 1 on U0 and spell 0 on R0, freeing a taxi for U1: 2.
+    Without the freed arc, 1 (both spells want U0)."""
+    from analysis.headroom import chain_flow
+
+    direct, swaps = [(0, 0), (1, 0)], [(0, 0)]
+    assert chain_flow(2, 1, 2, direct, swaps, [(0, 1)]) == 2
+    assert chain_flow(2, 1, 2, direct, swaps, []) == 1
+    # a freed taxi takes one request only, and an answered request frees one taxi
+    assert chain_flow(2, 1, 3, [], [(0, 0), (1, 0)], [(0, 1), (0, 2)]) == 1
+    assert chain_flow(1, 0, 1, [], [], []) == 0
+
+
+@pytest.mark.parametrize("junction, request_s, free_until, arc", [
+    (4, 220.0, 10800.0, True), (5, 220.0, 10800.0, False), (4, 220.0, 200.0, False),
+    (4, 100.0, 10800.0, True), (4, 80.0, 10800.0, False)])
+def test_freed_taxi_reach(junction, request_s, free_until, arc):
+    """F's taxi was at the end of 3 → 4 (junction 4) at its last record, 120 s, before F's match
+    at 150 s, so within 300 m of there when freed, and stays. An unanswered U at junction 4 is
+    within T_w × v = 500 m; one at 5 (1 km) is not; nor one requested after F's drop-off in the
+    run (200 s), when the taxi was free anyway; nor one whose window (T_m = 60 s) closed before
+    the match (at 80 s); one requested at 100 s still waits at 150 s."""
+    from analysis.headroom import RunRecords, freed_arcs
+
+    roads, _, _, rules = line_case()
+    f = Candidate("F", 100.0, out_of(1, 0), into(0, 1), 1000.0)
+    u = Candidate("U", request_s, out_of(junction, 9), into(9, junction), 1000.0)
+    rec = RunRecords(pd.DataFrame(), [], [u], [u], [f], [("t4", 150.0, free_until)])
+    assert roads.net.edge_ids[6] == "l4f"
+    positions = pd.DataFrame({"time_s": [120.0, 180.0], "taxi": ["t4", "t4"],
+                              "edge": ["l4f", "l1f"]})
+    assert freed_arcs(roads, rec, [0], positions, rules, *const_speed()) == ([(0, 0)] if arc
+                                                                             else [])
