@@ -33,7 +33,7 @@ v, in time for the taxi's next pick-up in the run (then driving there) and deliv
 by the run's end, so that the rest of the run could have gone as it did. It also leaves out what
 pooling frees: **``chain``** lets a spell take a request an empty taxi answered, and that taxi,
 standing where it was freed, one unanswered request within v·T_w while the first would have kept
-it busy (:func:`chain_flow`, :func:`freed_arcs`).
+it busy (:func:`chain_bound`, :func:`freed_arcs`).
 
 Distances are the run's network's edge graph as the run measures them (end of an edge to the end
 of another through its connections, internal lanes included; stops at the world's positions on
@@ -53,7 +53,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra, maximum_bipartite_matching, maximum_flow
+from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.sparse.csgraph import dijkstra, maximum_bipartite_matching
 
 from analysis.network import DEFAULT_NETWORK_DIR, edge_indices, load_network
 from analysis.runs import Run, RunError, read_record, scenario_key
@@ -353,29 +354,56 @@ def freed_arcs(roads: Roads, rec: RunRecords, swappable: Sequence[int], position
     return arcs
 
 
-def chain_flow(n_spells: int, n_answered: int, n_unanswered: int,
-               direct: Sequence[tuple[int, int]], swaps: Sequence[tuple[int, int]],
-               freed: Sequence[tuple[int, int]]) -> int:
+def chain_bound(n_spells: int, n_answered: int, n_unanswered: int,
+                direct: Sequence[tuple[int, int]], swaps: Sequence[tuple[int, int]],
+                freed: Sequence[tuple[int, int]], own_spell: dict[int, int] | None = None) -> int:
     """The most unanswered requests answered when each spell takes one more rider, either an
     unanswered request (``direct``: spell, unanswered) or a request an empty taxi answered
     (``swaps``: spell, answered), whose taxi, freed, may take one unanswered request (``freed``:
-    answered, unanswered): a maximum flow, each request and spell used once."""
+    answered, unanswered); every request and spell used once, and a spell whose own rider was
+    given to another spell (``own_spell``: answered → its spell) is gone. An integer program
+    (scipy's ``milp``, HiGHS); without ``own_spell`` it is a maximum flow."""
+    own_spell = own_spell or {}
+    useful = {r for r, _ in freed}
+    swaps = [(i, r) for i, r in swaps if r in useful]
+    fed = {r for _, r in swaps}
+    freed = [(r, u) for r, u in freed if r in fed]
     if not direct and not freed:
         return 0
-    # nodes: source, spells, answered (in, out), unanswered, sink
-    s0, a_in, a_out = 1, 1 + n_spells, 1 + n_spells + n_answered
-    u0 = a_out + n_answered
-    sink = u0 + n_unanswered
-    arcs = [(0, s0 + i) for i in range(n_spells)]
-    arcs += [(s0 + i, u0 + u) for i, u in direct]
-    arcs += [(s0 + i, a_in + r) for i, r in swaps]
-    arcs += [(a_in + r, a_out + r) for r in range(n_answered)]
-    arcs += [(a_out + r, u0 + u) for r, u in freed]
-    arcs += [(u0 + u, sink) for u in range(n_unanswered)]
-    rows, cols = zip(*sorted(set(arcs)), strict=True)
-    graph = sp.csr_matrix((np.ones(len(rows), dtype=np.int32), (rows, cols)),
-                          shape=(sink + 1, sink + 1))
-    return int(maximum_flow(graph, 0, sink).flow_value)
+    nx, ny = len(direct), len(swaps)
+    n = nx + ny + len(freed)
+    by_spell: dict[int, list[tuple[int, float]]] = {}
+    by_u: dict[int, list[tuple[int, float]]] = {}
+    swap_into: dict[int, list[int]] = {}
+    frees: dict[int, list[int]] = {}
+    for k, (i, u) in enumerate(direct):
+        by_spell.setdefault(i, []).append((k, 1.0))
+        by_u.setdefault(u, []).append((k, 1.0))
+    for k, (i, r) in enumerate(swaps):
+        by_spell.setdefault(i, []).append((nx + k, 1.0))
+        swap_into.setdefault(r, []).append(nx + k)
+    for k, (r, u) in enumerate(freed):
+        by_u.setdefault(u, []).append((nx + ny + k, 1.0))
+        frees.setdefault(r, []).append(nx + ny + k)
+    for r, i in own_spell.items():  # no spell once its own rider rode in another taxi
+        if r in swap_into:
+            by_spell.setdefault(i, []).extend((c, 1.0) for c in swap_into[r])
+    groups = list(by_spell.values()) + [[(c, 1.0) for c in cs] for cs in swap_into.values()]
+    groups += list(by_u.values())
+    # a taxi is freed only if its request rode elsewhere: Σ freed − Σ swapped ≤ 0
+    tied = [[(c, 1.0) for c in frees.get(r, [])] + [(c, -1.0) for c in cs]
+            for r, cs in swap_into.items()]
+    rows = [k for k, g in enumerate(groups + tied) for _ in g]
+    cols = [c for g in groups + tied for c, _ in g]
+    vals = [v for g in groups + tied for _, v in g]
+    a = sp.csr_matrix((vals, (rows, cols)), shape=(len(groups) + len(tied), n))
+    b_up = np.concatenate([np.ones(len(groups)), np.zeros(len(tied))])
+    objective = np.concatenate([-np.ones(nx), np.zeros(ny), -np.ones(len(freed))])
+    res = milp(objective, constraints=LinearConstraint(a, -np.inf, b_up),
+               integrality=np.ones(n), bounds=Bounds(0, 1))
+    if not res.success:
+        raise RunError(f"the chain bound's integer program failed: {res.message}")
+    return int(round(-res.fun))
 
 
 def max_matching(n_spells: int, n_candidates: int, edges: Sequence[tuple[int, int]]) -> int:
@@ -506,9 +534,11 @@ def run_headroom(run: Run, network_dir: str | Path | None = None) -> dict:
                            read_record(run.path / "positions.csv", ["time_s", "taxi", "edge"]),
                            rules, times, x)
         u_of = {c.trip: u for u, c in enumerate(rec.unanswered)}
-        chain = float(chain_flow(len(spells), len(answered), len(rec.unanswered),
-                                 [(p.spell, u_of[candidates[p.candidate].trip]) for p in pairs],
-                                 [(p.spell, p.candidate) for p in swaps], freed))
+        spell_of = {sp_.trip: i for i, sp_ in enumerate(spells)}
+        own = {r: spell_of[c.trip] for r, c in enumerate(answered) if c.trip in spell_of}
+        chain = float(chain_bound(len(spells), len(answered), len(rec.unanswered),
+                                  [(p.spell, u_of[candidates[p.candidate].trip]) for p in pairs],
+                                  [(p.spell, p.candidate) for p in swaps], freed, own))
     n = len(req)
     status = req.status.astype(str)
     unanswered = int(status.isin(UNANSWERED).sum())

@@ -456,18 +456,53 @@ def test_speed_profile_holds_each_row_to_the_next():
     assert len(pairs) == 1 and pairs[0].ride_a_at_pickup_m == pytest.approx(3000.0)
 
 
-def test_chain_flow_by_hand():
+def test_chain_bound_by_hand():
     """Spell 0 can take unanswered U0 directly or answered R0, whose freed taxi can take U1;
     spell 1 can take only U0. Spell 1 on U0 and spell 0 on R0, freeing a taxi for U1: 2.
     Without the freed arc, 1 (both spells want U0)."""
-    from analysis.headroom import chain_flow
+    from analysis.headroom import chain_bound
 
     direct, swaps = [(0, 0), (1, 0)], [(0, 0)]
-    assert chain_flow(2, 1, 2, direct, swaps, [(0, 1)]) == 2
-    assert chain_flow(2, 1, 2, direct, swaps, []) == 1
+    assert chain_bound(2, 1, 2, direct, swaps, [(0, 1)]) == 2
+    assert chain_bound(2, 1, 2, direct, swaps, []) == 1
     # a freed taxi takes one request only, and an answered request frees one taxi
-    assert chain_flow(2, 1, 3, [], [(0, 0), (1, 0)], [(0, 1), (0, 2)]) == 1
-    assert chain_flow(1, 0, 1, [], [], []) == 0
+    assert chain_bound(2, 1, 3, [], [(0, 0), (1, 0)], [(0, 1), (0, 2)]) == 1
+    assert chain_bound(1, 0, 1, [], [], []) == 0
+    # R0 is spell 0's own rider: given to spell 1 (freeing its taxi for U1), spell 0 is gone,
+    # so spell 0 → U0 and spell 1 → R0 → U1 cannot both be: 1
+    assert chain_bound(2, 1, 2, [(0, 0)], [(1, 0)], [(0, 1)]) == 2
+    assert chain_bound(2, 1, 2, [(0, 0)], [(1, 0)], [(0, 1)], own_spell={0: 0}) == 1
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_chain_bound_against_exhaustive_search(seed):
+    """Small random instances: the integer program against every choice of arcs."""
+    from analysis.headroom import chain_bound
+
+    rng = np.random.default_rng(seed)
+    n_s, n_r, n_u = 3, 2, 3
+    pick = [(a, b) for a in range(n_s) for b in range(n_u) if rng.random() < 0.3]
+    swaps = [(a, b) for a in range(n_s) for b in range(n_r) if rng.random() < 0.4]
+    freed = [(a, b) for a in range(n_r) for b in range(n_u) if rng.random() < 0.4]
+    own = {0: 2} if seed % 2 else {}
+    best = 0
+    for dx in itertools.product([0, 1], repeat=len(pick)):
+        for dy in itertools.product([0, 1], repeat=len(swaps)):
+            for dz in itertools.product([0, 1], repeat=len(freed)):
+                xs = [p for p, on in zip(pick, dx, strict=True) if on]
+                ys = [p for p, on in zip(swaps, dy, strict=True) if on]
+                zs = [p for p, on in zip(freed, dz, strict=True) if on]
+                used = [i for i, _ in xs] + [i for i, _ in ys] + [own[r] for _, r in ys
+                                                                   if r in own]
+                riders = [r for _, r in ys]
+                if len(used) != len(set(used)) or len(riders) != len(set(riders)):
+                    continue
+                if any(r not in riders for r, _ in zs) or len({r for r, _ in zs}) != len(zs):
+                    continue
+                served = [u for _, u in xs] + [u for _, u in zs]
+                if len(served) == len(set(served)):
+                    best = max(best, len(served))
+    assert chain_bound(n_s, n_r, n_u, pick, swaps, freed, own) == best
 
 
 @pytest.mark.parametrize("junction, request_s, free_until, arc", [
