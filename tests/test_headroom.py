@@ -525,3 +525,82 @@ def test_freed_taxi_reach(junction, request_s, free_until, arc):
                               "edge": ["l4f", "l1f"]})
     assert freed_arcs(roads, rec, [0], positions, rules, *const_speed()) == ([(0, 0)] if arc
                                                                              else [])
+
+
+# -- a real run: the paper world on a 5×5 grid, every pooling the matcher made is in the bound -----
+def test_every_real_pooling_is_in_the_bound(tmp_path):
+    """A 25-min `shortest` run of the paper world (4 taxis, 90 requests, matching pool-first so
+    that a partial taxi takes a rider only within T_w, the ETA factor off): the run's recorded
+    direct distances are the bound's network's, and every second rider the matcher gave a
+    partially occupied taxi is a pair of the bound for that taxi's first rider (the real taxi
+    did it; it was mid-edge, the bound looks at junctions, so the pairs whose window leaves the
+    taxi less than one edge's time to its next junction are left out)."""
+    from analysis.headroom import read_run
+    from analysis.runs import load_run
+    from cosim.demand.source import DemandInputs, Request
+    from cosim.paper_world import as_paper_network, junction_stop_edges
+    from cosim.run import close_run, open_run
+    from cosim.scenario import load_scenario
+
+    v, side, n = 10.0, 200.0, 5
+    jid = [f"J{c}{r}" for c in range(n) for r in range(n)]
+    index = {j: k for k, j in enumerate(jid)}
+    pairs = [(f"J{c}{r}", f"J{c + dc}{r + dr}") for c in range(n) for r in range(n)
+             for dc, dr in ((1, 0), (0, 1)) if c + dc < n and r + dr < n]
+    pairs += [(b, a) for a, b in pairs]
+    m = len(pairs)
+    base = Network(np.array(jid, dtype=object),
+                   np.array([[side * int(j[1]), side * int(j[2])] for j in jid]),
+                   np.array([a + b for a, b in pairs], dtype=object),
+                   np.array([index[a] for a, _ in pairs]), np.array([index[b] for _, b in pairs]),
+                   np.full(m, side), np.full(m, v), np.ones(m, dtype=int), np.zeros(0, dtype=int),
+                   np.zeros(0, dtype=int), np.zeros(0), source="grid5")
+    net = as_paper_network(base, v)
+    rng = np.random.default_rng(7)
+    reqs = []
+    for k, t in enumerate(np.sort(rng.uniform(0, 1400, 90))):
+        o, d = (int(x) for x in rng.choice(len(jid), 2, replace=False))
+        reqs.append(Request(f"r{k}", float(t), o, d, -1, -1, True))
+    reqs = junction_stop_edges(net, reqs)
+    sc = load_scenario(None, ["world=paper", "policy=shortest", "fleet.size=4",
+                              "fleet.idle=stop", "background.vehicles_per_hour=0",
+                              "paper_world.speed=fixed", f"paper_world.fixed_speed_mps={v}",
+                              "matching.alpha=1.5", "matching.max_wait_s=90",
+                              "matching.max_pool_s=300", "matching.order=pool-first",
+                              "matching.eta_learning_pickups=0", "duration_s=1500",
+                              "record_interval_s=60"])
+    run_dir = tmp_path / "run"
+    ctl = open_run(sc, None, net, DemandInputs(reqs, lambda t: None, []), run_dir,
+                   np.random.default_rng(0))
+    ctl.add_fleet([int(e) for e in rng.choice(m, 4, replace=False)])
+    while ctl.world.time_s < 1500:
+        ctl.step()
+    ctl.finish()
+    close_run(ctl, run_dir, "complete", {})
+
+    roads = Roads(net)
+    rec = read_run(load_run(run_dir), roads)  # checks every direct distance against roads
+    req = rec.requests
+    times, x = speed_profile(pd.read_csv(run_dir / "network.csv"), run_dir / "network.csv")
+    rules = Rules(1.5, 90.0, 300.0, False, 1500.0)
+    eid = net.edge_index
+    shared = req[req.shared.astype(bool) & req.pickup_time_s.notna()]
+    checked = 0
+    for b in shared.itertuples():
+        firsts = shared[(shared.taxi == b.taxi) & (shared.pickup_time_s <= b.match_time_s)
+                        & (shared.dropoff_time_s.fillna(np.inf) > b.match_time_s)
+                        & (shared.request_id != b.request_id)]
+        if firsts.empty or b.match_time_s + side / v >= b.request_time_s + rules.max_pool_s:
+            continue
+        a = firsts.iloc[0]
+        oa, da, ob, db = (eid[e] for e in (a.origin_edge, a.destination_edge, b.origin_edge,
+                                            b.destination_edge))
+        spell = Spell(a.request_id, a.taxi, float(a.pickup_time_s), (oa, 0.0),
+                      (da, float(net.edge_length_m[da])), float(a.direct_distance_m))
+        cand = Candidate(b.request_id, float(b.request_time_s), (ob, 0.0),
+                         (db, float(net.edge_length_m[db])), float(b.direct_distance_m))
+        assert feasible_pairs(roads, [spell], [cand], rules, times, x), (a.request_id,
+                                                                         b.request_id)
+        checked += 1
+    assert checked >= 3
+    assert len(rec.candidates) > 0 and len(rec.spells) > 0
