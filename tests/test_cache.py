@@ -83,7 +83,125 @@ def test_off_keeps_nothing_and_a_damaged_entry_is_computed_again(cache_dir, monk
         again = DistanceTable(g, on_demand=False)
         assert np.array_equal(again.matrix, expect)
         assert np.array_equal(np.load(entry), expect)  # and kept whole again
-    assert [p.name for p in cache_dir.iterdir()] == [entry.name]  # no temporary file left
+    assert sorted(p.name for p in cache_dir.iterdir()) == sorted(  # no temporary file left
+        [entry.name, entry.name.replace(".matrix.npy", f".{cache.MANIFEST}")])
+
+
+def _flip(path, offset: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("where", ["body-first", "body-middle", "body-last", "header-shape",
+                                   "header-dtype", "manifest", "no-manifest", "one-file-gone",
+                                   "other-entry's-file"])
+@pytest.mark.parametrize("mmap", [True, False], ids=["mapped", "read"])
+def test_a_damaged_entry_is_never_used(where, mmap, cache_dir, caplog):
+    """A byte flipped anywhere in an entry (its header intact or not) is found by the sha256 of
+    the payload: the entry is not used, the event is logged, and the entry is deleted."""
+    arrays = {"a": np.arange(1000, dtype=np.float64), "b": np.arange(12, dtype=np.int32)}
+    cache.save("k", "e1", arrays)
+    cache.save("k", "e2", {"a": np.ones(1000), "b": np.zeros(12, dtype=np.int32)})
+    a = cache_dir / "k-e1.a.npy"
+    body = len(a.read_bytes()) - arrays["a"].nbytes
+    manifest = cache_dir / f"k-e1.{cache.MANIFEST}"
+    if where.startswith("body"):
+        _flip(a, {"body-first": body, "body-middle": body + 4003, "body-last": -1}[where])
+    elif where == "header-shape":  # "(1000,)" becomes "(1001,)"? no: the digit 0 → 1 of 1000
+        text = a.read_bytes()
+        a.write_bytes(text.replace(b"(1000,)", b"(999,) "))
+    elif where == "header-dtype":
+        a.write_bytes(a.read_bytes().replace(b"<f8", b"<i8"))
+    elif where == "manifest":
+        manifest.write_text(manifest.read_text().replace('"a": "', '"a": "0'))
+    elif where == "no-manifest":
+        manifest.unlink()
+    elif where == "one-file-gone":
+        (cache_dir / "k-e1.b.npy").unlink()
+    else:  # an entry's file replaced by another entry's (same dtype and shape)
+        a.write_bytes((cache_dir / "k-e2.a.npy").read_bytes())
+    caplog.clear()
+    assert cache.load("k", "e1", ("a", "b"), mmap=mmap) is None
+    if where != "no-manifest":
+        assert "k-e1 is damaged" in caplog.text
+        assert not list(cache_dir.glob("k-e1.*"))  # deleted: computed and kept whole next time
+    kept = cache.load("k", "e2", ("a", "b"), mmap=mmap)  # the other entry is untouched
+    assert kept is not None and np.array_equal(kept["a"], np.ones(1000))
+    cache.save("k", "e1", arrays)
+    again = cache.load("k", "e1", ("a", "b"), mmap=mmap)
+    assert again is not None and np.array_equal(again["a"], arrays["a"])
+
+
+@pytest.mark.parametrize("err", ["EROFS", "EACCES", "ENOSPC", "EFBIG"])
+def test_a_read_only_or_full_cache_is_skipped(err, cache_dir, monkeypatch, caplog):
+    """A read-only cache folder (or one root may not write either), a full disk, a file-size
+    limit: the entry is not kept (a warning), no temporary file is left, the run goes on; an
+    entry already there is still read, and a damaged one that cannot be deleted is still not
+    used."""
+    import errno
+    import os
+
+    cache.save("k", "e", {"a": np.arange(3.0)})
+    cache.save("k", "d", {"a": np.arange(3.0)})
+    _flip(cache_dir / "k-d.a.npy", -1)
+    code = getattr(errno, err)
+
+    def refused(*a, **k):
+        raise OSError(code, os.strerror(code))
+
+    real_save = np.save
+    if err in ("EROFS", "EACCES"):
+        monkeypatch.setattr(cache.tempfile, "mkstemp", refused)
+        monkeypatch.setattr(cache.Path, "unlink", refused)
+    else:  # the temporary file is created, then writing it fails
+        monkeypatch.setattr(np, "save", lambda fh, *a, **k: (real_save(fh, np.zeros(10)),
+                                                             refused()))
+    cache.save("k", "f", {"a": np.arange(4.0)})
+    assert "could not keep k-f" in caplog.text and os.strerror(code) in caplog.text
+    assert np.array_equal(cache.load("k", "e", ("a",))["a"], np.arange(3.0))
+    assert cache.load("k", "d", ("a",)) is None
+    monkeypatch.undo()
+    assert not [p for p in cache_dir.iterdir() if p.name.startswith((".", "k-f"))]
+
+
+def test_a_cache_folder_that_is_a_file_is_skipped(tmp_path, monkeypatch, caplog):
+    target = tmp_path / "file"
+    target.write_text("x")
+    monkeypatch.setenv(cache.CACHE_DIR_ENV, str(target))
+    cache.save("k", "e", {"a": np.arange(3.0)})
+    assert cache.load("k", "e", ("a",)) is None and "could not keep" in caplog.text
+    assert target.read_text() == "x"
+
+
+def test_concurrent_writers_leave_one_whole_entry(cache_dir):
+    """Processes writing and reading one entry at once: every read is None or the whole entry."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_write_many, args=(str(cache_dir), k)) for k in range(3)]
+    for p in procs:
+        p.start()
+    seen = 0
+    while any(p.is_alive() for p in procs):
+        found = cache.load("k", "e", ("a", "b"))
+        if found is not None:
+            seen += 1
+            assert np.array_equal(found["a"], np.arange(50_000.0))
+            assert np.array_equal(found["b"], np.arange(7))
+    for p in procs:
+        p.join()
+        assert p.exitcode == 0
+    assert cache.load("k", "e", ("a", "b")) is not None
+    assert not [p for p in cache_dir.iterdir() if p.name.startswith(".")]
+
+
+def _write_many(folder: str, k: int) -> None:
+    import os
+
+    os.environ[cache.CACHE_DIR_ENV] = folder
+    for _ in range(20):
+        cache.save("k", "e", {"a": np.arange(50_000.0), "b": np.arange(7)})
 
 
 def test_only_the_last_entries_of_a_kind_are_kept(cache_dir, monkeypatch):
@@ -163,3 +281,74 @@ def test_uniform_speed_gives_exactly_length_over_v_and_no_new_version():
     # changes in its last bits sample after sample (what the paper world used to do)
     assert np.allclose(noisy.edge_time_s, length / v, rtol=1e-12)
     assert noisy.version > 10
+
+
+CLOCK_COLUMNS = ("plan_time_ms", "probabilities_ms", "solve_ms", "plan_cpu_ms")
+
+
+def _outputs(out) -> dict[str, object]:
+    """A run's outputs (CSVs and summary.json) without what the wall clock writes."""
+    import json
+
+    import pandas as pd
+
+    (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
+    found: dict[str, object] = {"summary": json.loads((run_dir / "summary.json").read_text())}
+    for f in sorted(run_dir.glob("*.csv")):
+        if f.name == "plans.csv":
+            found[f.name] = pd.read_csv(f).drop(columns=list(CLOCK_COLUMNS)).to_csv()
+        else:
+            found[f.name] = f.read_bytes()
+    return found
+
+
+def _damage_bodies(path, every: int = 4093) -> None:
+    """Flip one bit in every ``every`` bytes of an .npy body, its header left as it was (the
+    damage a header check alone lets through)."""
+    data = bytearray(path.read_bytes())
+    header = 10 + int.from_bytes(data[8:10], "little")  # .npy version 1: magic, version, length
+    for k in range(header, len(data), every):
+        data[k] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def _run(argv, out, folder):
+    """One run in its own process (a run's planner keeps state in its process: the Gurobi
+    licence found too small, say), its log on stderr."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, cache.CACHE_DIR_ENV: str(folder)}
+    proc = subprocess.run([sys.executable, "-m", "cosim", *argv, "--out", str(out)], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    return proc.stderr
+
+
+@pytest.mark.shenzhen
+@pytest.mark.parametrize("kind", ["all-pairs", "demand-model"])
+def test_a_run_on_a_damaged_cache_gives_the_clean_runs_outputs(kind, shenzhen_build,
+                                                               shenzhen_data, tmp_path):
+    """Every file of every entry of one kind damaged inside its body (header intact): the run
+    recomputes those entries (and says so in its log) and its outputs equal a run's on a clean
+    cache; the entries are kept whole again."""
+    net = shenzhen_build / "shenzhen.net.xml.gz"
+    argv = ["run", "--world", "paper", "--duration", "600", "--net", str(net), "--no-progress"]
+    folder = tmp_path / "cache"
+    _run(argv, tmp_path / "clean", folder)  # fills the cache
+    clean = _outputs(tmp_path / "clean")
+    # all-pairs: the edge graph's matrix and predecessors, the junction graph's matrix;
+    # demand-model: its six arrays
+    entries = sorted(folder.glob(f"{kind}-*.npy"))
+    assert len(entries) >= 3, f"no {kind} entries were kept"
+    for f in entries:
+        _damage_bodies(f)
+    log = _run(argv, tmp_path / "damaged", folder)
+    assert _outputs(tmp_path / "damaged") == clean
+    damaged = {f.name.split(".")[0] for f in entries}
+    assert {e for e in damaged if f"{e} is damaged" in log} == damaged
+    assert {f.name.split(".")[0] for f in folder.glob(f"{kind}-*.{cache.MANIFEST}")} == damaged
+    log = _run(argv, tmp_path / "again", folder)  # kept whole again
+    assert "damaged" not in log and _outputs(tmp_path / "again") == clean
