@@ -523,7 +523,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
     extra = {"failed_checks": failed, "error": error,
              "network": component.to_dict() if component is not None else None}
     if demand.replay is not None:
-        extra["replay"] = demand.replay
+        extra["replay"] = _replay_counts(demand.replay, controller, status)
     try:
         summary = close_run(controller, run_dir, status, extra, timing)
     except Exception as exc:  # the outputs could not be written (disk full, ...)
@@ -533,6 +533,16 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
                    "error": error + "".join(traceback.format_exception(exc))}
         _write_final_summary(run_dir, summary)
     return RunResult(run_dir, str(summary["status"]), summary)
+
+
+def _replay_counts(replay: dict, controller: Controller, status: str) -> dict:
+    """The replay's report with the requests due within the duration that no step reached (due
+    after the last step began) counted as dropped, so its requests are the run's issued ones."""
+    late = len(controller.trips) - controller._next_trip
+    if not late or status not in (RunStatus.COMPLETE, RunStatus.CHECK_FAILED):
+        return replay
+    return {**replay, "requests": replay["requests"] - late,
+            "dropped": {**replay["dropped"], "after_last_step": late}}
 
 
 def _step(controller: Controller, screenshot: Path | None) -> None:

@@ -919,3 +919,236 @@ def test_demand_output_location(argv, message, world, capsys, monkeypatch):
     rc, _, err = call(demand_main, argv, capsys)
     assert_one_line_error(rc, err, message)
     assert snapshot(world) == before
+
+
+# ------------------------------------------------------- input files in odd encodings or shapes
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "tiny"
+NO_SUMO_OUTPUTS = ["--set", "outputs.fcd=false", "--set", "outputs.tripinfo=false",
+                   "--set", "outputs.edgedata=false", "--set", "outputs.sumocfg=false"]
+
+
+@pytest.fixture(scope="session")
+def example_net(tmp_path_factory) -> Path:
+    """The examples' tiny network (geo-referenced), built by netconvert."""
+    from sumo_net.binaries import sumo_binary, sumo_env
+
+    path = tmp_path_factory.mktemp("example") / "tiny.net.xml"
+    subprocess.run([sumo_binary("netconvert"), "--node-files", str(EXAMPLES / "tiny.nod.xml"),
+                    "--edge-files", str(EXAMPLES / "tiny.edg.xml"), "--proj.utm", "true",
+                    "--output-file", str(path)], check=True, capture_output=True, env=sumo_env())
+    return path
+
+
+def _replay(capsys, net: Path, out: Path, kind: str, path: Path, *extra, world: str = "paper"):
+    """A 300-s run of the example scenario ``kind`` (persons or csv) on the file ``path``."""
+    field = "persons_file" if kind == "persons" else "trips_csv"
+    return call(cosim_main, ["run", "--config", EXAMPLES / f"{kind}.toml", "--set", f"net={net}",
+                             "--set", f"demand.{field}={path}", "--world", world,
+                             "--duration", "300", "--out", out, "--no-progress",
+                             *NO_SUMO_OUTPUTS, *extra], capsys)
+
+
+PERSONS = (EXAMPLES / "persons.rou.xml").read_text()
+ACCENTED = PERSONS.replace("taxi requests", "taxi r\u00e9quests")
+LATIN1_DECL = '<?xml version="1.0" encoding="ISO-8859-1"?>\n'
+
+
+def _bad_persons(kind: str) -> bytes:
+    import re
+
+    return {
+        "latin1-undeclared": lambda: ACCENTED.encode("latin-1"),
+        "latin1-declared-utf8": lambda: ('<?xml version="1.0" encoding="UTF-8"?>\n'
+                                         + ACCENTED).encode("latin-1"),
+        "unknown-encoding": lambda: ('<?xml version="1.0" encoding="x-nosuch"?>\n'
+                                     + PERSONS).encode(),
+        "no-id": lambda: PERSONS.replace('<person id="p3" ', "<person ").encode(),
+        "empty-id": lambda: PERSONS.replace('<person id="p3" ', '<person id="" ').encode(),
+        "duplicate-id": lambda: PERSONS.replace('id="p4"', 'id="p1"').encode(),
+        "unknown-edges": lambda: re.sub(r'from="\w+" to="\w+"', 'from="Q1" to="Q2"',
+                                        PERSONS).encode(),
+        "no-person": lambda: b"<routes>\n</routes>\n",
+        "gzip-truncated": lambda: __import__("gzip").compress(PERSONS.encode())[:40],
+    }[kind]()
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("latin1-undeclared", "is not UTF-8 and the file declares no other encoding"),
+    ("latin1-declared-utf8", "is not readable XML: not well-formed"),
+    ("unknown-encoding", "is not readable XML"),
+    ("no-id", "<person> number 4 (depart='98.7') has no id"),
+    ("empty-id", "<person> number 4 (depart='98.7') has no id"),
+    ("duplicate-id", "id 'p1' appears 2 times (expected unique ids)"),
+    ("unknown-edges", "2 edge ids are not edges of the network: 'Q1', 'Q2'"),
+    ("no-person", "holds no <person> with one taxi ride"),
+    ("gzip-truncated", "is not a readable gzip file"),
+], ids=lambda v: v if " " not in v else "")
+def test_bad_person_file_is_one_line_error(kind, message, example_net, world, capsys):
+    path = world / "persons.rou.xml"
+    path.write_bytes(_bad_persons(kind))
+    before = snapshot(world)
+    rc, _, err = _replay(capsys, example_net, world / "runs", "persons", path)
+    assert_one_line_error(rc, err, str(path) if kind != "duplicate-id" else path.name, message)
+    s = summary_of(only_run_dir(world / "runs"))
+    assert s["status"] == "failed" and s["phase"] == "setup"
+    assert snapshot(world, skip=world / "runs") == before
+
+
+@pytest.mark.parametrize("encoding", ["latin1-declared", "utf-16", "utf-8-bom", "gzip"])
+def test_person_file_in_another_encoding_gives_the_same_requests(encoding, example_net, world,
+                                                                 capsys):
+    """An XML file that declares its encoding (or has a BOM, or is gzipped) is read as what it
+    says: the same requests as the UTF-8 file."""
+    import gzip
+
+    plain = world / "plain.rou.xml"
+    plain.write_text(ACCENTED, encoding="utf-8")
+    other = world / "other.rou.xml"
+    other.write_bytes({"latin1-declared": lambda: (LATIN1_DECL + ACCENTED).encode("latin-1"),
+                       "utf-16": lambda: ACCENTED.encode("utf-16"),
+                       "utf-8-bom": lambda: ACCENTED.encode("utf-8-sig"),
+                       "gzip": lambda: gzip.compress(ACCENTED.encode())}[encoding]())
+    outs = []
+    for path, name in ((plain, "plain"), (other, "other")):
+        rc, _, err = _replay(capsys, example_net, world / name, "persons", path)
+        assert rc == 0, err
+        outs.append(only_run_dir(world / name) / "requests.csv")
+    assert outs[0].read_bytes() == outs[1].read_bytes()
+    assert len(outs[0].read_text().splitlines()) > 5
+
+
+TRIPS = (EXAMPLES / "trips.csv").read_text()
+
+
+def _swap_lonlat(text: str) -> str:
+    lines = text.splitlines()
+    out = [lines[0]]
+    for line in lines[1:]:
+        c = line.split(",")
+        out.append(",".join([c[0], c[2], c[1], c[4], c[3], *c[5:]]))
+    return "\n".join(out) + "\n"
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("semicolon", "(the header is one column holding ';': a ';'-separated file; expected ',' "
+                  "between columns)"),
+    ("tab", "a '\\t'-separated file"),
+    ("latin1", "is not UTF-8 text (byte 0xe9 at offset"),
+    ("utf-16", "is not UTF-8 text (byte 0xff at offset 0)"),
+    ("swapped", "column 'from_lat' (trips_columns.origin_lat), data row 1: 114.052 is not a "
+                "latitude (expected a number in [-90, 90]); are the longitude and latitude "
+                "columns swapped?"),
+    ("latitude-100", "column 'to_lat' (trips_columns.destination_lat), data row 2: 100 is not a "
+                     "latitude"),
+    ("longitude-200", "column 'from_lng' (trips_columns.origin_lon), data row 1: 200 is not a "
+                      "longitude (expected a number in [-180, 180])"),
+    ("duplicate-id", "column 'passenger': id 'c0' appears 2 times"),
+    ("all-late", "every pickup is outside the scenario's hours"),
+    ("far-away", "none of the 24 records"),
+], ids=lambda v: v if " " not in v else "")
+def test_bad_trip_csv_is_one_line_error(kind, message, example_net, world, capsys):
+    import re
+
+    path = world / "trips.csv"
+    body = {
+        "semicolon": lambda: TRIPS.replace(",", ";").encode(),
+        "tab": lambda: TRIPS.replace(",", "\t").encode(),
+        "latin1": lambda: TRIPS.replace("c2,", "c\u00e92,").encode("latin-1"),
+        "utf-16": lambda: TRIPS.encode("utf-16"),
+        "swapped": lambda: _swap_lonlat(TRIPS).encode(),
+        "latitude-100": lambda: TRIPS.replace("114.055728,22.545479", "114.055728,100").encode(),
+        "longitude-200": lambda: TRIPS.replace("35.4,114.052125", "35.4,200").encode(),
+        "duplicate-id": lambda: TRIPS.replace(",c1,", ",c0,").encode(),
+        "all-late": lambda: re.sub(r"^\d+\.\d", "5000", TRIPS, flags=re.M).encode(),
+        "far-away": lambda: TRIPS.replace("114.05", "113.05").encode(),
+    }[kind]()
+    path.write_bytes(body)
+    before = snapshot(world)
+    rc, _, err = _replay(capsys, example_net, world / "runs", "csv", path)
+    assert_one_line_error(rc, err, path.name, message)
+    assert snapshot(world, skip=world / "runs") == before
+
+
+def test_trip_csv_with_unknown_edges_names_them(example_net, world, capsys):
+    path = world / "edges.csv"
+    path.write_text("when,a,b\n10,B2A2,NOPE1\n20,NOPE2,B3B2\n30,NOPE1,NOPE3\n")
+    rc, _, err = _replay(capsys, example_net, world / "runs", "csv", path,
+                         "--set", "trips_columns.time=when", "--set",
+                         "trips_columns.location=edge", "--set", "trips_columns.origin_edge=a",
+                         "--set", "trips_columns.destination_edge=b", "--set",
+                         "trips_columns.id=", "--set", "trips_columns.shares=")
+    assert_one_line_error(rc, err, "3 edge ids are not edges of the network: 'NOPE2', "
+                          "'NOPE1', 'NOPE3'")
+
+
+def test_trip_csv_with_a_bom_is_read(example_net, world, capsys):
+    path = world / "bom.csv"
+    path.write_text("\ufeff" + TRIPS, encoding="utf-8")
+    rc, _, err = _replay(capsys, example_net, world / "runs", "csv", path)
+    assert rc == 0, err
+
+
+# ------------------------------------------------------- request accounting at the edges of time
+
+def _persons_at(times) -> str:
+    return "<routes>\n" + "".join(
+        f'<person id="q{i}" depart="{t}"><ride from="B2A2" to="B3B2" lines="taxi"/></person>\n'
+        for i, t in enumerate(times)) + "</routes>\n"
+
+
+@pytest.mark.parametrize("world_kind", ["paper", "sumo"])
+@pytest.mark.parametrize("times, issued, late, outside", [
+    ([10, 298.5, 299], 3, 0, 0),
+    ([10, 299, 299.5, 299.9], 2, 2, 0),  # due in the last step, after it began
+    ([10, 300, 300.5, 1e6], 1, 0, 3),  # at or after the duration's end
+], ids=["in-time", "last-step", "after-duration"])
+def test_requests_at_the_end_are_issued_or_counted(times, issued, late, outside, world_kind,
+                                                   example_net, world, capsys):
+    """A request is either in requests.csv or counted as dropped, and the replay's count of
+    requests is the run's (requests due after the last step began used to vanish from both)."""
+    path = world / "p.rou.xml"
+    path.write_text(_persons_at(times))
+    rc, stdout, err = _replay(capsys, example_net, world / "runs", "persons", path,
+                              world=world_kind)
+    assert rc == 0, err
+    run_dir = only_run_dir(world / "runs")
+    s = summary_of(run_dir)
+    rows = (run_dir / "requests.csv").read_text().splitlines()[1:]
+    replay = s["replay"]
+    assert s["requests"] == len(rows) == replay["requests"] == issued
+    assert replay["dropped"].get("after_last_step", 0) == late
+    assert replay["dropped"]["outside_time_window"] == outside
+    assert replay["requests"] + sum(replay["dropped"].values()) == replay["rows_read"] \
+        == len(times)
+    if late:
+        assert f"dropped      {late}  pickup after the last step began" in stdout
+
+
+@pytest.mark.xfail(strict=True, reason="cosim/controller.py injects a request only at a step "
+                   "that begins at or after its time, so one due in (duration - step, duration) "
+                   "of a sampled (not replayed) stream is neither issued nor counted; the fix "
+                   "belongs in Controller._inject / finish (see the reliab report)")
+def test_a_sampled_request_due_in_the_last_step_is_issued_or_counted(grid_net, world, capsys,
+                                                                     monkeypatch):
+    import dataclasses
+
+    import cosim.demand.source
+
+    real = cosim.demand.source.prepare_demand
+    seen = {}
+
+    def one_late(*a, **k):
+        demand = real(*a, **k)
+        last = dataclasses.replace(demand.requests[0], time_s=59.5, id="late")
+        seen["n"] = len(demand.requests) + 1
+        return dataclasses.replace(demand, requests=[*demand.requests, last])
+
+    monkeypatch.setattr(cosim.demand.source, "prepare_demand", one_late)
+    rc, _, err = _run_cli(capsys, world / "runs", grid_net, "--duration", "60")
+    assert rc == 0, err
+    run_dir = only_run_dir(world / "runs")
+    s = summary_of(run_dir)
+    ids = (run_dir / "requests.csv").read_text()
+    assert "late," in ids or s.get("requests_after_last_step") == 1
+    assert s["requests"] + s.get("requests_after_last_step", 0) == seen["n"]

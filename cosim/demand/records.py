@@ -37,13 +37,35 @@ def read_columns(path: Path, columns) -> pd.DataFrame:
     except pd.errors.EmptyDataError:
         raise DemandError(f"CSV file {path} is empty: expected a header line with the columns "
                           f"{', '.join(columns)}") from None
-    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
+        raise DemandError(f"CSV file {path} is not UTF-8 text ({_first_non_utf8(path, exc)}): "
+                          "expected a UTF-8 CSV file (convert it, e.g. iconv -f LATIN1 -t "
+                          "UTF-8)") from None
+    except pd.errors.ParserError as exc:
         raise DemandError(f"{path} is not a readable CSV file: {exc}") from exc
     missing = [c for c in columns if c not in frame.columns]
     if missing:
+        found = ", ".join(frame.columns)
+        hint = ""
+        if len(frame.columns) == 1:
+            sep = next((s for s in (";", "\t", "|") if s in frame.columns[0]), None)
+            if sep is not None:
+                hint = (f" (the header is one column holding {sep!r}: a {sep!r}-separated "
+                        "file; expected ',' between columns)")
         raise DemandError(f"{path.name} has no column {missing[0]!r}; expected columns "
-                          f"{', '.join(columns)}; found {', '.join(frame.columns)}")
+                          f"{', '.join(columns)}; found {found}{hint}")
     return frame[list(columns)]
+
+
+def _first_non_utf8(path: Path, exc: UnicodeDecodeError) -> str:
+    """Where a file stops being UTF-8 (pandas reads in chunks: its offset is the chunk's)."""
+    try:
+        path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as whole:
+        exc = whole
+    except OSError:
+        pass
+    return f"byte 0x{exc.object[exc.start]:02x} at offset {exc.start}"
 
 
 def _first_bad(values: pd.Series, bad: np.ndarray, column: str, path: Path, expected: str):
@@ -133,6 +155,7 @@ def reason_labels(filters: TripFilters) -> dict[str, str]:
         "destination_edge_not_on_network": "drop-off edge not on the network",
         "same_edge": "pickup and drop-off on one edge",
         "not_one_taxi_ride": "person whose plan is not one taxi ride",
+        "after_last_step": "pickup after the last step began (within the duration)",
     }
 
 

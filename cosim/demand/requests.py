@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gzip
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -195,13 +197,16 @@ def trips_to_stream(raw: pd.DataFrame, path: Path, net: Network, rng: np.random.
     else:
         frame = pd.DataFrame({k.replace("_x", "_lon").replace("_y", "_lat"):
                               parse_numbers(raw[c], c, path) for k, c in names.items()})
+        if location == "lonlat":
+            _check_lonlat(frame, names, path)
         snapper = JunctionSnapper(net, max_snap_m, projected=location == "xy")
         origin, destination, area = snap_ends(frame, snapper, alive)
     dropped.update(area)
     if not alive.any():
         raise DemandError(f"none of the {len(raw)} records in {path} has its pickup within "
                           "the scenario's hours and both ends on two distinct junctions "
-                          f"(within max_snap_m = {max_snap_m:g} m) of {net.source}")
+                          f"(within max_snap_m = {max_snap_m:g} m) of {net.source}"
+                          f"{_why_none(dropped, raw, names, net)}")
     shares = None
     if columns.shares:
         shares = _parse_flags(raw[columns.shares], columns.shares, path)[alive]
@@ -218,6 +223,47 @@ def trips_to_stream(raw: pd.DataFrame, path: Path, net: Network, rng: np.random.
                      share_probability, shares, keep(origin_edge), keep(destination_edge), ids)
     report = {"rows_read": len(raw), "dropped": dropped, "requests": len(stream)}
     return stream, report
+
+
+def _check_lonlat(frame: pd.DataFrame, names: dict[str, str], path: Path) -> None:
+    """Longitudes in [-180, 180] and latitudes in [-90, 90]; a latitude out of range whose row's
+    longitude would fit is named as swapped columns."""
+    for end in ("origin", "destination"):
+        lon, lat = frame[f"{end}_lon"].to_numpy(), frame[f"{end}_lat"].to_numpy()
+        for values, which, low in ((lat, "lat", 90.0), (lon, "lon", 180.0)):
+            bad = np.abs(values) > low
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                column = names[f"{end}_{which}"]
+                swapped = (np.abs(lon) <= 90).all() and (np.abs(lat) <= 180).all()
+                what = "latitude" if which == "lat" else "longitude"
+                raise DemandError(
+                    f"{path.name} column {column!r} (trips_columns.{end}_{which}), data row "
+                    f"{row + 1}: {values[row]:g} is not a {what} "
+                    f"(expected a number in [-{low:g}, {low:g}])"
+                    + ("; are the longitude and latitude columns swapped? (trips_columns."
+                       f"{end}_lon = {names[f'{end}_lon']!r}, {end}_lat = "
+                       f"{names[f'{end}_lat']!r})" if swapped else ""))
+
+
+def _why_none(dropped: dict[str, int], raw: pd.DataFrame, names: dict[str, str],
+              net: Network) -> str:
+    """What the records that are all dropped have in common: edges not on the network (named),
+    or all outside the time window."""
+    total = sum(dropped.values())
+    if dropped.get("outside_time_window") == total:
+        return "; every pickup is outside the scenario's hours (check demand.start_hour, " \
+            "duration_s and trips_columns.time_unit)"
+    unknown = []
+    for key in ("origin_edge", "destination_edge"):
+        if key in names:
+            unknown += [e.strip() for e in raw[names[key]] if e.strip() not in net.edge_index]
+    if unknown:
+        seen = list(dict.fromkeys(unknown))
+        more = f" and {len(seen) - 5} more" if len(seen) > 5 else ""
+        return (f"; {len(seen)} edge ids are not edges of the network: "
+                f"{', '.join(map(repr, seen[:5]))}{more}")
+    return ""
 
 
 def _edge_ends(raw: pd.DataFrame, names: dict[str, str], net: Network, alive: np.ndarray):
@@ -284,7 +330,20 @@ def read_person_file(path: Path) -> tuple[pd.DataFrame, int]:
         raise DemandError(f"person file {path} not found")
     rows, skipped = [], 0
     try:
-        for person in sumolib.xml.parse(str(path), "person"):
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise DemandError(f"person file {path} cannot be read: {exc.strerror}") from None
+    if raw[:2] == b"\x1f\x8b":  # a .rou.xml.gz
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError) as exc:
+            raise DemandError(f"person file {path} is not a readable gzip file: {exc}") from None
+    try:  # bytes, so that the parser reads the encoding the XML declaration names
+        for n, person in enumerate(sumolib.xml.parse(io.BytesIO(raw), "person"), start=1):
+            if not person.getAttributeSecure("id"):
+                raise DemandError(f"person file {path}: <person> number {n} (depart="
+                                  f"{person.getAttributeSecure('depart')!r}) has no id: expected "
+                                  "a unique id=\"...\" on every person")
             stages = [c for c in person.getChildList() if c.name in
                       ("ride", "personTrip", "walk", "stop", "transship", "tranship")]
             ok = len(stages) == 1 and _is_taxi_stage(stages[0])
@@ -300,12 +359,29 @@ def read_person_file(path: Path) -> tuple[pd.DataFrame, int]:
                          "from": st.getAttributeSecure("attr_from", ""),
                          "to": st.getAttributeSecure("to", "")})
     except ET.ParseError as exc:
+        raise DemandError(f"person file {path} is not readable XML: {exc}"
+                          f"{_encoding_hint(raw)}") from None
+    except (UnicodeError, LookupError) as exc:  # an encoding Python does not know
         raise DemandError(f"person file {path} is not readable XML: {exc}") from None
     if not rows:
         raise DemandError(f"person file {path} holds no <person> with one taxi ride "
                           f"(<ride from=.. to=.. lines=\"taxi\"/> or <personTrip from=.. "
                           f"to=.. modes=\"taxi\"/>); {skipped} persons with other plans")
     return pd.DataFrame(rows, columns=["id", "depart", "from", "to"]), skipped
+
+
+def _encoding_hint(raw: bytes) -> str:
+    """Why an XML file does not parse, when the cause is its encoding: bytes that are not UTF-8
+    under no declaration of another encoding."""
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        head = raw[:200].split(b"?>")[0]
+        if b"encoding=" not in head:
+            return (f" (byte 0x{raw[exc.start]:02x} at offset {exc.start} is not UTF-8 and the "
+                    "file declares no other encoding: expected UTF-8, or a declaration such as "
+                    "<?xml version=\"1.0\" encoding=\"ISO-8859-1\"?>)")
+    return ""
 
 
 def _is_taxi_stage(stage) -> bool:

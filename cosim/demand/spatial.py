@@ -39,7 +39,13 @@ class JunctionSnapper:
         if lon.size == 0:
             return np.zeros(0, dtype=int)
         x, y = (lon, lat) if self.projected else self.net.lonlat_to_xy(lon, lat)
-        dist, idx = self._tree.query(np.column_stack([x, y]))
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        finite = np.isfinite(x) & np.isfinite(y)  # beyond the projection's domain: off it
+        dist = np.full(len(x), np.inf)
+        idx = np.full(len(x), OFF_NETWORK)
+        if finite.any():
+            dist[finite], idx[finite] = self._tree.query(np.column_stack([x[finite],
+                                                                          y[finite]]))
         return np.where(dist <= self.max_snap_m, idx, OFF_NETWORK).astype(int)
 
 
