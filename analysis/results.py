@@ -31,6 +31,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import shutil
 import subprocess
 import time
@@ -141,8 +142,41 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
     if not path.is_file():
         raise RunError(f"{path} not found: expected the {RUNS_FILE} of a published study "
                        "(docs/studies/NAME/, written by python -m analysis publish)")
-    entries = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        line = path.read_bytes()[:exc.start].count(b"\n") + 1
+        raise RunError(f"{path} line {line} is not UTF-8 (byte 0x{exc.object[exc.start]:02x}): "
+                       f"expected the UTF-8 {RUNS_FILE} that publish writes") from None
+    entries = _entries(text, path, _name_max(Path(into)))
+    into = Path(into)
+    if into.exists() and not into.is_dir():
+        raise RunError(f"{into} is a file: expected a folder (--into)")
+    source: dict = {"restored_from": str(path)}
+    source_json = path.parent / "source.json"
+    if source_json.is_file():  # how the published tables were made
+        try:
+            source["source"] = json.loads(source_json.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RunError(f"{source_json} is not valid UTF-8 JSON ({exc}): expected the "
+                           "source.json that publish writes") from None
+    made = [p for p in [into, *into.parents] if not p.exists()]
+    try:
+        return _restore_entries(entries, into, source)
+    except OSError as exc:
+        for p in made:  # an --into made for this restore and left empty goes again
+            try:
+                p.rmdir()
+            except OSError:
+                break
+        raise RunError(f"cannot restore into {into}: {exc.strerror or exc} "
+                       f"({exc.filename or into})") from None
+
+
+def _entries(text: str, path: Path, name_max: int) -> list[tuple]:
+    """(run_id, summary, timing, unchanged_by) of each line of a runs.jsonl, each checked."""
+    entries, lines = [], {}
+    for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         where = f"{path} line {number}"
@@ -154,6 +188,17 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
         if not isinstance(run_id, str) or not run_id or run_id.startswith(".") \
                 or "/" in run_id or "\\" in run_id:
             raise RunError(f"{where}: field run_id = {run_id!r}, expected a run folder name")
+        if not run_id.isprintable() or any(ch.isspace() for ch in run_id):
+            raise RunError(f"{where}: field run_id = {run_id!r} holds a NUL, a control character "
+                           "or a blank: expected a run folder name")
+        if len(run_id.encode()) > name_max:
+            raise RunError(f"{where}: field run_id = {run_id[:40]!r}... is {len(run_id.encode())} "
+                           f"bytes long: expected a run folder name of at most {name_max} bytes "
+                           "(the file system's limit, less the temporary name's suffix)")
+        if run_id in lines:
+            raise RunError(f"{where}: field run_id = {run_id!r} is also on line "
+                           f"{lines[run_id]}: expected each run once")
+        lines[run_id] = number
         summary = entry.get("summary")
         if not isinstance(summary, dict) or not isinstance(summary.get("scenario"), dict):
             raise RunError(f"{where}: field summary = {type(summary).__name__}, expected a "
@@ -167,13 +212,21 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
             raise RunError(f"{where}: field unchanged_by = {unchanged!r}, expected a list of "
                            "model versions (integers)")
         entries.append((run_id, summary, timing, unchanged))
-    into = Path(into)
-    if into.exists() and not into.is_dir():
-        raise RunError(f"{into} is a file: expected a folder (--into)")
-    source: dict = {"restored_from": str(path)}
-    source_json = path.parent / "source.json"
-    if source_json.is_file():  # how the published tables were made
-        source["source"] = json.loads(source_json.read_text(encoding="utf-8"))
+    return entries
+
+
+def _name_max(into: Path) -> int:
+    """The longest run id a folder name can hold in ``into`` (its ``.ID.restoring`` too)."""
+    for p in [into, *into.parents]:
+        if p.exists():
+            try:
+                return os.pathconf(p, "PC_NAME_MAX") - len("..restoring")
+            except (OSError, ValueError):
+                break
+    return 255 - len("..restoring")
+
+
+def _restore_entries(entries, into: Path, source: dict) -> tuple[int, int]:
     restored = kept = 0
     for run_id, summary, timing, unchanged in entries:
         run_dir = into / run_id
@@ -185,10 +238,14 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
         marker = {**source, "unchanged_by": unchanged}
-        for name, obj in (("timing.json", timing), (RESTORED_FILE, marker),
-                          ("summary.json", summary)):
-            (tmp / name).write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
-        tmp.replace(run_dir)  # a run folder appears whole or not at all
+        try:
+            for name, obj in (("timing.json", timing), (RESTORED_FILE, marker),
+                              ("summary.json", summary)):
+                (tmp / name).write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
+            tmp.replace(run_dir)  # a run folder appears whole or not at all
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         restored += 1
     return restored, kept
 

@@ -197,6 +197,10 @@ def render_html(data: dict) -> str:
 def build_view(run_dirs, out: str | Path, network_dir: str | Path | None = None) -> Path:
     """Write the viewer page of the runs in ``run_dirs`` (run directories or folders of them,
     any status) to ``out``; every run must be on the network of ``network_dir``."""
+    out = Path(out)
+    if out.is_dir():
+        raise RunError(f"--out {out} is a folder: expected the path of the HTML page to write "
+                       f"(e.g. {out / 'view.html'})")
     runs = as_runs(run_dirs)
     net = load_network(network_dir, "the viewer")
     data = {"network": network_data(net), "runs": [run_data(r, net) for r in runs],
@@ -204,10 +208,27 @@ def build_view(run_dirs, out: str | Path, network_dir: str | Path | None = None)
     for r in data["runs"]:
         if r["positions"] is None:
             log.warning("run %s has no positions.csv: the page shows no taxis for it", r["id"])
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_html(data), encoding="utf-8")
+    _write_page(out, render_html(data))
     return out
+
+
+def _write_page(out: Path, text: str) -> None:
+    """Write the page whole or not at all (a temporary file renamed); a place that cannot be
+    written is a one-line error, and folders made for it are removed again."""
+    made = [p for p in [out.parent, *out.parent.parents] if not p.exists()]
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True) if tmp.parent.is_dir() else None
+        for p in made:  # innermost first
+            try:
+                p.rmdir()
+            except OSError:
+                pass
+        raise RunError(f"cannot write the page {out}: {exc.strerror or exc} (--out)") from None
 
 
 def section_sizes(out: Path) -> dict[str, int]:

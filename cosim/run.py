@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import MODEL_VERSION, records
+from cosim import MODEL_VERSION, RESTORED_FILE, records
 from cosim.controller import Controller, Trip, TripStatus
 from cosim.records import CsvLog
 from cosim.routing import RoadGraph
@@ -367,14 +367,23 @@ def close_run(controller: Controller, run_dir: Path, status: str, extra: dict,
     return {**summary, **timing}
 
 
-def check_out_dir(run_dir: Path) -> None:
-    """Refuse an output location the run cannot or must not use (before anything is written)."""
+def check_out_dir(run_dir: Path, run_folder: bool = False) -> None:
+    """Refuse an output location the run cannot or must not use (before anything is written):
+    a file, a path with ',', a folder inside a run's folder. ``run_folder``: ``run_dir`` is the
+    run's own folder (it may hold a run: this one's), else a runs folder."""
     for parent in [run_dir, *run_dir.parents]:
         if parent.exists():
             if not parent.is_dir():
                 raise RunInputError(f"output folder {parent} is a file: expected a folder "
                                     "(--out)")
             break
+    for parent in (run_dir.resolve().parents if run_folder else
+                   [run_dir.resolve(), *run_dir.resolve().parents]):
+        if (parent / "summary.json").is_file() and ((parent / "scenario.toml").is_file()
+                                                    or (parent / RESTORED_FILE).is_file()):
+            raise RunInputError(f"output folder {run_dir} is inside the folder of run "
+                                f"{parent.name} ({parent}, {_existing_state(parent)}): expected "
+                                "a runs folder beside it, e.g. its parent (--out)")
     if "," in str(run_dir.resolve()):
         raise RunInputError(f"output folder {run_dir.resolve()} contains ',': SUMO splits its "
                             "file lists on commas; choose a path without one (--out)")
@@ -438,7 +447,7 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
     ``failed``; an internal fault during set-up is raised likewise; one during stepping ends the
     run ``failed`` (traceback in summary.json)."""
     run_dir = Path(run_dir) if run_dir else Path(out_root) / scenario.run_id()
-    check_out_dir(run_dir)
+    check_out_dir(run_dir, run_folder=True)
     stop = _StopRequest()
     previous = {}
     if threading.current_thread() is threading.main_thread():  # signals need the main thread

@@ -1152,3 +1152,137 @@ def test_a_sampled_request_due_in_the_last_step_is_issued_or_counted(grid_net, w
     ids = (run_dir / "requests.csv").read_text()
     assert "late," in ids or s.get("requests_after_last_step") == 1
     assert s["requests"] + s.get("requests_after_last_step", 0) == seen["n"]
+
+
+# ------------------------------------------------------------------------------- folders
+
+@pytest.mark.parametrize("where", ["the-run", "below-the-run", "a-restored-run"])
+@pytest.mark.parametrize("command", ["run", "compare", "sweep"])
+def test_out_inside_a_run_folder_is_refused(where, command, grid_net, world, capsys):
+    """Runs go beside a run, never into its folder (it used to take runs/<id>/ as a runs
+    folder and write a run inside a complete one)."""
+    run_dir = _fake_run_folder(world / "runs" / "t-shortest-s1-0123456789", "complete")
+    if where == "a-restored-run":
+        (run_dir / "scenario.toml").unlink()
+        (run_dir / "restored.json").write_text("{}")
+    out = run_dir / "sub" if where == "below-the-run" else run_dir
+    before = snapshot(world)
+    if command == "sweep":
+        argv = ["sweep", "--config", DEFAULT_SCENARIO.parent.parent / "studies" / "tune.toml",
+                "--out", out, "--dry-run"]
+    else:
+        argv = [command, "--net", grid_net, "--out", out, "--duration", "30", "--fleet", "2",
+                *GRID_SET] + (["--no-progress", "--policy", "shortest"] if command == "run"
+                              else [])
+    rc, _, err = call(cosim_main, argv, capsys)
+    assert_one_line_error(rc, err, f"is inside the folder of run {run_dir.name}",
+                          ", complete)", "expected a runs folder beside it")
+    assert snapshot(world) == before
+
+
+@pytest.fixture
+def fake_run(fake_runs, tmp_path):
+    w, originals = fake_runs
+    return w, _copy_runs(originals[:1], tmp_path)[0]
+
+
+@pytest.mark.parametrize("where, message", [
+    ("existing-folder", "is a folder: expected the path of the HTML page to write"),
+    ("proc", "cannot write the page /proc/nosuch/view.html: No such file or directory"),
+    ("full-disk", "cannot write the page"),
+    ("read-only", "Read-only file system (--out)"),
+])
+def test_view_out_that_cannot_take_the_page(where, message, fake_run, tmp_path, capsys,
+                                            monkeypatch):
+    import errno
+
+    w, run = fake_run
+    out = {"existing-folder": tmp_path / "keep", "proc": Path("/proc/nosuch/view.html"),
+           "full-disk": tmp_path / "new" / "deeper" / "view.html",
+           "read-only": tmp_path / "ro" / "view.html"}[where]
+    (tmp_path / "keep").mkdir()
+    (tmp_path / "ro").mkdir()
+    code = {"full-disk": errno.ENOSPC, "read-only": errno.EROFS}.get(where)
+    if code is not None:
+        real = Path.write_text
+
+        def refused(self, text, *a, **k):
+            real(self, text[:100], *a, **k)  # a part is written, then the disk says no
+            raise OSError(code, os.strerror(code), str(self))
+
+        monkeypatch.setattr(Path, "write_text", refused)
+    before = snapshot(tmp_path)
+    rc, _, err = call(analysis_main, ["view", run, "--out", out, "--network-dir",
+                                      w.network_dir], capsys)
+    monkeypatch.undo()
+    assert_one_line_error(rc, err, message)
+    assert snapshot(tmp_path) == before  # no partial page, no folder made for it
+
+
+def _jsonl(tmp_path: Path, lines: list[bytes]) -> Path:
+    pub = tmp_path / "pub"
+    pub.mkdir(exist_ok=True)
+    (pub / "runs.jsonl").write_bytes(b"".join(line + b"\n" for line in lines))
+    return pub
+
+
+RESTORE_SUMMARY = {"status": "complete", "scenario": {"name": "t"}}
+
+
+def _entry(run_id: str) -> bytes:
+    return json.dumps({"run_id": run_id, "summary": RESTORE_SUMMARY}).encode()
+
+
+@pytest.mark.parametrize("lines, message", [
+    ([_entry("a\x00b")], "field run_id = 'a\\x00b' holds a NUL"),
+    ([_entry("a\nb")], "field run_id = 'a\\nb' holds a NUL, a control character or a blank"),
+    ([_entry("a b")], "field run_id = 'a b' holds"),
+    ([_entry("x" * 300)], "is 300 bytes long: expected a run folder name of at most 244 bytes"),
+    ([_entry("\u00e9" * 130)], "is 260 bytes long"),
+    ([_entry("r1"), _entry("r2"), _entry("r1")], "line 3: field run_id = 'r1' is also on line 1"),
+    ([b'{"run_id": "r\xe9", "summary": {}}'], "runs.jsonl line 1 is not UTF-8 (byte 0xe9)"),
+    ([_entry("r1"), b'\xff\xfe'], "runs.jsonl line 2 is not UTF-8 (byte 0xff)"),
+], ids=["nul", "newline", "blank", "too-long", "too-long-in-bytes", "duplicate", "latin1",
+        "latin1-line-2"])
+def test_restore_refuses_bad_ids_and_leaves_no_into(lines, message, tmp_path, capsys):
+    pub = _jsonl(tmp_path, lines)
+    into = tmp_path / "runs" / "study"
+    before = snapshot(tmp_path)
+    rc, _, err = call(analysis_main, ["restore", pub, "--into", into], capsys)
+    assert_one_line_error(rc, err, message)
+    assert snapshot(tmp_path) == before and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("source-json", "source.json is not valid UTF-8 JSON"),
+    ("into-proc", "cannot restore into /proc/nosuch/study: No such file or directory"),
+    ("full-disk", "cannot restore into"),
+])
+def test_restore_that_cannot_write_leaves_no_empty_into(damage, message, tmp_path, capsys,
+                                                        monkeypatch):
+    import errno
+
+    pub = _jsonl(tmp_path, [_entry("r1"), _entry("r2")])
+    into = Path("/proc/nosuch/study") if damage == "into-proc" else tmp_path / "runs" / "study"
+    if damage == "source-json":
+        (pub / "source.json").write_text("{not json")
+    elif damage == "full-disk":
+        real = Path.write_text
+        calls = []
+
+        def full(self, *a, **k):
+            calls.append(self)
+            if len(calls) > 4:  # the first run restored, then the disk fills
+                raise OSError(errno.ENOSPC, "No space left on device", str(self))
+            return real(self, *a, **k)
+
+        monkeypatch.setattr(Path, "write_text", full)
+    before = snapshot(tmp_path)
+    rc, _, err = call(analysis_main, ["restore", pub, "--into", into], capsys)
+    monkeypatch.undo()
+    assert_one_line_error(rc, err, message)
+    if damage == "full-disk":  # the run restored whole stays; the half-written one does not
+        assert sorted(p.name for p in into.iterdir()) == ["r1"]
+        assert summary_of(into / "r1")["status"] == "complete"
+    else:
+        assert snapshot(tmp_path) == before and not (tmp_path / "runs").exists()
