@@ -148,12 +148,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args) -> int:
     if args.command == "report":
-        from analysis.report import build_report
-
-        index = build_report(args.runs, args.out, args.network_dir, args.demand_dir,
-                             args.observed_csv, include_check_failed=args.include_check_failed)
-        print(f"wrote {index}")
-        return 0
+        return _report(args)
     if args.command in ("publish", "results", "ablation"):
         return _dispatch_study(args)
     if args.command == "restore":
@@ -164,9 +159,11 @@ def _dispatch(args) -> int:
               + (f"; {kept} already there, kept" if kept else ""))
         return 0
     if args.command == "view":
+        from analysis.runs import as_runs
         from analysis.viewer import build_view, section_sizes
 
         out = build_view(args.run_dirs, args.out, args.network_dir)
+        _warn_records(as_runs(args.run_dirs), "the page shows only the rows it holds")
         sizes = section_sizes(out)
         print(f"wrote {out} ({sizes['page'] / 1e6:.2f} MB: " + ", ".join(
             f"{k} {v / 1e6:.2f}" for k, v in sizes.items() if k != "page") + ")")
@@ -183,6 +180,8 @@ def _dispatch(args) -> int:
     for msg in run_set.messages():
         print(msg, file=sys.stderr)
     runs = require_runs(run_set, f"python -m analysis {args.command}")
+    _warn_records(runs, "the table reads summary.json, not this file" if args.command == "table"
+                  else "what is drawn from it shows only the rows it holds")
     if args.command == "table":
         from analysis.table import build_table, comparability_notes, format_table
 
@@ -212,6 +211,29 @@ def _dispatch(args) -> int:
         else:
             print(f"{key}: {result[0]} {result[1]}")
     return 1 if bad else 0
+
+
+def _report(args) -> int:
+    from analysis.report import build_report
+    from analysis.runs import latest_comparison
+
+    index = build_report(args.runs, args.out, args.network_dir, args.demand_dir,
+                         args.observed_csv, include_check_failed=args.include_check_failed)
+    found = find_runs([args.runs], include_check_failed=args.include_check_failed)
+    _warn_records(latest_comparison(list(found.runs)),
+                  "the report's table reads summary.json, its figures only the rows the file holds")
+    print(f"wrote {index}")
+    return 0
+
+
+def _warn_records(runs, what: str) -> None:
+    """A warning line for each counted record (requests.csv, plans.csv) that is empty, cut short
+    or holds another number of rows than the run's summary.json says."""
+    from analysis.runs import record_problems
+
+    for run in runs:
+        for problem in record_problems(run):
+            print(f"warning: run {run.run_id}: {problem}; {what}", file=sys.stderr)
 
 
 def _calibration(args, runs) -> int:

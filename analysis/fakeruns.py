@@ -163,7 +163,7 @@ def write_fake_run(root: str | Path, world: FakeWorld, policy: str = "proposed",
     files["requests.csv"] = _request_edges(side, net, files["requests.csv"], plans)
     files["positions.csv"] = _positions(side, net, duration_s, fleet, files["network.csv"],
                                         sc["record_positions_s"])
-    m = {**DEFAULT_METRICS, **(metrics or {})}
+    m = {**DEFAULT_METRICS, "requests": n_requests, **(metrics or {})}  # requests.csv's rows
     summary = {"status": status, **m, "status_counts": {"completed": m["completed"],
                                                           "cancelled": m["cancelled"]},
                "plans": len(plans), "policy": policy, "fleet": fleet, "seed": seed,

@@ -158,6 +158,41 @@ class Run:
                            dtype={"edges": str, "refusal": str})
 
 
+#: record files whose rows summary.json counts: file → its field
+COUNTED_RECORDS = {"requests.csv": "requests", "plans.csv": "plans"}
+
+
+def record_problems(run: Run) -> list[str]:
+    """What is wrong with the run's counted records against its summary.json: a file that is
+    empty, cut short in its last line, or holds another number of rows than summary.json
+    counts (a file cut at a line's end, or replaced). Missing files are left to whoever needs
+    them (a restored run keeps none)."""
+    problems = []
+    for name, field_name in COUNTED_RECORDS.items():
+        path = run.path / name
+        expected = run.summary.get(field_name)
+        if not path.is_file():
+            continue
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            problems.append(f"{path} cannot be read: {exc.strerror}")
+            continue
+        if not data:
+            problems.append(f"{path} is empty (not even a header line); summary.json counts "
+                            f"{expected} {field_name}")
+            continue
+        if not data.endswith(b"\n"):
+            problems.append(f"{path} is truncated: its last line is cut short (no final "
+                            "newline)")
+            continue
+        rows = data.count(b"\n") - 1
+        if isinstance(expected, int) and not isinstance(expected, bool) and rows != expected:
+            problems.append(f"{path} holds {rows} rows but summary.json counts {expected} "
+                            f"{field_name}: the file is truncated or damaged")
+    return problems
+
+
 @dataclass(frozen=True)
 class RunSet:
     """Runs found under some paths, and the directories left out with the reason."""

@@ -1286,3 +1286,68 @@ def test_restore_that_cannot_write_leaves_no_empty_into(damage, message, tmp_pat
         assert summary_of(into / "r1")["status"] == "complete"
     else:
         assert snapshot(tmp_path) == before and not (tmp_path / "runs").exists()
+
+
+# ----------------------------------------------------------------- analysis on damaged runs
+
+def _damage_record(path: Path, damage: str) -> None:
+    lines = path.read_text().splitlines(True)
+    if damage == "cut-at-a-line":  # what a full disk or a copy cut short leaves
+        path.write_text("".join(lines[:len(lines) // 2]))
+    elif damage == "header-only":
+        path.write_text(lines[0])
+    elif damage == "empty":
+        path.write_text("")
+    elif damage == "extra-rows":  # rows of another run appended
+        path.write_text("".join(lines + lines[1:4]))
+    elif damage == "cut-mid-line":
+        path.write_bytes(path.read_bytes()[:-5])
+
+
+DAMAGES = ["cut-at-a-line", "header-only", "empty", "extra-rows", "cut-mid-line"]
+
+
+@pytest.mark.parametrize("command, damage, record", [
+    *[(c, d, r) for c in ("table", "view") for d in DAMAGES
+      for r in ("requests.csv", "plans.csv")],
+    ("report", "cut-at-a-line", "requests.csv"), ("report", "header-only", "plans.csv"),
+])  # the report draws every figure (3 s): two cases
+def test_analysis_says_when_a_runs_records_do_not_match_its_summary(
+        command, damage, record, fake_run, tmp_path, capsys):
+    """The table reads summary.json and the page and report draw from the CSVs: either way a
+    record that is empty, cut short or holds another number of rows than summary.json counts
+    is named (it used to be drawn from, or passed over, in silence)."""
+    w, run = fake_run
+    path = run / record
+    rows = len(path.read_text().splitlines()) - 1
+    _damage_record(path, damage)
+    argv = {"table": ["table", run],
+            "view": ["view", run, "--out", tmp_path / "v.html", "--network-dir", w.network_dir],
+            "report": ["report", "--runs", run.parent, "--out", tmp_path / "rep",
+                       "--network-dir", w.network_dir, "--demand-dir", w.demand_dir,
+                       "--observed-csv", w.observed_csv]}[command]
+    rc, _, err = call(analysis_main, argv, capsys)
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    if rc == 2:  # a reader that needs the file refuses it in one line, naming it
+        assert command != "table" and damage in ("empty", "cut-mid-line")
+        assert_one_line_error(rc, err, str(path))
+        return
+    assert rc == 0, err
+    field = record.split(".")[0]
+    expected = {"cut-at-a-line": f"holds {(rows + 1) // 2 - 1} rows but summary.json counts "
+                                 f"{rows} {field}",
+                "header-only": f"holds 0 rows but summary.json counts {rows} {field}",
+                "empty": "is empty (not even a header line)",
+                "extra-rows": f"holds {rows + 3} rows but summary.json counts {rows}",
+                "cut-mid-line": "is truncated: its last line is cut short"}[damage]
+    warned = [ln for ln in lines if ln.startswith(f"warning: run {run.name}: {path}")]
+    assert len(warned) == 1 and expected in warned[0], err
+
+
+def test_analysis_of_clean_runs_warns_of_nothing(fake_run, tmp_path, capsys):
+    w, run = fake_run
+    for argv in (["table", run], ["view", run, "--out", tmp_path / "v.html", "--network-dir",
+                                  w.network_dir]):
+        rc, _, err = call(analysis_main, argv, capsys)
+        assert rc == 0 and "warning" not in err, err
