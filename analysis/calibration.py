@@ -193,6 +193,9 @@ class MatchFit:
 
 
 _J_MAX = 1.0 - 1e-12  # J = 1 would be an infinite hazard
+#: the fewest plans ``--fit`` fits on, and the fewest of each outcome (pooled, not) among them:
+#: below, c and a are at the mercy of a handful of outcomes (their standard errors exceed them)
+MIN_FIT_PLANS, MIN_FIT_OUTCOME = 50, 5
 
 
 def fit_match_model(j: np.ndarray, pooled: np.ndarray) -> tuple[float, float, float]:
@@ -243,6 +246,12 @@ def fit_runs(runs: Sequence[Run], kind: str = "all") -> MatchFit:
     if kind != "all":
         data = data[data.kind == kind]
     j, pooled = data.J.to_numpy(float), data.pooled.to_numpy(bool)
+    n_pooled = int(pooled.sum())
+    if len(j) < MIN_FIT_PLANS or min(n_pooled, len(j) - n_pooled) < MIN_FIT_OUTCOME:
+        raise RunError(f"--fit on {len(j)} {'' if kind == 'all' else kind + ' '}plans of "
+                       f"{len(mine)} runs ({n_pooled} pooled): a fit needs at least "
+                       f"{MIN_FIT_PLANS} plans, at least {MIN_FIT_OUTCOME} of them pooled and "
+                       f"{MIN_FIT_OUTCOME} not (give longer runs or more seeds)")
     c, a, ll = fit_match_model(j, pooled)
     fit = MatchFit(c, a, len(j), len(mine), ll, brier(j, pooled), 0.0,
                    ", ".join(sorted(r.path.name for r in mine)))

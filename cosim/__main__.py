@@ -293,7 +293,11 @@ def _calibrate(scenario, out: Path, volumes: str, as_json: bool) -> int:
     return 0
 
 
+MIN_MFD_SAMPLES = 30  #: the fewest network.csv samples `fit-mfd` fits a line through
+
+
 def _fit_mfd(run_dirs: list[Path]) -> int:
+    import numpy as np
     import pandas as pd
 
     from analysis.mfd import fit_mfd
@@ -308,10 +312,24 @@ def _fit_mfd(run_dirs: list[Path]) -> int:
             return 2
         frames.append(read_record(path, cols, cols))
     df = pd.concat(frames)
+    n, v = df["accumulation_veh"].to_numpy(float), df["space_mean_speed_mps"].to_numpy(float)
+    where = ", ".join(str(d) for d in run_dirs)
+    usable = int((np.isfinite(n) & np.isfinite(v) & (n > 0)).sum())
+    if usable < MIN_MFD_SAMPLES:
+        print(f"error: {where}: {usable} network.csv samples with vehicles on the network: an "
+              f"MFD fit needs at least {MIN_MFD_SAMPLES} (e.g. {MIN_MFD_SAMPLES} min at "
+              "record_interval_s = 60; give longer runs or more of them)", file=sys.stderr)
+        return 2
     try:
-        fit = fit_mfd(df["accumulation_veh"].to_numpy(), df["space_mean_speed_mps"].to_numpy())
+        fit = fit_mfd(n, v)
     except ValueError as exc:
-        print(f"error: {', '.join(str(d) for d in run_dirs)}: {exc}", file=sys.stderr)
+        print(f"error: {where}: {exc}", file=sys.stderr)
+        return 2
+    if not (np.isfinite(fit.jam_accumulation) and fit.free_speed_mps > 0):
+        print(f"error: {where}: the speed does not fall with the accumulation over these "
+              f"{fit.samples} samples (free speed {fit.free_speed_mps:.3g} m/s, slope >= 0): no "
+              "jam accumulation to fit; expected runs over a range of accumulations (more "
+              "background traffic, or several volumes)", file=sys.stderr)
         return 2
     print(json.dumps({"mfd_free_speed_mps": round(fit.free_speed_mps, 3),
                       "mfd_jam_accumulation": round(fit.jam_accumulation, 1),

@@ -1351,3 +1351,52 @@ def test_analysis_of_clean_runs_warns_of_nothing(fake_run, tmp_path, capsys):
                                   w.network_dir]):
         rc, _, err = call(analysis_main, argv, capsys)
         assert rc == 0 and "warning" not in err, err
+
+
+# ------------------------------------------------------------------- too little data to fit
+
+def _keep_rows(path: Path, n: int, speed_rises: bool = False) -> None:
+    lines = path.read_text().splitlines(True)
+    rows = lines[1:n + 1]
+    if speed_rises:  # the speed grows with the accumulation: no MFD
+        head = lines[0].strip().split(",")
+        ia, iv = head.index("accumulation_veh"), head.index("space_mean_speed_mps")
+        out = []
+        for k, row in enumerate(rows):
+            cells = row.strip().split(",")
+            cells[ia], cells[iv] = str(100 + 10 * k), str(5 + 0.1 * k)
+            out.append(",".join(cells) + "\n")
+        rows = out
+    path.write_text(lines[0] + "".join(rows))
+
+
+@pytest.mark.parametrize("rows, rises, message", [
+    (0, False, "0 network.csv samples with vehicles on the network: an MFD fit needs at least 30"),
+    (2, False, "2 network.csv samples"),
+    (29, False, "29 network.csv samples with vehicles on the network: an MFD fit needs at least "
+                "30 (e.g. 30 min at record_interval_s = 60"),
+    (40, True, "the speed does not fall with the accumulation over these 40 samples"),
+], ids=["none", "two", "29", "rising-speed"])
+def test_fit_mfd_on_too_little_data_is_refused(rows, rises, message, fake_runs, tmp_path, capsys):
+    run = _copy_runs(fake_runs[1], tmp_path)[0]
+    _keep_rows(run / "network.csv", rows, rises)
+    rc, out, err = call(cosim_main, ["fit-mfd", run], capsys)
+    assert_one_line_error(rc, err, str(run), message)
+    assert out == ""  # no fit to paste
+
+
+def test_fit_mfd_on_enough_data_fits(fake_runs, tmp_path, capsys):
+    run = _copy_runs(fake_runs[1], tmp_path)[0]
+    _keep_rows(run / "network.csv", 30)
+    rc, out, err = call(cosim_main, ["fit-mfd", run], capsys)
+    assert rc == 0 and json.loads(out.splitlines()[0])["samples"] == 30, err
+
+
+@pytest.mark.parametrize("kind", ["all", "pickup", "replan"])
+def test_match_model_fit_on_too_few_plans_is_refused(kind, fake_runs, tmp_path, capsys):
+    run = _copy_runs(fake_runs[1][:1], tmp_path)[0]
+    rc, out, err = call(analysis_main, ["calibration", run, "--fit", "--kind", kind,
+                                        "--save", tmp_path / "fit.json"], capsys)
+    assert_one_line_error(rc, err, "a fit needs at least 50 plans, at least 5 of them pooled "
+                          "and 5 not")
+    assert not (tmp_path / "fit.json").exists()
