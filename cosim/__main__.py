@@ -133,10 +133,12 @@ def user_errors() -> tuple[type[Exception], ...]:
     from analysis.runs import RunError
     from cosim.demand.config import DemandError
     from cosim.run import RunInputError
+    from cosim.world import SumoError
     from sumo_net.data import DataError
     from sumo_net.network import NetworkError
 
-    return ScenarioError, RunInputError, NetworkError, DataError, DemandError, RunError
+    return (ScenarioError, RunInputError, NetworkError, DataError, DemandError, RunError,
+            SumoError)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -192,6 +194,9 @@ def _run(args, scenario, out) -> int:
         raise ScenarioError(f"--screenshot {args.screenshot}: needs --gui")
     if args.gui and scenario.world.value != "sumo":
         raise ScenarioError(f"--gui with world {scenario.world.value}: expected world sumo")
+    if args.gui and (problem := display_problem()):
+        raise ScenarioError(f"--gui needs a display: {problem} (run it on a desktop, with "
+                            "ssh -X, or under xvfb-run)")
     try:
         result = run(scenario, out, progress=not args.no_progress, gui=args.gui,
                      screenshot=args.screenshot.resolve() if args.screenshot else None)
@@ -212,6 +217,25 @@ def _run(args, scenario, out) -> int:
         print(f"error: the run failed: {lines[-1].strip() if lines else 'no detail'} "
               f"(traceback in {result.run_dir / 'summary.json'})", file=sys.stderr)
     return 0 if result.status == RunStatus.COMPLETE else 1
+
+
+def display_problem() -> str:
+    """Why sumo-gui could not open a window here ("" if it may): on Linux and the BSDs, no
+    DISPLAY (nor WAYLAND_DISPLAY), or a local DISPLAY with no X server listening. (sumo-gui
+    would otherwise die at once and traci wait a minute for it.)"""
+    import os
+    import re
+
+    if sys.platform in ("darwin", "win32"):
+        return ""
+    display = os.environ.get("DISPLAY", "")
+    if not display:
+        return "" if os.environ.get("WAYLAND_DISPLAY") else "DISPLAY is not set"
+    local = re.fullmatch(r"(?:unix)?:(\d+)(?:\.\d+)?", display)
+    if local and not Path(f"/tmp/.X11-unix/X{local.group(1)}").exists():
+        return (f"DISPLAY = {display!r} names no running X server (no "
+                f"/tmp/.X11-unix/X{local.group(1)})")
+    return ""
 
 
 def _input_notes(summary: dict) -> list[str]:

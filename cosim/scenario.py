@@ -574,7 +574,34 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
             if not isinstance(target, dict):
                 raise ScenarioError(f"override {text!r}: {k} is not a table")
         target[keys[-1]] = value
-    return validate(_build(Scenario, data, ""))
+    scenario = validate(_build(Scenario, data, ""))
+    _check_start_on_a_slot(scenario, [".".join(parse_override(t)[0]) for t in overrides or []])
+    return scenario
+
+
+def _check_start_on_a_slot(s: Scenario, overridden: list[str]) -> None:
+    """The demand's slots begin at its start: demand.start_hour must be a whole number of
+    demand.slot_minutes (when the demand has slots: not for synthetic uniform demand). The
+    message names the field the command line set (else the start hour)."""
+    d = s.demand
+    if d.synthetic_uniform:
+        return
+    slots = d.start_hour * 60.0 / d.slot_minutes
+    if abs(slots - round(slots)) < 1e-9:
+        return
+    fits = [m for m in (15, 30, 60) if abs(d.start_hour * 60.0 / m - round(d.start_hour * 60.0
+                                                                           / m)) < 1e-9]
+    later = [f for f in overridden if f in ("demand.start_hour", "demand.slot_minutes")]
+    if later and later[-1] == "demand.slot_minutes":
+        _check(False, "demand.slot_minutes", d.slot_minutes,
+               f"a slot length that divides demand.start_hour = {d.start_hour:g} h "
+               + (f"({' or '.join(map(str, fits))} min)" if fits else
+                  "(none of 15, 30 or 60 min does: change the start hour)"))
+    below = math.floor(slots) * d.slot_minutes / 60.0
+    _check(False, "demand.start_hour", d.start_hour,
+           f"a whole number of demand.slot_minutes = {d.slot_minutes} min after midnight, "
+           f"e.g. {below:g} or {below + d.slot_minutes / 60.0:g} (the demand's slots begin at "
+           "its start)")
 
 
 def scenario_to_dict(s: Scenario) -> dict:

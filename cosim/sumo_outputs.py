@@ -41,7 +41,7 @@ import numpy as np
 from cosim.controller import TripStatus
 from cosim.scenario import Policy, Scenario
 from cosim.world import TAXI_TYPE
-from sumo_net.binaries import sumo_env
+from sumo_net.binaries import sumo_env, tool_failure
 
 TRIPINFO = "tripinfo.xml"
 FCD = "fcd.xml.gz"
@@ -100,7 +100,9 @@ def write_sumocfg(command: list[str], scenario: Scenario, run_dir: Path) -> Path
     cmd += ["--end", f"{scenario.duration_s:g}", "--save-configuration", str(path),
             "--save-configuration.relative", "true"]
     done = subprocess.run(cmd, env=sumo_env(), capture_output=True, text=True, check=False)
-    if done.returncode != 0 or not path.is_file():
+    if done.returncode != 0:
+        raise tool_failure("sumo", done.returncode, done.stderr, path)
+    if not path.is_file():
         raise RuntimeError(f"SUMO could not write {path}: {done.stderr.strip()}")
     _absolute_outside(path, run_dir)
     return path

@@ -109,6 +109,14 @@ def main(argv: list[str] | None = None) -> int:
     except (DataError, NetworkError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a full or read-only disk, a file-size limit (here or in netconvert)
+        import errno
+
+        if exc.errno not in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS):
+            raise
+        print(f"error: writing {exc.filename or args.out} failed: {exc.strerror} (errno "
+              f"{errno.errorcode.get(exc.errno, exc.errno)})", file=sys.stderr)
+        return 1
     fig = network_figures(net)
     if args.json:
         print(json.dumps(fig))

@@ -65,3 +65,33 @@ def die_with_parent():
         prctl(1, sigterm)  # PR_SET_PDEATHSIG
 
     return preexec
+
+
+#: what SUMO's tools print when the disk refuses a write, and the errno it stands for
+_DISK_MESSAGES = (("File too large", "EFBIG"), ("No space left on device", "ENOSPC"),
+                  ("Disk quota exceeded", "EDQUOT"), ("Read-only file system", "EROFS"))
+
+
+def tool_failure(tool: str, returncode: int, stderr: str, output: Path | str) -> Exception:
+    """The error for a SUMO tool (netconvert, duarouter, sumo) that exited with
+    ``returncode``, writing ``output``: an :class:`OSError` with the errno when the disk
+    refused its writes (a file-size limit kills it with SIGXFSZ and no message; a full disk
+    or a read-only one it reports), which the command lines explain in one line; else a
+    RuntimeError with the end of its stderr."""
+    import errno
+    import signal
+
+    if returncode == -signal.SIGXFSZ:
+        return OSError(errno.EFBIG, f"File too large ({tool} was stopped by the file-size limit, "
+                                    "ulimit -f)", str(output))
+    for text, name in _DISK_MESSAGES:
+        if text in stderr:
+            return OSError(getattr(errno, name), f"{text} ({tool})", str(output))
+    if returncode < 0:
+        try:
+            how = f"killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            how = f"killed by signal {-returncode}"
+        return RuntimeError(f"{tool} {how} while writing {output}: {stderr.strip()[-2000:]}")
+    return RuntimeError(f"{tool} failed ({returncode}) writing {output}:\n{stderr[-4000:]}")
+

@@ -48,7 +48,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from sumo_net.binaries import die_with_parent, sumo_binary, sumo_env
+from sumo_net.binaries import die_with_parent, sumo_binary, sumo_env, tool_failure
 from sumo_net.data import DataError, data_dir, load_mat_array, verified_file
 from sumo_net.network import Network, load_network
 
@@ -199,7 +199,7 @@ def build_network(data: Path | None = None, out_dir: Path = DEFAULT_BUILD_DIR) -
         proc = subprocess.run(cmd, capture_output=True, text=True, env=sumo_env(), check=False,
                               preexec_fn=die_with_parent())
         if proc.returncode != 0:
-            raise RuntimeError(f"netconvert failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+            raise tool_failure("netconvert", proc.returncode, proc.stderr, out_dir / NET_FILE)
         net = with_data_attributes(load_network(net_path), raw)
         if net.n_junctions != len(raw.node_ids) or net.n_edges != 2 * len(raw.link_from):
             raise RuntimeError(
@@ -257,7 +257,7 @@ def build_speed_patched(speeds: dict[str, float], base_dir: Path, out_dir: Path)
         proc = subprocess.run(cmd, capture_output=True, text=True, env=sumo_env(), check=False,
                               preexec_fn=die_with_parent())
         if proc.returncode != 0:
-            raise RuntimeError(f"netconvert failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+            raise tool_failure("netconvert", proc.returncode, proc.stderr, out_dir / NET_FILE)
         net = load_network(net_path)
         if set(net.edge_ids) != set(base.edge_ids) or net.n_junctions != base.n_junctions:
             raise RuntimeError("netconvert changed the topology while patching speeds")

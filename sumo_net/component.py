@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from sumo_net.binaries import sumo_binary, sumo_env
+from sumo_net.binaries import sumo_binary, sumo_env, tool_failure
 from sumo_net.network import Network, NetworkError, load_network
 
 
@@ -117,6 +117,9 @@ def write_component_net(net_path: Path, net: Network, out_path: Path) -> Network
                "--no-warnings", "true"]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=sumo_env(), check=False)
     if proc.returncode != 0:
+        failure = tool_failure("netconvert", proc.returncode, proc.stderr, out_path)
+        if isinstance(failure, OSError):
+            raise failure
         raise NetworkError(f"netconvert could not reduce {net_path} to its largest strongly "
                            f"connected component: {proc.stderr.strip()[-2000:]}")
     reduced = load_network(out_path)

@@ -1400,3 +1400,109 @@ def test_match_model_fit_on_too_few_plans_is_refused(kind, fake_runs, tmp_path, 
     assert_one_line_error(rc, err, "a fit needs at least 50 plans, at least 5 of them pooled "
                           "and 5 not")
     assert not (tmp_path / "fit.json").exists()
+
+
+# ------------------------------------------------------------------------------ environment
+
+@pytest.mark.parametrize("display, message", [
+    (None, "--gui needs a display: DISPLAY is not set"),
+    (":987", "--gui needs a display: DISPLAY = ':987' names no running X server (no "
+             "/tmp/.X11-unix/X987)"),
+    ("unix:986.0", "DISPLAY = 'unix:986.0' names no running X server"),
+], ids=["unset", "no-server", "no-server-screen"])
+def test_gui_without_a_display_fails_at_once(display, message, grid_net, world, capsys,
+                                             monkeypatch):
+    """sumo-gui used to die unseen and traci to wait a minute for it, then a traceback."""
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if display is None:
+        monkeypatch.delenv("DISPLAY", raising=False)
+    else:
+        monkeypatch.setenv("DISPLAY", display)
+    before = snapshot(world)
+    t0 = time.monotonic()
+    rc, _, err = _run_cli(capsys, world / "runs", grid_net, "--duration", "30", "--gui")
+    assert time.monotonic() - t0 < 10
+    assert_one_line_error(rc, err, message, "xvfb-run")
+    assert snapshot(world) == before
+
+
+@pytest.mark.parametrize("address, message", [
+    ("tcp://127.0.0.1:1", "--scheduler tcp://127.0.0.1:1: no dask scheduler answered within 1 s"),
+    ("nosuch://host:1", "--scheduler nosuch://host:1: no dask scheduler answered"),
+], ids=["refused", "unknown-protocol"])
+def test_sweep_on_a_scheduler_that_cannot_be_reached(address, message, world, capsys,
+                                                     monkeypatch):
+    from cosim.experiments import sweep
+
+    monkeypatch.setattr(sweep, "SCHEDULER_TIMEOUT_S", 1.0)
+    study = world / "study.toml"
+    study.write_text('name = "probe"\n' + STUDY_BASE + '"world" = "paper"\n[grid]\nseed = [1, 2]\n')
+    rc, _, err = call(cosim_main, ["sweep", "--config", study, "--out", world / "out",
+                                   "--scheduler", address, "--no-progress"], capsys)
+    assert_one_line_error(rc, err, message, "expected the address of a running `dask scheduler`")
+    rows = (world / "out" / "study.csv").read_text().splitlines()[1:]
+    assert [r.split(",")[1] for r in rows] == ["pending", "pending"]  # nothing ran, and it says so
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["demand.start_hour=5.1"], "scenario field demand.start_hour = 5.1: expected a whole number "
+                                "of demand.slot_minutes = 15 min after midnight, e.g. 5 or 5.25"),
+    (["demand.slot_minutes=60", "demand.start_hour=5.5"], "demand.start_hour = 5.5: expected a "
+                                                          "whole number of demand.slot_minutes = 60"),
+    (["demand.start_hour=5.5", "demand.slot_minutes=60"], "scenario field demand.slot_minutes = "
+                                                          "60: expected a slot length that divides "
+                                                          "demand.start_hour = 5.5 h (15 or 30 min)"),
+    (["demand.start_hour=5.1", "demand.slot_minutes=30"], "demand.slot_minutes = 30: expected a "
+                                                          "slot length that divides"
+                                                          " demand.start_hour = 5.1 h (none of"),
+    (["demand.start_hour=7.75", "demand.slot_minutes=30"], "divides demand.start_hour = 7.75 h "
+                                                           "(15 min)"),
+], ids=["start", "start-set-last", "slot-set-last", "no-slot-fits", "only-15"])
+def test_start_hour_and_slot_that_do_not_fit_together(overrides, message, world, capsys):
+    """Each value is valid alone; together the demand's slots would not begin at its start (it
+    used to fail during set-up, naming start_time_s and slot_length_s, fields of no scenario)."""
+    before = snapshot(world)
+    argv = ["run", "--world", "paper", "--duration", "60", "--out", world / "runs",
+            "--no-progress", "--set", f"net={world / 'missing.net.xml'}"]
+    for o in overrides:
+        argv += ["--set", o]
+    rc, _, err = call(cosim_main, argv, capsys)
+    assert_one_line_error(rc, err, message)
+    assert snapshot(world) == before  # refused before the run folder
+
+
+def test_start_hour_off_the_slots_is_fine_for_uniform_demand():
+    s = load_scenario(None, ["demand.start_hour=5.1", "demand.synthetic_uniform=true",
+                             "background.vehicles_per_hour=0"])
+    assert s.demand.start_hour == 5.1
+
+
+def test_netconvert_under_a_file_size_limit_is_one_line(tiny_data, world):
+    out = world / "net"
+    before = snapshot(world)
+    proc = subprocess.run([sys.executable, "-m", "sumo_net", "build", "--data-dir", str(tiny_data),
+                           "--out", str(out)], preexec_fn=_limit_file_size(2000),
+                          capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 1 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"error: writing {out}/") and "File too large (netconvert was " \
+        "stopped by the file-size limit, ulimit -f) (errno EFBIG)" in lines[0]
+    assert snapshot(world) == before  # no half-built network, no temporary folder
+
+
+def test_duarouter_under_a_file_size_limit_says_so(grid_net, tmp_path):
+    trips = tmp_path / "bg.trips.xml"
+    trips.write_text('<routes>\n<vType id="bg"/>\n' + "".join(
+        f'<trip id="t{k}" type="bg" depart="{k}" from="A0B0" to="E3E4"/>\n'
+        for k in range(2000)) + "</routes>\n")
+    script = ("import sys; from pathlib import Path; from cosim.demand.background import "
+              "route_trips\ntry:\n    route_trips(*map(Path, sys.argv[1:4]))\nexcept OSError as e:"
+              "\n    print(e.errno, e.strerror, e.filename)")
+    proc = subprocess.run([sys.executable, "-c", script, str(trips), str(grid_net),
+                           str(tmp_path / "bg.rou.xml")], preexec_fn=_limit_file_size(200_000),
+                          capture_output=True, text=True, timeout=120)
+    import errno
+
+    assert proc.stdout.startswith(f"{errno.EFBIG} File too large (duarouter was stopped by the "
+                                  "file-size limit"), proc.stdout + proc.stderr
+    assert proc.stdout.strip().endswith("bg.rou.xml")

@@ -21,7 +21,7 @@ import pandas as pd
 from cosim.demand.config import DemandError
 from cosim.demand.rates import RateTable
 from cosim.demand.requests import sample_requests
-from sumo_net.binaries import die_with_parent, sumo_binary, sumo_env
+from sumo_net.binaries import die_with_parent, sumo_binary, sumo_env, tool_failure
 from sumo_net.network import Network
 
 log = logging.getLogger(__name__)
@@ -78,8 +78,7 @@ def route_trips(trips_file: Path, net_file: Path, routes_file: Path) -> None:
         proc = subprocess.run(cmd, capture_output=True, text=True, env=sumo_env(),
                               check=False, preexec_fn=die_with_parent())
     if proc.returncode != 0:
-        raise RuntimeError(f"duarouter failed ({proc.returncode}) on {trips_file}:\n"
-                           f"{proc.stderr[-4000:]}")
+        raise tool_failure("duarouter", proc.returncode, proc.stderr, routes_file)
     if proc.stderr.strip():
         log.warning("duarouter: %s", proc.stderr.strip()[-2000:])
 

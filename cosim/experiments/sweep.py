@@ -547,6 +547,13 @@ def _spec(p: Point, out: Path, timeout_s: float) -> dict:
             "scenario_toml": scenario_to_toml(p.scenario), "timeout_s": timeout_s}
 
 
+SCHEDULER_TIMEOUT_S = 30.0  #: how long a sweep waits for ``--scheduler`` to answer
+
+
+class SchedulerError(RuntimeError):
+    """The dask scheduler named by ``--scheduler`` cannot be reached."""
+
+
 @contextlib.contextmanager
 def open_client(scheduler: str | None = None, workers: int = 2):
     """A dask client: on an existing scheduler, or on a LocalCluster of ``workers`` processes
@@ -554,7 +561,13 @@ def open_client(scheduler: str | None = None, workers: int = 2):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        client = Client(scheduler, timeout="30s")
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise SchedulerError(f"--scheduler {scheduler}: no dask scheduler answered within "
+                                 f"{SCHEDULER_TIMEOUT_S:g} s ({' '.join(str(exc).split())}); "
+                                 "expected the address of a running `dask scheduler`, e.g. "
+                                 "tcp://HOST:8786") from None
         try:
             yield client
         finally:
@@ -861,8 +874,8 @@ def main(args: argparse.Namespace, tune: bool = False) -> int:
     try:
         result = run_study(study, out, args.scheduler, args.workers,
                            progress=not args.no_progress)
-    except (DataError, NetworkError, RunInputError) as exc:  # building the default network
-        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+    except (DataError, NetworkError, RunInputError, SchedulerError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)  # (the default network)
         return 2
     except KeyboardInterrupt:
         print(f"interrupted; what finished is in {out} (rerun to resume)", file=sys.stderr)
