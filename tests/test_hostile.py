@@ -1506,3 +1506,67 @@ def test_duarouter_under_a_file_size_limit_says_so(grid_net, tmp_path):
     assert proc.stdout.startswith(f"{errno.EFBIG} File too large (duarouter was stopped by the "
                                   "file-size limit"), proc.stdout + proc.stderr
     assert proc.stdout.strip().endswith("bg.rou.xml")
+
+
+# ------------------------------------------------------------------- sweep driver signals
+
+def _summaries_under(out: Path) -> dict[str, str]:
+    """Run folder name → status, of every summary.json under ``out`` (.sweep's too)."""
+    found = {}
+    for d, _, files in os.walk(out):
+        if "summary.json" in files:
+            try:
+                found[Path(d).name] = json.loads((Path(d) / "summary.json").read_text())["status"]
+            except (OSError, ValueError, KeyError):
+                pass
+    return found
+
+
+@pytest.mark.parametrize("sig, rc, name", [(signal.SIGTERM, 143, "SIGTERM"),
+                                           (signal.SIGINT, 130, "Ctrl-C")],
+                         ids=["SIGTERM", "SIGINT"])
+def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, grid_net, tmp_path):
+    """One run complete, one running, one never started when the driver is signalled: study.csv
+    says complete, interrupted, pending (SIGTERM used to kill the driver with study.csv still
+    saying queued, or not there at all), and no process of the sweep is left."""
+    import csv as csv_module
+
+    study = tmp_path / "study.toml"
+    study.write_text(f'name = "sig"\n[set]\nnet = "{grid_net}"\n"fleet.size" = 3\n'
+                     '"background.vehicles_per_hour" = 0\n"demand.synthetic_uniform" = true\n'
+                     '"demand.requests_per_hour" = [600]\n[grid]\n'
+                     'duration_s = [300, 28000, 28001]\n')
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "sweep", "--config", str(study),
+                             "--out", str(out), "--workers", "1", "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            states = sorted(_summaries_under(out).values())
+            if states == ["complete", "running"]:
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        else:
+            raise AssertionError(f"the sweep never got going: {_summaries_under(out)}")
+        children = psutil.Process(proc.pid).children(recursive=True)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == rc, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(f"interrupted{' (SIGTERM)' if rc == 143 else ''}"
+                                                   f"; what finished is in {out}")
+    with open(out / "study.csv", newline="") as fh:
+        rows = {r["duration_s"]: r for r in csv_module.DictReader(fh)}
+    assert [rows[d]["status"] for d in ("300.0", "28000.0", "28001.0")] == \
+        ["complete", "interrupted", "pending"], rows
+    assert rows["28000.0"]["attempts"] == "1" and rows["28001.0"]["attempts"] == "0"
+    assert rows["28000.0"]["error"] == f"sweep interrupted ({name})"
+    assert json.loads((out / "study.json").read_text())["counts"] == \
+        {"complete": 1, "interrupted": 1, "pending": 1}
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    assert not alive, alive

@@ -613,12 +613,62 @@ def run_study(study: Study, out: Path | None = None, scheduler: str | None = Non
             _prepare_network(todo)
             with open_client(scheduler, workers) as client:
                 _execute(client, study, todo, result, bar)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM (main): once the cluster is closed
+        _settle_interrupted(study, result)
+        raise
     finally:
         result.wall_s = time.perf_counter() - t0
         if bar is not None:
             bar.close()
         write_study_files(result)
     return result
+
+
+def _settle_interrupted(study: Study, result: StudyRun) -> None:
+    """What an interrupted sweep leaves, read from disk once its cluster is closed (a run that
+    was running has been stopped by then): complete if the run finished and was installed,
+    interrupted if it started in this sweep (its attempts), pending if it never started."""
+    reason = f"sweep interrupted ({_STOP_SIGNAL.get('name') or 'Ctrl-C'})"
+    for p in study.points:
+        rec = result.records[p.run_id]
+        if rec["status"] == RunStatus.COMPLETE:
+            continue
+        run_dir = result.out / p.run_id
+        attempts = read_attempts(run_dir)
+        if read_status(run_dir) == RunStatus.COMPLETE and attempts:  # finished as it stopped
+            rec.update({**_record(study, p, result.out), "attempts": attempts})
+            continue
+        if rec["status"] in ("queued", "retrying", RunStatus.PENDING, RunStatus.INTERRUPTED):
+            rec["attempts"] = attempts
+            rec["status"] = RunStatus.INTERRUPTED if attempts else RunStatus.PENDING
+            rec["error"] = reason if attempts else ""
+
+
+#: the signal that stopped the sweep, if not Ctrl-C (set by :func:`_sigterm_interrupts`)
+_STOP_SIGNAL: dict[str, str] = {}
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM stops the sweep as Ctrl-C does (it used to kill the driver at once: no
+    study.csv, or one that still said queued)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        _STOP_SIGNAL["name"] = signal.Signals(signum).name
+        raise KeyboardInterrupt
+
+    _STOP_SIGNAL.clear()
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> None:
@@ -651,6 +701,7 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
     for p in todo:
         reset_attempts(result.out / p.run_id)
         result.records[p.run_id]["status"] = "queued"
+    write_study_files(result)  # from the start: what is queued
     top_up()
     try:
         for fut in queue:
@@ -689,7 +740,7 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
             if rec["status"] in ("queued", "retrying"):
                 rec["attempts"] = read_attempts(Path(rec["run_dir"]))
                 rec["status"] = RunStatus.INTERRUPTED if rec["attempts"] else RunStatus.PENDING
-                rec["error"] = "sweep interrupted (Ctrl-C)"
+                rec["error"] = f"sweep interrupted ({_STOP_SIGNAL.get('name') or 'Ctrl-C'})"
         raise
 
 
@@ -872,14 +923,18 @@ def main(args: argparse.Namespace, tune: bool = False) -> int:
     from sumo_net.network import NetworkError
 
     try:
-        result = run_study(study, out, args.scheduler, args.workers,
-                           progress=not args.no_progress)
+        with _sigterm_interrupts():
+            result = run_study(study, out, args.scheduler, args.workers,
+                               progress=not args.no_progress)
     except (DataError, NetworkError, RunInputError, SchedulerError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)  # (the default network)
         return 2
     except KeyboardInterrupt:
-        print(f"interrupted; what finished is in {out} (rerun to resume)", file=sys.stderr)
-        return 130
+        name = _STOP_SIGNAL.get("name")
+        print(f"interrupted{f' ({name})' if name else ''}; what finished is in {out}, "
+              f"study.csv says which runs were interrupted and which are pending (rerun to "
+              "resume)", file=sys.stderr)
+        return 143 if name == "SIGTERM" else 130
     print(sweep_report.report(result, tune=tune or study.tune is not None))
     for line in _stale_note(study, out):
         print(line)
