@@ -180,8 +180,13 @@ def _dispatch(args) -> int:
     for msg in run_set.messages():
         print(msg, file=sys.stderr)
     runs = require_runs(run_set, f"python -m analysis {args.command}")
+    rc = _analyse(args, runs)  # then what its records lack (a refusal says it alone)
     _warn_records(runs, "the table reads summary.json, not this file" if args.command == "table"
                   else "what is drawn from it shows only the rows it holds")
+    return rc
+
+
+def _analyse(args, runs) -> int:
     if args.command == "table":
         from analysis.table import build_table, comparability_notes, format_table
 

@@ -644,14 +644,16 @@ def _settle_interrupted(study: Study, result: StudyRun) -> None:
             rec["error"] = reason if attempts else ""
 
 
-#: the signal that stopped the sweep, if not Ctrl-C (set by :func:`_sigterm_interrupts`)
-_STOP_SIGNAL: dict[str, str] = {}
+#: the signal that stopped the sweep, if not Ctrl-C; ``waiting``: the driver is waiting for
+#: runs (then a signal only sets ``requested`` and the wait notices it within a second)
+_STOP_SIGNAL: dict[str, Any] = {}
 
 
 @contextlib.contextmanager
 def _sigterm_interrupts():
     """SIGTERM stops the sweep as Ctrl-C does (it used to kill the driver at once: no
-    study.csv, or one that still said queued)."""
+    study.csv, or one that still said queued). While the driver waits for runs neither raises
+    at a random place (inside dask, where it could be lost): the wait sees the request."""
     import signal
     import threading
 
@@ -660,23 +662,46 @@ def _sigterm_interrupts():
         return
 
     def stop(signum, frame):
-        _STOP_SIGNAL["name"] = signal.Signals(signum).name
+        if signum == signal.SIGTERM:
+            _STOP_SIGNAL["name"] = signal.Signals(signum).name
+        if _STOP_SIGNAL.get("waiting"):
+            _STOP_SIGNAL["requested"] = True
+            return
         raise KeyboardInterrupt
 
     _STOP_SIGNAL.clear()
-    previous = signal.signal(signal.SIGTERM, stop)
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _next_done(live: dict) -> Any:
+    """The first finished future of ``live``, waiting for one; KeyboardInterrupt once a stop
+    was requested (checked every half second)."""
+    from distributed import wait
+
+    _STOP_SIGNAL["waiting"] = True
+    try:
+        while True:
+            if _STOP_SIGNAL.get("requested"):
+                raise KeyboardInterrupt
+            for fut, _ in live.values():
+                if fut.done():
+                    return fut
+            try:
+                wait([f for f, _ in live.values()], timeout=0.5, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                pass
+    finally:
+        _STOP_SIGNAL["waiting"] = False
 
 
 def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> None:
-    from distributed import as_completed
-
     live: dict[str, tuple[Any, Point]] = {}  # future key -> (future, grid point)
     submissions: dict[str, int] = {}
-    queue = as_completed()
 
     def submit(p: Point) -> None:
         n = submissions.get(p.run_id, 0) + 1
@@ -684,7 +709,6 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
         fut = client.submit(execute_run, _spec(p, result.out, study.timeout_s),
                             key=f"cosim-run-{p.run_id}-{n}", pure=False)
         live[fut.key] = (fut, p)
-        queue.add(fut)
 
     waiting = deque(todo)
 
@@ -704,7 +728,8 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
     write_study_files(result)  # from the start: what is queued
     top_up()
     try:
-        for fut in queue:
+        while live:
+            fut = _next_done(live)
             _, p = live.pop(fut.key)
             rec = result.records[p.run_id]
             try:
