@@ -1570,3 +1570,101 @@ def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, grid_net
         {"complete": 1, "interrupted": 1, "pending": 1}
     gone, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, alive
+
+
+# ------------------------------------------------------------------------ disk cache integrity
+
+def _run_outputs(run_dir: Path) -> dict[str, bytes]:
+    """The run's CSVs and summary.json (plans.csv without its wall-clock columns)."""
+    import pandas as pd
+
+    out = {"summary.json": (run_dir / "summary.json").read_bytes()}
+    for f in sorted(run_dir.glob("*.csv")):
+        out[f.name] = (pd.read_csv(f).drop(columns=["plan_time_ms", "probabilities_ms",
+                                                    "solve_ms", "plan_cpu_ms"]).to_csv().encode()
+                       if f.name == "plans.csv" else f.read_bytes())
+    return out
+
+
+@pytest.fixture
+def kept_example(example_net, tmp_path, monkeypatch):
+    """The person example in the paper world with every all-pairs table kept on disk (the
+    example's graphs are small: the threshold is lowered), and a run on a clean cache."""
+    from sumo_net import cache, shortest
+
+    monkeypatch.setattr(shortest, "CACHED_ABOVE_NODES", 5)
+    folder = tmp_path / "cache"
+    monkeypatch.setenv(cache.CACHE_DIR_ENV, str(folder))
+    argv = ["run", "--config", EXAMPLES / "persons.toml", "--set", f"net={example_net}",
+            "--set", f"demand.persons_file={EXAMPLES / 'persons.rou.xml'}", "--world", "paper",
+            "--policy", "proposed", "--duration", "600", "--no-progress", *NO_SUMO_OUTPUTS]
+    return folder, argv
+
+
+@pytest.mark.parametrize("damage", ["body", "header", "manifest", "truncated", "swapped"])
+def test_a_damaged_cache_entry_is_recomputed_not_used(damage, kept_example, tmp_path, capsys,
+                                                      caplog):
+    """Every entry damaged (a bit flipped in its body under an intact header, its header, its
+    manifest, cut short, or one entry's file in another's place): the run's outputs equal a
+    clean run's and the log says which entries were damaged (a damaged body used to be read
+    as is: a complete run with another answer rate)."""
+    folder, argv = kept_example
+    assert call(cosim_main, [*argv, "--out", tmp_path / "clean"], capsys)[0] == 0
+    clean = _run_outputs(only_run_dir(tmp_path / "clean"))
+    arrays = sorted(folder.glob("all-pairs-*.npy"))
+    assert len(arrays) >= 3  # the edge graph's matrix and predecessors, the junctions' matrix
+    entries = {f.name.split(".")[0] for f in arrays}
+    for f in arrays:
+        data = bytearray(f.read_bytes())
+        if damage == "body":
+            data[-1 - len(data) // 3] ^= 0x04
+        elif damage == "header":
+            data[20] ^= 0x01  # inside the header's dict text
+        elif damage == "truncated":
+            data = data[:len(data) - 8]
+        if damage in ("body", "header", "truncated"):
+            f.write_bytes(bytes(data))
+    if damage == "manifest":
+        for m in folder.glob("all-pairs-*.sha256.json"):
+            m.write_text(m.read_text().replace('": "', '": "f', 1))
+    elif damage == "swapped":  # a matrix of one entry under the other's name (same shape?)
+        matrices = sorted(folder.glob("all-pairs-*.matrix.npy"))
+        a, b = matrices[0].read_bytes(), matrices[1].read_bytes()
+        matrices[0].write_bytes(b)
+        matrices[1].write_bytes(a)
+        entries = {m.name.split(".")[0] for m in matrices}
+    caplog.clear()
+    rc, _, err = call(cosim_main, [*argv, "--out", tmp_path / "damaged"], capsys)
+    assert rc == 0, err
+    assert _run_outputs(only_run_dir(tmp_path / "damaged")) == clean
+    assert {e for e in entries if f"cache entry {e} is damaged" in caplog.text} == entries
+
+
+@pytest.mark.parametrize("place", ["read-only", "full", "a-file"])
+def test_a_cache_that_cannot_be_written_leaves_the_run_as_it_was(place, kept_example, tmp_path,
+                                                                 capsys, caplog, monkeypatch):
+    import errno
+
+    from sumo_net import cache
+
+    folder, argv = kept_example
+    assert call(cosim_main, [*argv, "--out", tmp_path / "clean"], capsys)[0] == 0
+    clean = _run_outputs(only_run_dir(tmp_path / "clean"))
+    other = tmp_path / "other-cache"
+    if place == "a-file":
+        other.write_text("not a folder\n")
+    else:
+        code = errno.EROFS if place == "read-only" else errno.ENOSPC
+
+        def refused(*a, **k):
+            raise OSError(code, os.strerror(code))
+
+        monkeypatch.setattr(cache.tempfile, "mkstemp", refused)
+    monkeypatch.setenv(cache.CACHE_DIR_ENV, str(other))
+    caplog.clear()
+    rc, _, err = call(cosim_main, [*argv, "--out", tmp_path / "again"], capsys)
+    assert rc == 0, err
+    assert _run_outputs(only_run_dir(tmp_path / "again")) == clean
+    assert "could not keep all-pairs-" in caplog.text
+    assert (other.read_text() == "not a folder\n") if place == "a-file" else \
+        not [p for p in other.rglob("*") if p.is_file()]
