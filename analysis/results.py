@@ -175,7 +175,8 @@ def restore(published: str | Path, into: str | Path) -> tuple[int, int]:
 
 def _entries(text: str, path: Path, name_max: int) -> list[tuple]:
     """(run_id, summary, timing, unchanged_by) of each line of a runs.jsonl, each checked."""
-    entries, lines = [], {}
+    entries: list[tuple] = []
+    lines: dict[str, int] = {}
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue

@@ -335,7 +335,9 @@ def test_a_run_on_a_damaged_cache_gives_the_clean_runs_outputs(kind, shenzhen_bu
     recomputes those entries (and says so in its log) and its outputs equal a run's on a clean
     cache; the entries are kept whole again."""
     net = shenzhen_build / "shenzhen.net.xml.gz"
-    argv = ["run", "--world", "paper", "--duration", "600", "--net", str(net), "--no-progress"]
+    # no time limit on the planner: what it finds must not depend on how loaded the machine is
+    argv = ["run", "--world", "paper", "--duration", "600", "--net", str(net), "--no-progress",
+            "--set", "planner.time_limit_s=3600"]
     folder = tmp_path / "cache"
     _run(argv, tmp_path / "clean", folder)  # fills the cache
     clean = _outputs(tmp_path / "clean")

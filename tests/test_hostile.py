@@ -1597,7 +1597,8 @@ def kept_example(example_net, tmp_path, monkeypatch):
     monkeypatch.setenv(cache.CACHE_DIR_ENV, str(folder))
     argv = ["run", "--config", EXAMPLES / "persons.toml", "--set", f"net={example_net}",
             "--set", f"demand.persons_file={EXAMPLES / 'persons.rou.xml'}", "--world", "paper",
-            "--policy", "proposed", "--duration", "600", "--no-progress", *NO_SUMO_OUTPUTS]
+            "--policy", "proposed", "--duration", "600", "--no-progress", *NO_SUMO_OUTPUTS,
+            "--set", "planner.time_limit_s=3600"]  # what the planner finds: not the load
     return folder, argv
 
 
