@@ -226,6 +226,10 @@ def build_view(run_dirs, out: str | Path, network_dir: str | Path | None = None)
     any status) to ``out``; every run must be on one network: the one the runs keep
     (:func:`analysis.network.load_run_network`), or ``network_dir`` when given, drawn with
     its edges' shapes where a SUMO file is there."""
+    out = Path(out)
+    if out.is_dir():
+        raise RunError(f"--out {out} is a folder: expected the path of the HTML page to write "
+                       f"(e.g. {out / 'view.html'})")
     runs = as_runs(run_dirs)
     net, net_file = load_run_network(runs, network_dir, "the viewer")
     data = {"network": network_data(net, edge_shapes(net, net_file)),
@@ -234,10 +238,27 @@ def build_view(run_dirs, out: str | Path, network_dir: str | Path | None = None)
     for r in data["runs"]:
         if r["positions"] is None:
             log.warning("run %s has no positions.csv: the page shows no taxis for it", r["id"])
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_html(data), encoding="utf-8")
+    _write_page(out, render_html(data))
     return out
+
+
+def _write_page(out: Path, text: str) -> None:
+    """Write the page whole or not at all (a temporary file renamed); a place that cannot be
+    written is a one-line error, and folders made for it are removed again."""
+    made = [p for p in [out.parent, *out.parent.parents] if not p.exists()]
+    tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True) if tmp.parent.is_dir() else None
+        for p in made:  # innermost first
+            try:
+                p.rmdir()
+            except OSError:
+                pass
+        raise RunError(f"cannot write the page {out}: {exc.strerror or exc} (--out)") from None
 
 
 def section_sizes(out: Path) -> dict[str, int]:

@@ -136,10 +136,12 @@ def user_errors() -> tuple[type[Exception], ...]:
     from analysis.runs import RunError
     from cosim.demand.config import DemandError
     from cosim.run import RunInputError
+    from cosim.world import SumoError
     from sumo_net.data import DataError
     from sumo_net.network import NetworkError
 
-    return ScenarioError, RunInputError, NetworkError, DataError, DemandError, RunError
+    return (ScenarioError, RunInputError, NetworkError, DataError, DemandError, RunError,
+            SumoError)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -195,6 +197,9 @@ def _run(args, scenario, out) -> int:
         raise ScenarioError(f"--screenshot {args.screenshot}: needs --gui")
     if args.gui and scenario.world.value != "sumo":
         raise ScenarioError(f"--gui with world {scenario.world.value}: expected world sumo")
+    if args.gui and (problem := display_problem()):
+        raise ScenarioError(f"--gui needs a display: {problem} (run it on a desktop, with "
+                            "ssh -X, or under xvfb-run)")
     try:
         result = run(scenario, out, progress=not args.no_progress, gui=args.gui,
                      screenshot=args.screenshot.resolve() if args.screenshot else None)
@@ -238,6 +243,25 @@ def _tripinfo_lines(result) -> list[str]:
     return [f"warning: tripinfo cross-check: {p}" for p in problems[:5]] + (
         [f"warning: tripinfo cross-check: {len(problems) - 5} more"] if len(problems) > 5
         else [])
+
+
+def display_problem() -> str:
+    """Why sumo-gui could not open a window here ("" if it may): on Linux and the BSDs, no
+    DISPLAY (nor WAYLAND_DISPLAY), or a local DISPLAY with no X server listening. (sumo-gui
+    would otherwise die at once and traci wait a minute for it.)"""
+    import os
+    import re
+
+    if sys.platform in ("darwin", "win32"):
+        return ""
+    display = os.environ.get("DISPLAY", "")
+    if not display:
+        return "" if os.environ.get("WAYLAND_DISPLAY") else "DISPLAY is not set"
+    local = re.fullmatch(r"(?:unix)?:(\d+)(?:\.\d+)?", display)
+    if local and not Path(f"/tmp/.X11-unix/X{local.group(1)}").exists():
+        return (f"DISPLAY = {display!r} names no running X server (no "
+                f"/tmp/.X11-unix/X{local.group(1)})")
+    return ""
 
 
 def _input_notes(summary: dict) -> list[str]:
@@ -331,7 +355,11 @@ def _calibrate(scenario, out: Path, volumes: str, as_json: bool) -> int:
     return 0
 
 
+MIN_MFD_SAMPLES = 30  #: the fewest network.csv samples `fit-mfd` fits a line through
+
+
 def _fit_mfd(run_dirs: list[Path]) -> int:
+    import numpy as np
     import pandas as pd
 
     from analysis.mfd import fit_mfd
@@ -346,10 +374,24 @@ def _fit_mfd(run_dirs: list[Path]) -> int:
             return 2
         frames.append(read_record(path, cols, cols))
     df = pd.concat(frames)
+    n, v = df["accumulation_veh"].to_numpy(float), df["space_mean_speed_mps"].to_numpy(float)
+    where = ", ".join(str(d) for d in run_dirs)
+    usable = int((np.isfinite(n) & np.isfinite(v) & (n > 0)).sum())
+    if usable < MIN_MFD_SAMPLES:
+        print(f"error: {where}: {usable} network.csv samples with vehicles on the network: an "
+              f"MFD fit needs at least {MIN_MFD_SAMPLES} (e.g. {MIN_MFD_SAMPLES} min at "
+              "record_interval_s = 60; give longer runs or more of them)", file=sys.stderr)
+        return 2
     try:
-        fit = fit_mfd(df["accumulation_veh"].to_numpy(), df["space_mean_speed_mps"].to_numpy())
+        fit = fit_mfd(n, v)
     except ValueError as exc:
-        print(f"error: {', '.join(str(d) for d in run_dirs)}: {exc}", file=sys.stderr)
+        print(f"error: {where}: {exc}", file=sys.stderr)
+        return 2
+    if not (np.isfinite(fit.jam_accumulation) and fit.free_speed_mps > 0):
+        print(f"error: {where}: the speed does not fall with the accumulation over these "
+              f"{fit.samples} samples (free speed {fit.free_speed_mps:.3g} m/s, slope >= 0): no "
+              "jam accumulation to fit; expected runs over a range of accumulations (more "
+              "background traffic, or several volumes)", file=sys.stderr)
         return 2
     print(json.dumps({"mfd_free_speed_mps": round(fit.free_speed_mps, 3),
                       "mfd_jam_accumulation": round(fit.jam_accumulation, 1),

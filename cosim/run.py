@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import MODEL_VERSION, records
+from cosim import MODEL_VERSION, RESTORED_FILE, records
 from cosim.controller import Controller
 from cosim.policy import PolicyEnv, is_reference, make_policy
 from cosim.recorder import Recorder
@@ -133,7 +133,12 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
     in_window = [t for t in done if t.dropoff_time_s <= window_end]
     riding_at_end = sum(1 for t in issued if t.pickup_time_s <= window_end
                         and not t.dropoff_time_s <= window_end)
+    # due within the window but after the last step began: never issued, counted here (only
+    # when there is one, so that runs without keep their summary.json byte for byte)
+    unissued = sum(1 for t in trips[controller.issued:]
+                   if t.request.time_s < scenario.duration_s)
     return {
+        **({"requests_after_last_step": unissued} if unissued else {}),
         "answer_rate_pct": 100.0 * len(in_window) / len(issued) if issued else float("nan"),
         "served_pct": 100.0 * len(done) / len(issued) if issued else float("nan"),
         "riding_at_end": riding_at_end,
@@ -300,14 +305,23 @@ def close_run(controller: Controller, run_dir: Path, status: str, extra: dict,
     return {**summary, **timing}
 
 
-def check_out_dir(run_dir: Path) -> None:
-    """Refuse an output location the run cannot or must not use (before anything is written)."""
+def check_out_dir(run_dir: Path, run_folder: bool = False) -> None:
+    """Refuse an output location the run cannot or must not use (before anything is written):
+    a file, a path with ',', a folder inside a run's folder. ``run_folder``: ``run_dir`` is the
+    run's own folder (it may hold a run: this one's), else a runs folder."""
     for parent in [run_dir, *run_dir.parents]:
         if parent.exists():
             if not parent.is_dir():
                 raise RunInputError(f"output folder {parent} is a file: expected a folder "
                                     "(--out)")
             break
+    for parent in (run_dir.resolve().parents if run_folder else
+                   [run_dir.resolve(), *run_dir.resolve().parents]):
+        if (parent / "summary.json").is_file() and ((parent / "scenario.toml").is_file()
+                                                    or (parent / RESTORED_FILE).is_file()):
+            raise RunInputError(f"output folder {run_dir} is inside the folder of run "
+                                f"{parent.name} ({parent}, {_existing_state(parent)}): expected "
+                                "a runs folder beside it, e.g. its parent (--out)")
     if "," in str(run_dir.resolve()):
         raise RunInputError(f"output folder {run_dir.resolve()} contains ',': SUMO splits its "
                             "file lists on commas; choose a path without one (--out)")
@@ -371,7 +385,7 @@ def run(scenario: Scenario, out_root: Path = DEFAULT_RUNS, progress: bool = Fals
     ``failed``; an internal fault during set-up is raised likewise; one during stepping ends the
     run ``failed`` (traceback in summary.json)."""
     run_dir = Path(run_dir) if run_dir else Path(out_root) / scenario.run_id()
-    check_out_dir(run_dir)
+    check_out_dir(run_dir, run_folder=True)
     stop = _StopRequest()
     previous = {}
     if threading.current_thread() is threading.main_thread():  # signals need the main thread
@@ -457,7 +471,7 @@ def _run_locked(scenario: Scenario, net_path: Path | None, net: Network, run_dir
              "network": component.to_dict() if component is not None else None,
              **input_record(scenario)}
     if demand.replay is not None:
-        extra["replay"] = demand.replay
+        extra["replay"] = _replay_counts(demand.replay, controller, status)
     try:
         summary = close_run(controller, run_dir, status, extra, timing)
     except Exception as exc:  # the outputs could not be written (disk full, ...)
@@ -482,6 +496,16 @@ def _wind_down(controller: Controller, scenario: Scenario, stop: _StopRequest) -
         if stop.signal is not None:
             raise RunInterrupted()
         controller.step()
+
+
+def _replay_counts(replay: dict, controller: Controller, status: str) -> dict:
+    """The replay's report with the requests due within the duration that no step reached (due
+    after the last step began) counted as dropped, so its requests are the run's issued ones."""
+    late = len(controller.trips) - controller.issued
+    if not late or status not in (RunStatus.COMPLETE, RunStatus.CHECK_FAILED):
+        return replay
+    return {**replay, "requests": replay["requests"] - late,
+            "dropped": {**replay["dropped"], "after_last_step": late}}
 
 
 def _step(controller: Controller, screenshot: Path | None) -> None:

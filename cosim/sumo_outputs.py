@@ -41,7 +41,7 @@ import numpy as np
 from cosim.scenario import Policy, Scenario, sumo_dispatch
 from cosim.state import TripStatus
 from cosim.world import TAXI_TYPE
-from sumo_net.binaries import sumo_env
+from sumo_net.binaries import sumo_env, tool_failure
 
 TRIPINFO = "tripinfo.xml"
 FCD = "fcd.xml.gz"
@@ -112,7 +112,9 @@ def write_sumocfg(command: list[str], scenario: Scenario, run_dir: Path) -> Path
         # the user's detectors and output options: a replay writes replay-<name>, never the run's
         cmd += ["--output-prefix", REPLAY_PREFIX]
     done = subprocess.run(cmd, env=sumo_env(), capture_output=True, text=True, check=False)
-    if done.returncode != 0 or not path.is_file():
+    if done.returncode != 0:
+        raise tool_failure("sumo", done.returncode, done.stderr, path)
+    if not path.is_file():
         raise RuntimeError(f"SUMO could not write {path}: {done.stderr.strip()}")
     _absolute_outside(path, run_dir)
     return path

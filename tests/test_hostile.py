@@ -919,3 +919,749 @@ def test_demand_output_location(argv, message, world, capsys, monkeypatch):
     rc, _, err = call(demand_main, argv, capsys)
     assert_one_line_error(rc, err, message)
     assert snapshot(world) == before
+
+
+# ------------------------------------------------------- input files in odd encodings or shapes
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "tiny"
+NO_SUMO_OUTPUTS = ["--set", "outputs.fcd=false", "--set", "outputs.tripinfo=false",
+                   "--set", "outputs.edgedata=false", "--set", "outputs.sumocfg=false"]
+
+
+@pytest.fixture(scope="session")
+def example_net(tmp_path_factory) -> Path:
+    """The examples' tiny network (geo-referenced), built by netconvert."""
+    from sumo_net.binaries import sumo_binary, sumo_env
+
+    path = tmp_path_factory.mktemp("example") / "tiny.net.xml"
+    subprocess.run([sumo_binary("netconvert"), "--node-files", str(EXAMPLES / "tiny.nod.xml"),
+                    "--edge-files", str(EXAMPLES / "tiny.edg.xml"), "--proj.utm", "true",
+                    "--output-file", str(path)], check=True, capture_output=True, env=sumo_env())
+    return path
+
+
+def _replay(capsys, net: Path, out: Path, kind: str, path: Path, *extra, world: str = "paper"):
+    """A 300-s run of the example scenario ``kind`` (persons or csv) on the file ``path``."""
+    field = "persons_file" if kind == "persons" else "trips_csv"
+    return call(cosim_main, ["run", "--config", EXAMPLES / f"{kind}.toml", "--set", f"net={net}",
+                             "--set", f"demand.{field}={path}", "--world", world,
+                             "--duration", "300", "--out", out, "--no-progress",
+                             *NO_SUMO_OUTPUTS, *extra], capsys)
+
+
+PERSONS = (EXAMPLES / "persons.rou.xml").read_text()
+ACCENTED = PERSONS.replace("taxi requests", "taxi r\u00e9quests")
+LATIN1_DECL = '<?xml version="1.0" encoding="ISO-8859-1"?>\n'
+
+
+def _bad_persons(kind: str) -> bytes:
+    import re
+
+    return {
+        "latin1-undeclared": lambda: ACCENTED.encode("latin-1"),
+        "latin1-declared-utf8": lambda: ('<?xml version="1.0" encoding="UTF-8"?>\n'
+                                         + ACCENTED).encode("latin-1"),
+        "unknown-encoding": lambda: ('<?xml version="1.0" encoding="x-nosuch"?>\n'
+                                     + PERSONS).encode(),
+        "no-id": lambda: PERSONS.replace('<person id="p3" ', "<person ").encode(),
+        "empty-id": lambda: PERSONS.replace('<person id="p3" ', '<person id="" ').encode(),
+        "duplicate-id": lambda: PERSONS.replace('id="p4"', 'id="p1"').encode(),
+        "unknown-edges": lambda: re.sub(r'from="\w+" to="\w+"', 'from="Q1" to="Q2"',
+                                        PERSONS).encode(),
+        "no-person": lambda: b"<routes>\n</routes>\n",
+        "gzip-truncated": lambda: __import__("gzip").compress(PERSONS.encode())[:40],
+    }[kind]()
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("latin1-undeclared", "is not UTF-8 and the file declares no other encoding"),
+    ("latin1-declared-utf8", "is not readable XML: not well-formed"),
+    ("unknown-encoding", "is not readable XML"),
+    ("no-id", "<person> number 4 (depart='98.7') has no id"),
+    ("empty-id", "<person> number 4 (depart='98.7') has no id"),
+    ("duplicate-id", "id 'p1' appears 2 times (expected unique ids)"),
+    ("unknown-edges", "2 edge ids are not edges of the network: 'Q1', 'Q2'"),
+    ("no-person", "holds no <person> with one taxi ride"),
+    ("gzip-truncated", "is not a readable gzip file"),
+], ids=lambda v: v if " " not in v else "")
+def test_bad_person_file_is_one_line_error(kind, message, example_net, world, capsys):
+    path = world / "persons.rou.xml"
+    path.write_bytes(_bad_persons(kind))
+    before = snapshot(world)
+    rc, _, err = _replay(capsys, example_net, world / "runs", "persons", path)
+    assert_one_line_error(rc, err, str(path) if kind != "duplicate-id" else path.name, message)
+    s = summary_of(only_run_dir(world / "runs"))
+    assert s["status"] == "failed" and s["phase"] == "setup"
+    assert snapshot(world, skip=world / "runs") == before
+
+
+@pytest.mark.parametrize("encoding", ["latin1-declared", "utf-16", "utf-8-bom", "gzip"])
+def test_person_file_in_another_encoding_gives_the_same_requests(encoding, example_net, world,
+                                                                 capsys):
+    """An XML file that declares its encoding (or has a BOM, or is gzipped) is read as what it
+    says: the same requests as the UTF-8 file."""
+    import gzip
+
+    plain = world / "plain.rou.xml"
+    plain.write_text(ACCENTED, encoding="utf-8")
+    other = world / "other.rou.xml"
+    other.write_bytes({"latin1-declared": lambda: (LATIN1_DECL + ACCENTED).encode("latin-1"),
+                       "utf-16": lambda: ACCENTED.encode("utf-16"),
+                       "utf-8-bom": lambda: ACCENTED.encode("utf-8-sig"),
+                       "gzip": lambda: gzip.compress(ACCENTED.encode())}[encoding]())
+    outs = []
+    for path, name in ((plain, "plain"), (other, "other")):
+        rc, _, err = _replay(capsys, example_net, world / name, "persons", path)
+        assert rc == 0, err
+        outs.append(only_run_dir(world / name) / "requests.csv")
+    assert outs[0].read_bytes() == outs[1].read_bytes()
+    assert len(outs[0].read_text().splitlines()) > 5
+
+
+TRIPS = (EXAMPLES / "trips.csv").read_text()
+
+
+def _swap_lonlat(text: str) -> str:
+    lines = text.splitlines()
+    out = [lines[0]]
+    for line in lines[1:]:
+        c = line.split(",")
+        out.append(",".join([c[0], c[2], c[1], c[4], c[3], *c[5:]]))
+    return "\n".join(out) + "\n"
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("semicolon", "(the header is one column holding ';': a ';'-separated file; expected ',' "
+                  "between columns)"),
+    ("tab", "a '\\t'-separated file"),
+    ("latin1", "is not UTF-8 text (byte 0xe9 at offset"),
+    ("utf-16", "is not UTF-8 text (byte 0xff at offset 0)"),
+    ("swapped", "column 'from_lat' (trips_columns.origin_lat), data row 1: 114.052 is not a "
+                "latitude (expected a number in [-90, 90]); are the longitude and latitude "
+                "columns swapped?"),
+    ("latitude-100", "column 'to_lat' (trips_columns.destination_lat), data row 2: 100 is not a "
+                     "latitude"),
+    ("longitude-200", "column 'from_lng' (trips_columns.origin_lon), data row 1: 200 is not a "
+                      "longitude (expected a number in [-180, 180])"),
+    ("duplicate-id", "column 'passenger': id 'c0' appears 2 times"),
+    ("all-late", "every pickup is outside the scenario's hours"),
+    ("far-away", "none of the 24 records"),
+], ids=lambda v: v if " " not in v else "")
+def test_bad_trip_csv_is_one_line_error(kind, message, example_net, world, capsys):
+    import re
+
+    path = world / "trips.csv"
+    body = {
+        "semicolon": lambda: TRIPS.replace(",", ";").encode(),
+        "tab": lambda: TRIPS.replace(",", "\t").encode(),
+        "latin1": lambda: TRIPS.replace("c2,", "c\u00e92,").encode("latin-1"),
+        "utf-16": lambda: TRIPS.encode("utf-16"),
+        "swapped": lambda: _swap_lonlat(TRIPS).encode(),
+        "latitude-100": lambda: TRIPS.replace("114.055728,22.545479", "114.055728,100").encode(),
+        "longitude-200": lambda: TRIPS.replace("35.4,114.052125", "35.4,200").encode(),
+        "duplicate-id": lambda: TRIPS.replace(",c1,", ",c0,").encode(),
+        "all-late": lambda: re.sub(r"^\d+\.\d", "5000", TRIPS, flags=re.M).encode(),
+        "far-away": lambda: TRIPS.replace("114.05", "113.05").encode(),
+    }[kind]()
+    path.write_bytes(body)
+    before = snapshot(world)
+    rc, _, err = _replay(capsys, example_net, world / "runs", "csv", path)
+    assert_one_line_error(rc, err, path.name, message)
+    assert snapshot(world, skip=world / "runs") == before
+
+
+def test_trip_csv_with_unknown_edges_names_them(example_net, world, capsys):
+    path = world / "edges.csv"
+    path.write_text("when,a,b\n10,B2A2,NOPE1\n20,NOPE2,B3B2\n30,NOPE1,NOPE3\n")
+    rc, _, err = _replay(capsys, example_net, world / "runs", "csv", path,
+                         "--set", "trips_columns.time=when", "--set",
+                         "trips_columns.location=edge", "--set", "trips_columns.origin_edge=a",
+                         "--set", "trips_columns.destination_edge=b", "--set",
+                         "trips_columns.id=", "--set", "trips_columns.shares=")
+    assert_one_line_error(rc, err, "3 edge ids are not edges of the network: 'NOPE2', "
+                          "'NOPE1', 'NOPE3'")
+
+
+def test_trip_csv_with_a_bom_is_read(example_net, world, capsys):
+    path = world / "bom.csv"
+    path.write_text("\ufeff" + TRIPS, encoding="utf-8")
+    rc, _, err = _replay(capsys, example_net, world / "runs", "csv", path)
+    assert rc == 0, err
+
+
+# ------------------------------------------------------- request accounting at the edges of time
+
+def _persons_at(times) -> str:
+    return "<routes>\n" + "".join(
+        f'<person id="q{i}" depart="{t}"><ride from="B2A2" to="B3B2" lines="taxi"/></person>\n'
+        for i, t in enumerate(times)) + "</routes>\n"
+
+
+@pytest.mark.parametrize("world_kind", ["paper", "sumo"])
+@pytest.mark.parametrize("times, issued, late, outside", [
+    ([10, 298.5, 299], 3, 0, 0),
+    ([10, 299, 299.5, 299.9], 2, 2, 0),  # due in the last step, after it began
+    ([10, 300, 300.5, 1e6], 1, 0, 3),  # at or after the duration's end
+], ids=["in-time", "last-step", "after-duration"])
+def test_requests_at_the_end_are_issued_or_counted(times, issued, late, outside, world_kind,
+                                                   example_net, world, capsys):
+    """A request is either in requests.csv or counted as dropped, and the replay's count of
+    requests is the run's (requests due after the last step began used to vanish from both)."""
+    path = world / "p.rou.xml"
+    path.write_text(_persons_at(times))
+    rc, stdout, err = _replay(capsys, example_net, world / "runs", "persons", path,
+                              world=world_kind)
+    assert rc == 0, err
+    run_dir = only_run_dir(world / "runs")
+    s = summary_of(run_dir)
+    rows = (run_dir / "requests.csv").read_text().splitlines()[1:]
+    replay = s["replay"]
+    assert s["requests"] == len(rows) == replay["requests"] == issued
+    assert replay["dropped"].get("after_last_step", 0) == late
+    assert replay["dropped"]["outside_time_window"] == outside
+    assert replay["requests"] + sum(replay["dropped"].values()) == replay["rows_read"] \
+        == len(times)
+    if late:
+        assert f"dropped      {late}  pickup after the last step began" in stdout
+
+
+def test_a_sampled_request_due_in_the_last_step_is_issued_or_counted(grid_net, world, capsys,
+                                                                     monkeypatch):
+    import dataclasses
+
+    import cosim.demand.source
+
+    real = cosim.demand.source.prepare_demand
+    seen = {}
+
+    def one_late(*a, **k):
+        demand = real(*a, **k)
+        last = dataclasses.replace(demand.requests[0], time_s=59.5, id="late")
+        seen["n"] = len(demand.requests) + 1
+        return dataclasses.replace(demand, requests=[*demand.requests, last])
+
+    monkeypatch.setattr(cosim.demand.source, "prepare_demand", one_late)
+    rc, _, err = _run_cli(capsys, world / "runs", grid_net, "--duration", "60")
+    assert rc == 0, err
+    run_dir = only_run_dir(world / "runs")
+    s = summary_of(run_dir)
+    ids = (run_dir / "requests.csv").read_text()
+    assert "late," in ids or s.get("requests_after_last_step") == 1
+    assert s["requests"] + s.get("requests_after_last_step", 0) == seen["n"]
+
+
+# ------------------------------------------------------------------------------- folders
+
+@pytest.mark.parametrize("where", ["the-run", "below-the-run", "a-restored-run"])
+@pytest.mark.parametrize("command", ["run", "compare", "sweep"])
+def test_out_inside_a_run_folder_is_refused(where, command, grid_net, world, capsys):
+    """Runs go beside a run, never into its folder (it used to take runs/<id>/ as a runs
+    folder and write a run inside a complete one)."""
+    run_dir = _fake_run_folder(world / "runs" / "t-shortest-s1-0123456789", "complete")
+    if where == "a-restored-run":
+        (run_dir / "scenario.toml").unlink()
+        (run_dir / "restored.json").write_text("{}")
+    out = run_dir / "sub" if where == "below-the-run" else run_dir
+    before = snapshot(world)
+    if command == "sweep":
+        argv = ["sweep", "--config", DEFAULT_SCENARIO.parent.parent / "studies" / "tune.toml",
+                "--out", out, "--dry-run"]
+    else:
+        argv = [command, "--net", grid_net, "--out", out, "--duration", "30", "--fleet", "2",
+                *GRID_SET] + (["--no-progress", "--policy", "shortest"] if command == "run"
+                              else [])
+    rc, _, err = call(cosim_main, argv, capsys)
+    assert_one_line_error(rc, err, f"is inside the folder of run {run_dir.name}",
+                          ", complete)", "expected a runs folder beside it")
+    assert snapshot(world) == before
+
+
+@pytest.fixture
+def fake_run(fake_runs, tmp_path):
+    w, originals = fake_runs
+    return w, _copy_runs(originals[:1], tmp_path)[0]
+
+
+@pytest.mark.parametrize("where, message", [
+    ("existing-folder", "is a folder: expected the path of the HTML page to write"),
+    ("proc", "cannot write the page /proc/nosuch/view.html: No such file or directory"),
+    ("full-disk", "cannot write the page"),
+    ("read-only", "Read-only file system (--out)"),
+])
+def test_view_out_that_cannot_take_the_page(where, message, fake_run, tmp_path, capsys,
+                                            monkeypatch):
+    import errno
+
+    w, run = fake_run
+    out = {"existing-folder": tmp_path / "keep", "proc": Path("/proc/nosuch/view.html"),
+           "full-disk": tmp_path / "new" / "deeper" / "view.html",
+           "read-only": tmp_path / "ro" / "view.html"}[where]
+    (tmp_path / "keep").mkdir()
+    (tmp_path / "ro").mkdir()
+    code = {"full-disk": errno.ENOSPC, "read-only": errno.EROFS}.get(where)
+    if code is not None:
+        real = Path.write_text
+
+        def refused(self, text, *a, **k):
+            real(self, text[:100], *a, **k)  # a part is written, then the disk says no
+            raise OSError(code, os.strerror(code), str(self))
+
+        monkeypatch.setattr(Path, "write_text", refused)
+    before = snapshot(tmp_path)
+    rc, _, err = call(analysis_main, ["view", run, "--out", out, "--network-dir",
+                                      w.network_dir], capsys)
+    monkeypatch.undo()
+    assert_one_line_error(rc, err, message)
+    assert snapshot(tmp_path) == before  # no partial page, no folder made for it
+
+
+def _jsonl(tmp_path: Path, lines: list[bytes]) -> Path:
+    pub = tmp_path / "pub"
+    pub.mkdir(exist_ok=True)
+    (pub / "runs.jsonl").write_bytes(b"".join(line + b"\n" for line in lines))
+    return pub
+
+
+RESTORE_SUMMARY = {"status": "complete", "scenario": {"name": "t"}}
+
+
+def _entry(run_id: str) -> bytes:
+    return json.dumps({"run_id": run_id, "summary": RESTORE_SUMMARY}).encode()
+
+
+@pytest.mark.parametrize("lines, message", [
+    ([_entry("a\x00b")], "field run_id = 'a\\x00b' holds a NUL"),
+    ([_entry("a\nb")], "field run_id = 'a\\nb' holds a NUL, a control character or a blank"),
+    ([_entry("a b")], "field run_id = 'a b' holds"),
+    ([_entry("x" * 300)], "is 300 bytes long: expected a run folder name of at most 244 bytes"),
+    ([_entry("\u00e9" * 130)], "is 260 bytes long"),
+    ([_entry("r1"), _entry("r2"), _entry("r1")], "line 3: field run_id = 'r1' is also on line 1"),
+    ([b'{"run_id": "r\xe9", "summary": {}}'], "runs.jsonl line 1 is not UTF-8 (byte 0xe9)"),
+    ([_entry("r1"), b'\xff\xfe'], "runs.jsonl line 2 is not UTF-8 (byte 0xff)"),
+], ids=["nul", "newline", "blank", "too-long", "too-long-in-bytes", "duplicate", "latin1",
+        "latin1-line-2"])
+def test_restore_refuses_bad_ids_and_leaves_no_into(lines, message, tmp_path, capsys):
+    pub = _jsonl(tmp_path, lines)
+    into = tmp_path / "runs" / "study"
+    before = snapshot(tmp_path)
+    rc, _, err = call(analysis_main, ["restore", pub, "--into", into], capsys)
+    assert_one_line_error(rc, err, message)
+    assert snapshot(tmp_path) == before and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("source-json", "source.json is not valid UTF-8 JSON"),
+    ("into-proc", "cannot restore into /proc/nosuch/study: No such file or directory"),
+    ("full-disk", "cannot restore into"),
+])
+def test_restore_that_cannot_write_leaves_no_empty_into(damage, message, tmp_path, capsys,
+                                                        monkeypatch):
+    import errno
+
+    pub = _jsonl(tmp_path, [_entry("r1"), _entry("r2")])
+    into = Path("/proc/nosuch/study") if damage == "into-proc" else tmp_path / "runs" / "study"
+    if damage == "source-json":
+        (pub / "source.json").write_text("{not json")
+    elif damage == "full-disk":
+        real = Path.write_text
+        calls = []
+
+        def full(self, *a, **k):
+            calls.append(self)
+            if len(calls) > 4:  # the first run restored, then the disk fills
+                raise OSError(errno.ENOSPC, "No space left on device", str(self))
+            return real(self, *a, **k)
+
+        monkeypatch.setattr(Path, "write_text", full)
+    before = snapshot(tmp_path)
+    rc, _, err = call(analysis_main, ["restore", pub, "--into", into], capsys)
+    monkeypatch.undo()
+    assert_one_line_error(rc, err, message)
+    if damage == "full-disk":  # the run restored whole stays; the half-written one does not
+        assert sorted(p.name for p in into.iterdir()) == ["r1"]
+        assert summary_of(into / "r1")["status"] == "complete"
+    else:
+        assert snapshot(tmp_path) == before and not (tmp_path / "runs").exists()
+
+
+# ----------------------------------------------------------------- analysis on damaged runs
+
+def _damage_record(path: Path, damage: str) -> None:
+    lines = path.read_text().splitlines(True)
+    if damage == "cut-at-a-line":  # what a full disk or a copy cut short leaves
+        path.write_text("".join(lines[:len(lines) // 2]))
+    elif damage == "header-only":
+        path.write_text(lines[0])
+    elif damage == "empty":
+        path.write_text("")
+    elif damage == "extra-rows":  # rows of another run appended
+        path.write_text("".join(lines + lines[1:4]))
+    elif damage == "cut-mid-line":
+        path.write_bytes(path.read_bytes()[:-5])
+
+
+DAMAGES = ["cut-at-a-line", "header-only", "empty", "extra-rows", "cut-mid-line"]
+
+
+@pytest.mark.parametrize("command, damage, record", [
+    *[(c, d, r) for c in ("table", "view") for d in DAMAGES
+      for r in ("requests.csv", "plans.csv")],
+    ("report", "cut-at-a-line", "requests.csv"), ("report", "header-only", "plans.csv"),
+])  # the report draws every figure (3 s): two cases
+def test_analysis_says_when_a_runs_records_do_not_match_its_summary(
+        command, damage, record, fake_run, tmp_path, capsys):
+    """The table reads summary.json and the page and report draw from the CSVs: either way a
+    record that is empty, cut short or holds another number of rows than summary.json counts
+    is named (it used to be drawn from, or passed over, in silence)."""
+    w, run = fake_run
+    path = run / record
+    rows = len(path.read_text().splitlines()) - 1
+    _damage_record(path, damage)
+    argv = {"table": ["table", run],
+            "view": ["view", run, "--out", tmp_path / "v.html", "--network-dir", w.network_dir],
+            "report": ["report", "--runs", run.parent, "--out", tmp_path / "rep",
+                       "--network-dir", w.network_dir, "--demand-dir", w.demand_dir,
+                       "--observed-csv", w.observed_csv]}[command]
+    rc, _, err = call(analysis_main, argv, capsys)
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    if rc == 2:  # a reader that needs the file refuses it in one line, naming it
+        assert command != "table" and damage in ("empty", "cut-mid-line")
+        assert_one_line_error(rc, err, str(path))
+        return
+    assert rc == 0, err
+    field = record.split(".")[0]
+    expected = {"cut-at-a-line": f"holds {(rows + 1) // 2 - 1} rows but summary.json counts "
+                                 f"{rows} {field}",
+                "header-only": f"holds 0 rows but summary.json counts {rows} {field}",
+                "empty": "is empty (not even a header line)",
+                "extra-rows": f"holds {rows + 3} rows but summary.json counts {rows}",
+                "cut-mid-line": "is truncated: its last line is cut short"}[damage]
+    warned = [ln for ln in lines if ln.startswith(f"warning: run {run.name}: {path}")]
+    assert len(warned) == 1 and expected in warned[0], err
+
+
+def test_analysis_of_clean_runs_warns_of_nothing(fake_run, tmp_path, capsys):
+    w, run = fake_run
+    for argv in (["table", run], ["view", run, "--out", tmp_path / "v.html", "--network-dir",
+                                  w.network_dir]):
+        rc, _, err = call(analysis_main, argv, capsys)
+        assert rc == 0 and "warning" not in err, err
+
+
+# ------------------------------------------------------------------- too little data to fit
+
+def _keep_rows(path: Path, n: int, speed_rises: bool = False) -> None:
+    lines = path.read_text().splitlines(True)
+    rows = lines[1:n + 1]
+    if speed_rises:  # the speed grows with the accumulation: no MFD
+        head = lines[0].strip().split(",")
+        ia, iv = head.index("accumulation_veh"), head.index("space_mean_speed_mps")
+        out = []
+        for k, row in enumerate(rows):
+            cells = row.strip().split(",")
+            cells[ia], cells[iv] = str(100 + 10 * k), str(5 + 0.1 * k)
+            out.append(",".join(cells) + "\n")
+        rows = out
+    path.write_text(lines[0] + "".join(rows))
+
+
+@pytest.mark.parametrize("rows, rises, message", [
+    (0, False, "0 network.csv samples with vehicles on the network: an MFD fit needs at least 30"),
+    (2, False, "2 network.csv samples"),
+    (29, False, "29 network.csv samples with vehicles on the network: an MFD fit needs at least "
+                "30 (e.g. 30 min at record_interval_s = 60"),
+    (40, True, "the speed does not fall with the accumulation over these 40 samples"),
+], ids=["none", "two", "29", "rising-speed"])
+def test_fit_mfd_on_too_little_data_is_refused(rows, rises, message, fake_runs, tmp_path, capsys):
+    run = _copy_runs(fake_runs[1], tmp_path)[0]
+    _keep_rows(run / "network.csv", rows, rises)
+    rc, out, err = call(cosim_main, ["fit-mfd", run], capsys)
+    assert_one_line_error(rc, err, str(run), message)
+    assert out == ""  # no fit to paste
+
+
+def test_fit_mfd_on_enough_data_fits(fake_runs, tmp_path, capsys):
+    run = _copy_runs(fake_runs[1], tmp_path)[0]
+    _keep_rows(run / "network.csv", 30)
+    rc, out, err = call(cosim_main, ["fit-mfd", run], capsys)
+    assert rc == 0 and json.loads(out.splitlines()[0])["samples"] == 30, err
+
+
+@pytest.mark.parametrize("kind", ["all", "pickup", "replan"])
+def test_match_model_fit_on_too_few_plans_is_refused(kind, fake_runs, tmp_path, capsys):
+    run = _copy_runs(fake_runs[1][:1], tmp_path)[0]
+    rc, out, err = call(analysis_main, ["calibration", run, "--fit", "--kind", kind,
+                                        "--save", tmp_path / "fit.json"], capsys)
+    assert_one_line_error(rc, err, "a fit needs at least 50 plans, at least 5 of them pooled "
+                          "and 5 not")
+    assert not (tmp_path / "fit.json").exists()
+
+
+# ------------------------------------------------------------------------------ environment
+
+@pytest.mark.parametrize("display, message", [
+    (None, "--gui needs a display: DISPLAY is not set"),
+    (":987", "--gui needs a display: DISPLAY = ':987' names no running X server (no "
+             "/tmp/.X11-unix/X987)"),
+    ("unix:986.0", "DISPLAY = 'unix:986.0' names no running X server"),
+], ids=["unset", "no-server", "no-server-screen"])
+def test_gui_without_a_display_fails_at_once(display, message, grid_net, world, capsys,
+                                             monkeypatch):
+    """sumo-gui used to die unseen and traci to wait a minute for it, then a traceback."""
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if display is None:
+        monkeypatch.delenv("DISPLAY", raising=False)
+    else:
+        monkeypatch.setenv("DISPLAY", display)
+    before = snapshot(world)
+    t0 = time.monotonic()
+    rc, _, err = _run_cli(capsys, world / "runs", grid_net, "--duration", "30", "--gui")
+    assert time.monotonic() - t0 < 10
+    assert_one_line_error(rc, err, message, "xvfb-run")
+    assert snapshot(world) == before
+
+
+@pytest.mark.parametrize("address, message", [
+    ("tcp://127.0.0.1:1", "--scheduler tcp://127.0.0.1:1: no dask scheduler answered within 1 s"),
+    ("nosuch://host:1", "--scheduler nosuch://host:1: no dask scheduler answered"),
+], ids=["refused", "unknown-protocol"])
+def test_sweep_on_a_scheduler_that_cannot_be_reached(address, message, world, capsys,
+                                                     monkeypatch):
+    from cosim.experiments import sweep
+
+    monkeypatch.setattr(sweep, "SCHEDULER_TIMEOUT_S", 1.0)
+    study = world / "study.toml"
+    study.write_text('name = "probe"\n' + STUDY_BASE + '"world" = "paper"\n[grid]\nseed = [1, 2]\n')
+    rc, _, err = call(cosim_main, ["sweep", "--config", study, "--out", world / "out",
+                                   "--scheduler", address, "--no-progress"], capsys)
+    assert_one_line_error(rc, err, message, "expected the address of a running `dask scheduler`")
+    rows = (world / "out" / "study.csv").read_text().splitlines()[1:]
+    assert [r.split(",")[1] for r in rows] == ["pending", "pending"]  # nothing ran, and it says so
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["demand.start_hour=5.1"], "scenario field demand.start_hour = 5.1: expected a whole number "
+                                "of demand.slot_minutes = 15 min after midnight, e.g. 5 or 5.25"),
+    (["demand.slot_minutes=60", "demand.start_hour=5.5"], "demand.start_hour = 5.5: expected a "
+                                                          "whole number of demand.slot_minutes = 60"),
+    (["demand.start_hour=5.5", "demand.slot_minutes=60"], "scenario field demand.slot_minutes = "
+                                                          "60: expected a slot length that divides "
+                                                          "demand.start_hour = 5.5 h (15 or 30 min)"),
+    (["demand.start_hour=5.1", "demand.slot_minutes=30"], "demand.slot_minutes = 30: expected a "
+                                                          "slot length that divides"
+                                                          " demand.start_hour = 5.1 h (none of"),
+    (["demand.start_hour=7.75", "demand.slot_minutes=30"], "divides demand.start_hour = 7.75 h "
+                                                           "(15 min)"),
+], ids=["start", "start-set-last", "slot-set-last", "no-slot-fits", "only-15"])
+def test_start_hour_and_slot_that_do_not_fit_together(overrides, message, world, capsys):
+    """Each value is valid alone; together the demand's slots would not begin at its start (it
+    used to fail during set-up, naming start_time_s and slot_length_s, fields of no scenario)."""
+    before = snapshot(world)
+    argv = ["run", "--world", "paper", "--duration", "60", "--out", world / "runs",
+            "--no-progress", "--set", f"net={world / 'missing.net.xml'}"]
+    for o in overrides:
+        argv += ["--set", o]
+    rc, _, err = call(cosim_main, argv, capsys)
+    assert_one_line_error(rc, err, message)
+    assert snapshot(world) == before  # refused before the run folder
+
+
+def test_start_hour_off_the_slots_is_fine_for_uniform_demand():
+    s = load_scenario(None, ["demand.start_hour=5.1", "demand.synthetic_uniform=true",
+                             "background.vehicles_per_hour=0"])
+    assert s.demand.start_hour == 5.1
+
+
+def test_netconvert_under_a_file_size_limit_is_one_line(tiny_data, world):
+    out = world / "net"
+    before = snapshot(world)
+    proc = subprocess.run([sys.executable, "-m", "sumo_net", "build", "--data-dir", str(tiny_data),
+                           "--out", str(out)], preexec_fn=_limit_file_size(2000),
+                          capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 1 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"error: writing {out}/") and "File too large (netconvert was " \
+        "stopped by the file-size limit, ulimit -f) (errno EFBIG)" in lines[0]
+    assert snapshot(world) == before  # no half-built network, no temporary folder
+
+
+def test_duarouter_under_a_file_size_limit_says_so(grid_net, tmp_path):
+    trips = tmp_path / "bg.trips.xml"
+    trips.write_text('<routes>\n<vType id="bg"/>\n' + "".join(
+        f'<trip id="t{k}" type="bg" depart="{k}" from="A0B0" to="E3E4"/>\n'
+        for k in range(2000)) + "</routes>\n")
+    script = ("import sys; from pathlib import Path; from cosim.demand.background import "
+              "route_trips\ntry:\n    route_trips(*map(Path, sys.argv[1:4]))\nexcept OSError as e:"
+              "\n    print(e.errno, e.strerror, e.filename)")
+    proc = subprocess.run([sys.executable, "-c", script, str(trips), str(grid_net),
+                           str(tmp_path / "bg.rou.xml")], preexec_fn=_limit_file_size(200_000),
+                          capture_output=True, text=True, timeout=120)
+    import errno
+
+    assert proc.stdout.startswith(f"{errno.EFBIG} File too large (duarouter was stopped by the "
+                                  "file-size limit"), proc.stdout + proc.stderr
+    assert proc.stdout.strip().endswith("bg.rou.xml")
+
+
+# ------------------------------------------------------------------- sweep driver signals
+
+def _summaries_under(out: Path) -> dict[str, str]:
+    """Run folder name → status, of every summary.json under ``out`` (.sweep's too)."""
+    found = {}
+    for d, _, files in os.walk(out):
+        if "summary.json" in files:
+            try:
+                found[Path(d).name] = json.loads((Path(d) / "summary.json").read_text())["status"]
+            except (OSError, ValueError, KeyError):
+                pass
+    return found
+
+
+@pytest.mark.parametrize("sig, rc, name", [(signal.SIGTERM, 143, "SIGTERM"),
+                                           (signal.SIGINT, 130, "Ctrl-C")],
+                         ids=["SIGTERM", "SIGINT"])
+def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, grid_net, tmp_path):
+    """One run complete, one running, one never started when the driver is signalled: study.csv
+    says complete, interrupted, pending (SIGTERM used to kill the driver with study.csv still
+    saying queued, or not there at all), and no process of the sweep is left."""
+    import csv as csv_module
+
+    study = tmp_path / "study.toml"
+    study.write_text(f'name = "sig"\n[set]\nnet = "{grid_net}"\n"fleet.size" = 3\n'
+                     '"background.vehicles_per_hour" = 0\n"demand.synthetic_uniform" = true\n'
+                     '"demand.requests_per_hour" = [600]\n[grid]\n'
+                     'duration_s = [300, 28000, 28001]\n')
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "sweep", "--config", str(study),
+                             "--out", str(out), "--workers", "1", "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            states = sorted(_summaries_under(out).values())
+            if states == ["complete", "running"]:
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        else:
+            raise AssertionError(f"the sweep never got going: {_summaries_under(out)}")
+        children = psutil.Process(proc.pid).children(recursive=True)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == rc, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(f"interrupted{' (SIGTERM)' if rc == 143 else ''}"
+                                                   f"; what finished is in {out}")
+    with open(out / "study.csv", newline="") as fh:
+        rows = {r["duration_s"]: r for r in csv_module.DictReader(fh)}
+    assert [rows[d]["status"] for d in ("300.0", "28000.0", "28001.0")] == \
+        ["complete", "interrupted", "pending"], rows
+    assert rows["28000.0"]["attempts"] == "1" and rows["28001.0"]["attempts"] == "0"
+    assert rows["28000.0"]["error"] == f"sweep interrupted ({name})"
+    assert json.loads((out / "study.json").read_text())["counts"] == \
+        {"complete": 1, "interrupted": 1, "pending": 1}
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    assert not alive, alive
+
+
+# ------------------------------------------------------------------------ disk cache integrity
+
+def _run_outputs(run_dir: Path) -> dict[str, bytes]:
+    """The run's CSVs and summary.json (plans.csv without its wall-clock columns)."""
+    import pandas as pd
+
+    out = {"summary.json": (run_dir / "summary.json").read_bytes()}
+    for f in sorted(run_dir.glob("*.csv")):
+        out[f.name] = (pd.read_csv(f).drop(columns=["plan_time_ms", "probabilities_ms",
+                                                    "solve_ms", "plan_cpu_ms"]).to_csv().encode()
+                       if f.name == "plans.csv" else f.read_bytes())
+    return out
+
+
+@pytest.fixture
+def kept_example(example_net, tmp_path, monkeypatch):
+    """The person example in the paper world with every all-pairs table kept on disk (the
+    example's graphs are small: the threshold is lowered), and a run on a clean cache."""
+    from sumo_net import cache, shortest
+
+    monkeypatch.setattr(shortest, "CACHED_ABOVE_NODES", 5)
+    folder = tmp_path / "cache"
+    monkeypatch.setenv(cache.CACHE_DIR_ENV, str(folder))
+    argv = ["run", "--config", EXAMPLES / "persons.toml", "--set", f"net={example_net}",
+            "--set", f"demand.persons_file={EXAMPLES / 'persons.rou.xml'}", "--world", "paper",
+            "--policy", "proposed", "--duration", "600", "--no-progress", *NO_SUMO_OUTPUTS,
+            "--set", "planner.time_limit_s=3600"]  # what the planner finds: not the load
+    return folder, argv
+
+
+@pytest.mark.parametrize("damage", ["body", "header", "manifest", "truncated", "swapped"])
+def test_a_damaged_cache_entry_is_recomputed_not_used(damage, kept_example, tmp_path, capsys,
+                                                      caplog):
+    """Every entry damaged (a bit flipped in its body under an intact header, its header, its
+    manifest, cut short, or one entry's file in another's place): the run's outputs equal a
+    clean run's and the log says which entries were damaged (a damaged body used to be read
+    as is: a complete run with another answer rate)."""
+    folder, argv = kept_example
+    assert call(cosim_main, [*argv, "--out", tmp_path / "clean"], capsys)[0] == 0
+    clean = _run_outputs(only_run_dir(tmp_path / "clean"))
+    arrays = sorted(folder.glob("all-pairs-*.npy"))
+    assert len(arrays) >= 3  # the edge graph's matrix and predecessors, the junctions' matrix
+    entries = {f.name.split(".")[0] for f in arrays}
+    for f in arrays:
+        data = bytearray(f.read_bytes())
+        if damage == "body":
+            data[-1 - len(data) // 3] ^= 0x04
+        elif damage == "header":
+            data[20] ^= 0x01  # inside the header's dict text
+        elif damage == "truncated":
+            data = data[:len(data) - 8]
+        if damage in ("body", "header", "truncated"):
+            f.write_bytes(bytes(data))
+    if damage == "manifest":
+        for m in folder.glob("all-pairs-*.sha256.json"):
+            m.write_text(m.read_text().replace('": "', '": "f', 1))
+    elif damage == "swapped":  # a matrix of one entry under the other's name (same shape?)
+        matrices = sorted(folder.glob("all-pairs-*.matrix.npy"))
+        a, b = matrices[0].read_bytes(), matrices[1].read_bytes()
+        matrices[0].write_bytes(b)
+        matrices[1].write_bytes(a)
+        entries = {m.name.split(".")[0] for m in matrices}
+    caplog.clear()
+    rc, _, err = call(cosim_main, [*argv, "--out", tmp_path / "damaged"], capsys)
+    assert rc == 0, err
+    assert _run_outputs(only_run_dir(tmp_path / "damaged")) == clean
+    assert {e for e in entries if f"cache entry {e} is damaged" in caplog.text} == entries
+
+
+@pytest.mark.parametrize("place", ["read-only", "full", "a-file"])
+def test_a_cache_that_cannot_be_written_leaves_the_run_as_it_was(place, kept_example, tmp_path,
+                                                                 capsys, caplog, monkeypatch):
+    import errno
+
+    from sumo_net import cache
+
+    folder, argv = kept_example
+    assert call(cosim_main, [*argv, "--out", tmp_path / "clean"], capsys)[0] == 0
+    clean = _run_outputs(only_run_dir(tmp_path / "clean"))
+    other = tmp_path / "other-cache"
+    if place == "a-file":
+        other.write_text("not a folder\n")
+    else:
+        code = errno.EROFS if place == "read-only" else errno.ENOSPC
+
+        def refused(*a, **k):
+            raise OSError(code, os.strerror(code))
+
+        monkeypatch.setattr(cache.tempfile, "mkstemp", refused)
+    monkeypatch.setenv(cache.CACHE_DIR_ENV, str(other))
+    caplog.clear()
+    rc, _, err = call(cosim_main, [*argv, "--out", tmp_path / "again"], capsys)
+    assert rc == 0, err
+    assert _run_outputs(only_run_dir(tmp_path / "again")) == clean
+    assert "could not keep all-pairs-" in caplog.text
+    assert (other.read_text() == "not a folder\n") if place == "a-file" else \
+        not [p for p in other.rglob("*") if p.is_file()]

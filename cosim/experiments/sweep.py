@@ -553,6 +553,13 @@ def _spec(p: Point, out: Path, timeout_s: float) -> dict:
             "scenario_toml": scenario_to_toml(p.scenario), "timeout_s": timeout_s}
 
 
+SCHEDULER_TIMEOUT_S = 30.0  #: how long a sweep waits for ``--scheduler`` to answer
+
+
+class SchedulerError(RuntimeError):
+    """The dask scheduler named by ``--scheduler`` cannot be reached."""
+
+
 @contextlib.contextmanager
 def open_client(scheduler: str | None = None, workers: int = 2):
     """A dask client: on an existing scheduler, or on a LocalCluster of ``workers`` processes
@@ -560,7 +567,13 @@ def open_client(scheduler: str | None = None, workers: int = 2):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        client = Client(scheduler, timeout="30s")
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise SchedulerError(f"--scheduler {scheduler}: no dask scheduler answered within "
+                                 f"{SCHEDULER_TIMEOUT_S:g} s ({' '.join(str(exc).split())}); "
+                                 "expected the address of a running `dask scheduler`, e.g. "
+                                 "tcp://HOST:8786") from None
         try:
             yield client
         finally:
@@ -606,6 +619,9 @@ def run_study(study: Study, out: Path | None = None, scheduler: str | None = Non
             _prepare_network(todo)
             with open_client(scheduler, workers) as client:
                 _execute(client, study, todo, result, bar)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM (main): once the cluster is closed
+        _settle_interrupted(study, result)
+        raise
     finally:
         result.wall_s = time.perf_counter() - t0
         if bar is not None:
@@ -614,12 +630,84 @@ def run_study(study: Study, out: Path | None = None, scheduler: str | None = Non
     return result
 
 
-def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> None:
-    from distributed import as_completed
+def _settle_interrupted(study: Study, result: StudyRun) -> None:
+    """What an interrupted sweep leaves, read from disk once its cluster is closed (a run that
+    was running has been stopped by then): complete if the run finished and was installed,
+    interrupted if it started in this sweep (its attempts), pending if it never started."""
+    reason = f"sweep interrupted ({_STOP_SIGNAL.get('name') or 'Ctrl-C'})"
+    for p in study.points:
+        rec = result.records[p.run_id]
+        if rec["status"] == RunStatus.COMPLETE:
+            continue
+        run_dir = result.out / p.run_id
+        attempts = read_attempts(run_dir)
+        if read_status(run_dir) == RunStatus.COMPLETE and attempts:  # finished as it stopped
+            rec.update({**_record(study, p, result.out), "attempts": attempts})
+            continue
+        if rec["status"] in ("queued", "retrying", RunStatus.PENDING, RunStatus.INTERRUPTED):
+            rec["attempts"] = attempts
+            rec["status"] = RunStatus.INTERRUPTED if attempts else RunStatus.PENDING
+            rec["error"] = reason if attempts else ""
 
+
+#: the signal that stopped the sweep, if not Ctrl-C; ``waiting``: the driver is waiting for
+#: runs (then a signal only sets ``requested`` and the wait notices it within a second)
+_STOP_SIGNAL: dict[str, Any] = {}
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM stops the sweep as Ctrl-C does (it used to kill the driver at once: no
+    study.csv, or one that still said queued). While the driver waits for runs neither raises
+    at a random place (inside dask, where it could be lost): the wait sees the request."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        if signum == signal.SIGTERM:
+            _STOP_SIGNAL["name"] = signal.Signals(signum).name
+        if _STOP_SIGNAL.get("waiting"):
+            _STOP_SIGNAL["requested"] = True
+            return
+        raise KeyboardInterrupt
+
+    _STOP_SIGNAL.clear()
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _next_done(live: dict) -> Any:
+    """The first finished future of ``live``, waiting for one; KeyboardInterrupt once a stop
+    was requested (checked every half second)."""
+    from distributed import wait
+
+    _STOP_SIGNAL["waiting"] = True
+    try:
+        while True:
+            if _STOP_SIGNAL.get("requested"):
+                raise KeyboardInterrupt
+            for fut, _ in live.values():
+                if fut.done():
+                    return fut
+            try:
+                wait([f for f, _ in live.values()], timeout=0.5, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                pass
+    finally:
+        _STOP_SIGNAL["waiting"] = False
+
+
+def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> None:
     live: dict[str, tuple[Any, Point]] = {}  # future key -> (future, grid point)
     submissions: dict[str, int] = {}
-    queue = as_completed()
 
     def submit(p: Point) -> None:
         n = submissions.get(p.run_id, 0) + 1
@@ -627,7 +715,6 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
         fut = client.submit(execute_run, _spec(p, result.out, study.timeout_s),
                             key=f"cosim-run-{p.run_id}-{n}", pure=False)
         live[fut.key] = (fut, p)
-        queue.add(fut)
 
     waiting = deque(todo)
 
@@ -644,9 +731,11 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
     for p in todo:
         reset_attempts(result.out / p.run_id)
         result.records[p.run_id]["status"] = "queued"
+    write_study_files(result)  # from the start: what is queued
     top_up()
     try:
-        for fut in queue:
+        while live:
+            fut = _next_done(live)
             _, p = live.pop(fut.key)
             rec = result.records[p.run_id]
             try:
@@ -682,7 +771,7 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
             if rec["status"] in ("queued", "retrying"):
                 rec["attempts"] = read_attempts(Path(rec["run_dir"]))
                 rec["status"] = RunStatus.INTERRUPTED if rec["attempts"] else RunStatus.PENDING
-                rec["error"] = "sweep interrupted (Ctrl-C)"
+                rec["error"] = f"sweep interrupted ({_STOP_SIGNAL.get('name') or 'Ctrl-C'})"
         raise
 
 
@@ -865,14 +954,18 @@ def main(args: argparse.Namespace, tune: bool = False) -> int:
     from sumo_net.network import NetworkError
 
     try:
-        result = run_study(study, out, args.scheduler, args.workers,
-                           progress=not args.no_progress)
-    except (DataError, NetworkError, RunInputError) as exc:  # building the default network
-        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        with _sigterm_interrupts():
+            result = run_study(study, out, args.scheduler, args.workers,
+                               progress=not args.no_progress)
+    except (DataError, NetworkError, RunInputError, SchedulerError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)  # (the default network)
         return 2
     except KeyboardInterrupt:
-        print(f"interrupted; what finished is in {out} (rerun to resume)", file=sys.stderr)
-        return 130
+        name = _STOP_SIGNAL.get("name")
+        print(f"interrupted{f' ({name})' if name else ''}; what finished is in {out}, "
+              f"study.csv says which runs were interrupted and which are pending (rerun to "
+              "resume)", file=sys.stderr)
+        return 143 if name == "SIGTERM" else 130
     print(sweep_report.report(result, tune=tune or study.tune is not None))
     for line in _stale_note(study, out):
         print(line)
