@@ -981,7 +981,7 @@ def _bad_persons(kind: str) -> bytes:
     ("empty-id", "<person> number 4 (depart='98.7') has no id"),
     ("duplicate-id", "id 'p1' appears 2 times (expected unique ids)"),
     ("unknown-edges", "2 edge ids are not edges of the network: 'Q1', 'Q2'"),
-    ("no-person", "holds no <person> with one taxi ride"),
+    ("no-person", "holds no <person> or <personFlow> with one taxi ride"),
     ("gzip-truncated", "is not a readable gzip file"),
 ], ids=lambda v: v if " " not in v else "")
 def test_bad_person_file_is_one_line_error(kind, message, example_net, world, capsys):

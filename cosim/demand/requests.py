@@ -251,10 +251,6 @@ def _why_none(dropped: dict[str, int], raw: pd.DataFrame, names: dict[str, str],
               net: Network) -> str:
     """What the records that are all dropped have in common: edges not on the network (named),
     or all outside the time window."""
-    total = sum(dropped.values())
-    if dropped.get("outside_time_window") == total:
-        return "; every pickup is outside the scenario's hours (check demand.start_hour, " \
-            "duration_s and trips_columns.time_unit)"
     unknown = []
     for key in ("origin_edge", "destination_edge"):
         if key in names:
@@ -264,6 +260,9 @@ def _why_none(dropped: dict[str, int], raw: pd.DataFrame, names: dict[str, str],
         more = f" and {len(seen) - 5} more" if len(seen) > 5 else ""
         return (f"; {len(seen)} edge ids are not edges of the network: "
                 f"{', '.join(map(repr, seen[:5]))}{more}")
+    if dropped.get("outside_time_window") == sum(dropped.values()):
+        return "; every pickup is outside the scenario's hours (check demand.start_hour, " \
+            "duration_s and trips_columns.time_unit)"
     return ""
 
 
