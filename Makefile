@@ -9,6 +9,8 @@ STAMP  := $(VENV)/.installed
 SHENZHEN_DATA_DIR ?= ../shared/data/shenzhen
 export SHENZHEN_DATA_DIR
 NET    := build/shenzhen/shenzhen.net.xml.gz
+# The SUMO worlds' default: NET with the committed per-edge speed factors (sumo_net/calibrated.py)
+CAL_NET := build/shenzhen-calibrated/shenzhen.net.xml.gz
 # λ of the default scenario (build/demand/od_share.csv etc.), which the report's route map reads.
 DEMAND := build/demand/rates.json
 # The runs folder of `make cosim`, `make report` and `make notebooks` (RUNS_DIR=/tmp/cmp ...).
@@ -30,8 +32,12 @@ $(STAMP): pyproject.toml
 $(NET): $(STAMP) $(wildcard sumo_net/*.py) $(wildcard $(SHENZHEN_DATA_DIR)/*.mat)
 	$(PY) -m sumo_net build
 
-net: $(NET)
+$(CAL_NET): $(NET) sumo_net/shenzhen_calibration.csv sumo_net/calibrated.py
+	$(PY) -m sumo_net calibrated > /dev/null
+
+net: $(NET) $(CAL_NET)
 	$(PY) -m sumo_net check
+	$(PY) -m sumo_net check --net $(CAL_NET)
 
 $(DEMAND): $(NET) $(wildcard cosim/demand/*.py) $(wildcard $(SHENZHEN_DATA_DIR)/taxi*.csv)
 	@echo "estimating λ into build/demand/ (python -m cosim.demand build)"
@@ -39,13 +45,13 @@ $(DEMAND): $(NET) $(wildcard cosim/demand/*.py) $(wildcard $(SHENZHEN_DATA_DIR)/
 
 # The paper's comparison: proposed, shortest, noshare, noshare +20 % fleet (two processes);
 # λ is written to build/demand first so that the report and the notebooks find it.
-cosim: $(NET) $(DEMAND)
+cosim: $(NET) $(CAL_NET) $(DEMAND)
 	$(PY) -m cosim compare --out $(RUNS_DIR) $(COSIM_ARGS)
 
 # The paper's study (hours of CPU: see cosim/experiments/sweep.py): 10 seeds per policy and a noshare
 # fleet sweep, resumable; then the table with CIs. SWEEP_ARGS="--scheduler tcp://HOST:8786".
 .PHONY: paper
-paper: $(NET)
+paper: $(NET) $(CAL_NET)
 	$(PY) -m cosim sweep --config studies/paper.toml $(SWEEP_ARGS); rc=$$?; \
 	if [ -f analysis/__main__.py ]; then $(PY) -m analysis table runs/paper --format markdown; fi; \
 	exit $$rc

@@ -4,6 +4,7 @@
   python -m analysis figures RUN_DIR...      every figure as PNG and SVG
   python -m analysis mfd-compare RUN_DIR...  measured vs mfd travel times
   python -m analysis detours RUN_DIR...      riders' detours; simple vs drivable shortest routes
+  python -m analysis edge-speeds RUN_DIR...  SUMO vs observed speed per edge: r, RMSE, mean ratio
   python -m analysis calibration RUN_DIR...  the plans' predicted J against pooled or not, binned
   python -m analysis calibration RUN_DIR... --fit --save FIT.json   fit the match model's correction
   python -m analysis calibration RUN_DIR... --model FIT.json        the paper's and the fitted J
@@ -81,6 +82,20 @@ def main(argv: list[str] | None = None) -> int:
                                        "shortest routes of the plans")
     _runs_arg(d)
     d.add_argument("--network-dir", type=Path, help="network tables (default build/shenzhen)")
+    es = sub.add_parser("edge-speeds", help="SUMO vs observed speed per simplified edge: Pearson "
+                                            "r, RMSE, mean ratio, number of edges (the report's "
+                                            "figure)")
+    _runs_arg(es)
+    es.add_argument("--json", action="store_true",
+                    help='print {"pearson_r", "rmse_mps", "mean_ratio", "edges"} as JSON')
+    es.add_argument("--day", choices=["D7", "D8", "D9"], default=None,
+                    help="observed day to compare with (default: the mean of D7, D8, D9)")
+    es.add_argument("--edges", choices=["all", "heldout", "train"], default="all",
+                    help="all edges (default), or the calibration's held-out or training edges "
+                         "(sumo_net/shenzhen_calibration.csv)")
+    es.add_argument("--figure", type=Path, metavar="DIR",
+                    help="also draw the figure (edge_speeds.png, .svg) into DIR")
+    _inputs_args(es)
     cb = sub.add_parser("calibration", help="predicted J of every plan against whether its taxi "
                                             "was pooled before the drop-off, binned")
     _runs_arg(cb)
@@ -196,6 +211,8 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "calibration":
         return _calibration(args, runs)
+    if args.command == "edge-speeds":
+        return _edge_speeds(args, runs)
     if args.command == "mfd-compare":
         from analysis.mfdcompare import compare_modes, format_comparison
 
@@ -212,6 +229,38 @@ def _dispatch(args) -> int:
         else:
             print(f"{key}: {result[0]} {result[1]}")
     return 1 if bad else 0
+
+
+def _edge_speeds(args, runs) -> int:
+    import json
+
+    from analysis import edge_speeds
+    from analysis.figures import plot_edge_speeds, simplified_edge_speeds
+    from sumo_net.data import DataError
+
+    try:
+        chosen = edge_speeds.calibration_edges(args.edges)
+    except DataError as exc:
+        raise RunError(str(exc)) from None
+    fit = edge_speeds.agreement(simplified_edge_speeds(runs, args.network_dir, args.observed_csv,
+                                                       args.day), chosen)
+    if args.json:
+        print(json.dumps({k: None if isinstance(fit[k], float) and fit[k] != fit[k] else fit[k]
+                          for k in ("pearson_r", "rmse_mps", "mean_ratio", "edges")}))
+    else:
+        which = {"all": "", "heldout": " held-out", "train": " training"}[args.edges]
+        print(f"edges       {fit['edges']} of {fit['edges_asked']}{which} simplified edges with "
+              f"traffic, {len(runs)} run(s) pooled, against "
+              f"{args.day or 'the mean of D7, D8, D9'}")
+        print(f"pearson r   {fit['pearson_r']:.3f}")
+        print(f"RMSE        {fit['rmse_mps']:.2f} m/s")
+        print(f"mean ratio  {fit['mean_ratio']:.3f} (SUMO {fit['sumo_mean_mps']:.2f} m/s, "
+              f"observed {fit['observed_mean_mps']:.2f} m/s)")
+    if args.figure is not None:
+        png, svg = plot_edge_speeds(runs, args.figure, args.network_dir, args.observed_csv,
+                                    day=args.day, edges=args.edges)
+        print(f"wrote {png} {svg}", file=sys.stderr if args.json else sys.stdout)
+    return 0
 
 
 def _calibration(args, runs) -> int:

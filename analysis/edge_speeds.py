@@ -46,12 +46,49 @@ def link_lengths(edge_ids: Iterable[str], data_length_m) -> dict[int, float]:
             if (k := link_of(eid)) is not None}
 
 
-def read_observed(path: Path) -> pd.DataFrame:
-    """smoothed_edge, links (1-based LINKS.mat rows), observed_mps (mean of D7..D9)."""
+DAYS = ("D7", "D8", "D9")
+EDGE_SETS = ("all", "heldout", "train")  #: the calibration's split (sumo_net/shenzhen_calibration.csv)
+
+
+def read_observed(path: Path, day: str | None = None) -> pd.DataFrame:
+    """smoothed_edge, links (1-based LINKS.mat rows), observed_mps (mean of D7..D9, or the
+    speed of ``day``)."""
+    if day is not None and day not in DAYS:
+        raise ValueError(f"day {day!r}: expected one of {', '.join(DAYS)}")
     df = pd.read_csv(path)
     df["links"] = df["orig_link_ids"].astype(str).str.split().apply(lambda xs: [int(x) for x in xs])
-    df["observed_mps"] = df[["D7_mps", "D8_mps", "D9_mps"]].mean(axis=1)
+    df["observed_mps"] = (df[[f"{d}_mps" for d in DAYS]].mean(axis=1) if day is None
+                          else df[f"{day}_mps"].astype(float))
     return df[["smoothed_edge", "links", "observed_mps"]]
+
+
+def calibration_edges(which: str, table: Path | None = None) -> set[int] | None:
+    """The simplified edges of the calibration's ``which`` set (``heldout``: never fitted on;
+    ``train``), from the committed calibration table; None for ``all``."""
+    if which not in EDGE_SETS:
+        raise ValueError(f"edges {which!r}: expected one of {', '.join(EDGE_SETS)}")
+    if which == "all":
+        return None
+    from sumo_net.calibrated import CALIBRATION_CSV, read_calibration
+
+    cal = read_calibration(table or CALIBRATION_CSV)
+    return set(cal.loc[cal["set"] == which, "smoothed_edge"].astype(int))
+
+
+def agreement(per_edge: pd.DataFrame, edges: set[int] | None = None) -> dict:
+    """SUMO against observed over the simplified edges (of ``edges``, all when None) that saw
+    traffic: Pearson r, RMSE (m/s), mean ratio (mean SUMO / mean observed over those edges),
+    their number, and how many edges were asked for."""
+    df = per_edge if edges is None else per_edge[per_edge["smoothed_edge"].isin(edges)]
+    both = df.dropna(subset=["observed_mps", "sumo_mps"])
+    sim, obs = both["sumo_mps"].to_numpy(float), both["observed_mps"].to_numpy(float)
+    n = len(both)
+    return {"pearson_r": float(np.corrcoef(sim, obs)[0, 1]) if n > 2 else float("nan"),
+            "rmse_mps": float(np.sqrt(np.mean((sim - obs) ** 2))) if n else float("nan"),
+            "mean_ratio": float(sim.mean() / obs.mean()) if n else float("nan"),
+            "edges": n, "edges_asked": len(df),
+            "sumo_mean_mps": float(sim.mean()) if n else float("nan"),
+            "observed_mean_mps": float(obs.mean()) if n else float("nan")}
 
 
 def simplified_speeds(observed: pd.DataFrame, v_link: dict[int, float],

@@ -365,8 +365,9 @@ def observed_csv_path(observed_csv: str | Path | None = None) -> Path:
     return data_dir() / OBSERVED_CSV
 
 
-def simplified_edge_speeds(runs: Sequence[Run], network_dir=None, observed_csv=None) -> pd.DataFrame:
-    """Per simplified edge: observed (mean of D7..D9) and SUMO speed (m/s).
+def simplified_edge_speeds(runs: Sequence[Run], network_dir=None, observed_csv=None,
+                           day: str | None = None) -> pd.DataFrame:
+    """Per simplified edge: observed (mean of D7..D9, or ``day``'s) and SUMO speed (m/s).
 
     Per original link k both directions' ``edge_speeds.csv`` rows (``l<k>f``, ``l<k>r``, every
     interval of every run) are pooled into a vehicle-weighted mean speed; a simplified edge
@@ -386,18 +387,25 @@ def simplified_edge_speeds(runs: Sequence[Run], network_dir=None, observed_csv=N
     v_link = edge_speeds.link_speeds(per_edge.index.astype(str), per_edge.vehicles_mean,
                                      per_edge.nv)
     return edge_speeds.simplified_speeds(
-        edge_speeds.read_observed(path), v_link,
+        edge_speeds.read_observed(path, day), v_link,
         edge_speeds.link_lengths(net.edge_ids, net.edge_data_length_m))
 
 
 @_print_style
 def plot_edge_speeds(runs: RunsLike, out_dir: str | Path, network_dir: str | Path | None = None,
                      observed_csv: str | Path | None = None,
-                     name: str = "edge_speeds") -> tuple[Path, Path]:
+                     name: str = "edge_speeds", day: str | None = None,
+                     edges: str = "all") -> tuple[Path, Path]:
     """SUMO's speed vs the observed 05–08 h Shenzhen speed per simplified edge (scatter),
-    with the Pearson correlation; every interval of every run pooled."""
+    with the Pearson correlation, RMSE and mean ratio; every interval of every run pooled.
+    ``day``: one observed day (default the mean of three); ``edges``: all, or the calibration's
+    held-out or training edges (:func:`analysis.edge_speeds.calibration_edges`)."""
     rs = as_runs(runs)
-    df = simplified_edge_speeds(rs, network_dir, observed_csv)
+    df = simplified_edge_speeds(rs, network_dir, observed_csv, day)
+    chosen = edge_speeds.calibration_edges(edges)
+    if chosen is not None:
+        df = df[df["smoothed_edge"].isin(chosen)]
+    fit = edge_speeds.agreement(df)
     both = df.dropna()
     fig = _figure(6.2, 6.2)
     ax = fig.subplots()
@@ -408,12 +416,15 @@ def plot_edge_speeds(runs: RunsLike, out_dir: str | Path, network_dir: str | Pat
     ax.set_xlim(0, top)
     ax.set_ylim(0, top)
     ax.set_aspect("equal")
-    ax.set_xlabel("observed speed, mean of 3 days 05–08 h (m/s)")
+    ax.set_xlabel(f"observed speed, {'mean of 3 days' if day is None else day} 05–08 h (m/s)")
     ax.set_ylabel("SUMO speed, vehicle-weighted (m/s)")
     span = ", ".join(sorted({f"{r_.duration_s / 3600:.3g} h" for r_ in rs}))
-    ax.set_title(f"SUMO vs observed speed per simplified edge\n{len(both)} of {len(df)} edges "
-                 f"with traffic, Pearson r = {r:.2f}\nmean SUMO {both.sumo_mps.mean():.2f} m/s, "
-                 f"observed {both.observed_mps.mean():.2f} m/s; {len(rs)} run(s) pooled ({span})")
+    which = "" if edges == "all" else f" {'held-out' if edges == 'heldout' else 'training'}"
+    ax.set_title(f"SUMO vs observed speed per simplified edge\n{len(both)} of {len(df)}{which} "
+                 f"edges with traffic, Pearson r = {r:.2f}, RMSE {fit['rmse_mps']:.2f} m/s\n"
+                 f"mean SUMO {both.sumo_mps.mean():.2f} m/s, observed "
+                 f"{both.observed_mps.mean():.2f} m/s (× {fit['mean_ratio']:.3f}); "
+                 f"{len(rs)} run(s) pooled ({span})")
     ax.legend(loc="upper left")
     return _save(fig, out_dir, name)
 

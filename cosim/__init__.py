@@ -19,12 +19,15 @@ from pathlib import Path
 #: 6: sumo and sumo-meso: a request whose pick-up and drop-off are one point (a ride within one
 #: edge, mid-edge to mid-edge) is recorded as zero_length and never offered to a taxi (SUMO's
 #: taxi device merged the two stops into one where the rider never alighted).
-MODEL_VERSION = 6
+#: 7: sumo and sumo-meso: the default world is the calibrated one (background.calibrated: per-edge
+#: speed limits fitted to the observed speeds, sumo_net/shenzhen_calibration.csv).
+MODEL_VERSION = 7
 
 WORLDS = ("sumo", "sumo-meso", "paper")
 #: the worlds a version changed, where it left the others as they were (any other version
 #: changed them all): a run is outdated only when a later version changed its world
-CHANGED_WORLDS: dict[int, tuple[str, ...]] = {5: ("sumo-meso",), 6: ("sumo", "sumo-meso")}
+CHANGED_WORLDS: dict[int, tuple[str, ...]] = {5: ("sumo-meso",), 6: ("sumo", "sumo-meso"),
+                                              7: ("sumo", "sumo-meso")}
 
 
 def _has_a_ride_within_one_edge(run_dir: Path) -> bool:
@@ -37,9 +40,20 @@ def _has_a_ride_within_one_edge(run_dir: Path) -> bool:
         return True
 
 
+def _on_the_default_network(run_dir: Path) -> bool:
+    """Whether the run drove the default Shenzhen network (its scenario's ``net`` empty), the one
+    version 7 calibrated; a run folder whose summary.json does not say counts as one."""
+    try:
+        doc = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        return not doc["scenario"]["net"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return True
+
+
 #: the versions that changed only the runs holding what they are about, with the test on a run
 #: folder that says whether they changed it (the runs without it came out byte for byte the same)
-CHANGED_RUNS: dict[int, Callable[[Path], bool]] = {6: _has_a_ride_within_one_edge}
+CHANGED_RUNS: dict[int, Callable[[Path], bool]] = {6: _has_a_ride_within_one_edge,
+                                                   7: _on_the_default_network}
 #: a run folder written back from a published study (``analysis restore``): no CSV records,
 #: but, under ``unchanged_by``, the versions of CHANGED_RUNS that the publish found had left
 #: the run as it was (read while the run's files were there)

@@ -86,6 +86,16 @@ def main(argv: list[str] | None = None) -> int:
                    "training edges)")
     k.add_argument("--damping", type=float, default=1.0,
                    help="--fit: exponent of target/simulated in each update (default 1)")
+    k.add_argument("--factor-max", type=float, default=2.0,
+                   help="--fit: largest factor on an edge's class limit (default 2)")
+    k.add_argument("--seeds", default="1",
+                   help="--fit: comma-separated seeds; each iteration's speeds are the mean over "
+                   "one bare run per seed (default 1)")
+    k.add_argument("--no-level", action="store_true",
+                   help="--fit: no network level (each edge aims at its own target alone)")
+    k.add_argument("--publish", type=Path, default=None, metavar="CSV",
+                   help="--fit: also write the last iteration's factors as the calibration table "
+                   "the default world is built from (sumo_net/shenzhen_calibration.csv)")
     k.add_argument("--calibration-dir", type=Path, default=None,
                    help="--fit: output folder (default build/calibration)")
     b = sub.add_parser("bench", help="wall time of a run vs the same SUMO scenario stepped bare")
@@ -105,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     sweep.add_arguments(sub.add_parser("tune", help="grid search over planner.zeta × eta"),
                         tune=True)
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what the fit's table records
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.command in ("sweep", "tune"):
@@ -240,7 +251,15 @@ def _calibrate_fit(scenario, out: Path, args) -> int:
               (0 <= args.warmup < scenario.duration_s, "--warmup", args.warmup,
                f"seconds in [0, duration {scenario.duration_s:g})"),
               (args.k is None or args.k >= 1, "--k", args.k, "an integer >= 1"),
-              (0 < args.damping <= 1, "--damping", args.damping, "a number in (0, 1]")]
+              (0 < args.damping <= 1, "--damping", args.damping, "a number in (0, 1]"),
+              (0.25 <= args.factor_max <= 2, "--factor-max", args.factor_max,
+               "a number in [0.25, 2]")]
+    try:
+        seeds = tuple(int(v) for v in args.seeds.split(","))
+    except ValueError:
+        seeds = ()
+    checks.append((bool(seeds) and len(set(seeds)) == len(seeds) and min(seeds) >= 0, "--seeds",
+                   args.seeds, "distinct seeds >= 0 separated by commas"))
     for ok, name, value, allowed in checks:
         if not ok:
             print(f"error: {name} {value!r}: expected {allowed}", file=sys.stderr)
@@ -251,7 +270,8 @@ def _calibrate_fit(scenario, out: Path, args) -> int:
         return 2
     fit(scenario, out, args.calibration_dir or DEFAULT_CALIBRATION_DIR, args.split_seed,
         args.heldout_day, args.iterations, args.warmup, args.k, args.damping,
-        report=lambda line: print(line, flush=True))
+        not args.no_level, args.publish, "python -m cosim " + " ".join(args.argv),
+        factor_max=args.factor_max, seeds=seeds, report=lambda line: print(line, flush=True))
     return 0
 
 

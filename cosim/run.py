@@ -86,7 +86,8 @@ class RunResult:
 
 
 def resolve_net(scenario: Scenario) -> Path:
-    """The scenario's network file; the Shenzhen build (built on demand) by default."""
+    """The scenario's network file; by default the Shenzhen build (built on demand), calibrated
+    in the SUMO worlds unless ``background.calibrated`` is false."""
     if scenario.net:
         path = Path(scenario.net)
         if path.is_dir():
@@ -100,6 +101,14 @@ def resolve_net(scenario: Scenario) -> Path:
 
         log.info("building the Shenzhen network into %s", DEFAULT_NET.parent)
         build_network(out_dir=DEFAULT_NET.parent)
+    if scenario.background.calibrated and scenario.world is not WorldKind.PAPER:
+        from sumo_net import calibrated
+
+        try:  # built on demand from the committed table (sumo_net/calibrated.py)
+            return calibrated.ensure_calibrated(DEFAULT_NET.parent, calibrated.CALIBRATED_DIR,
+                                                calibrated.CALIBRATION_CSV)
+        except calibrated.CalibrationError as exc:
+            raise RunInputError(str(exc)) from None
     return DEFAULT_NET
 
 

@@ -214,7 +214,13 @@ class TravelTimeSettings:
 class BackgroundSettings:
     """Private-car traffic from the same OD pattern."""
 
-    vehicles_per_hour: float = 10000.0  #: calibrated (README "Calibration")
+    #: fitted with the per-edge limits below (docs/design.md "Calibration of background traffic");
+    #: 10,000 with ``calibrated = false`` is the uncalibrated world of model versions up to 6
+    vehicles_per_hour: float = 3000.0
+    #: the SUMO worlds on the default network: true, per-edge speed limits fitted to the observed
+    #: speeds (sumo_net/shenzhen_calibration.csv); false, the build's class limits. No effect with
+    #: ``net`` set.
+    calibrated: bool = True
 
 
 @dataclass(frozen=True)
@@ -293,7 +299,10 @@ class Scenario:
         files are written) and ``routing`` (how distances are stored, not what they are) are
         left out; ``trips_columns`` unless a trip CSV is replayed,
         ``demand.persons_file`` and ``demand.min_ride_m`` when unset, and ``sumo_dispatch``
-        except for ``sumo-*``."""
+        except for ``sumo-*``; ``background.calibrated`` unless false in a SUMO world on the
+        default network (model version 7 outdates the runs of the uncalibrated default). The
+        paper world, which simulates no background vehicle, is identified with the volume of
+        its runs before version 7 (10,000 veh/h), whatever ``background.vehicles_per_hour``."""
         d = scenario_to_dict(self)
         del d["record_positions_s"]
         del d["outputs"]
@@ -318,6 +327,10 @@ class Scenario:
             del d["planner"]["competition_radius_factor"]
         if "planner" in d:
             self._drop_default_match_model(d["planner"])
+        if self.background.calibrated or self.net or self.world is WorldKind.PAPER:
+            del d["background"]["calibrated"]  # the default world keeps its ids (version 7)
+        if self.world is WorldKind.PAPER:  # simulates no background: its ids keep the volume
+            d["background"]["vehicles_per_hour"] = 10000.0  # they were made with (version <= 6)
         if self.world is not WorldKind.PAPER:
             del d["paper_world"]
         if self.world is WorldKind.SUMO:

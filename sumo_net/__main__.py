@@ -1,4 +1,4 @@
-"""Command line: ``python -m sumo_net build`` and ``python -m sumo_net check``."""
+"""Command line: ``python -m sumo_net build``, ``calibrated`` and ``check``."""
 
 from __future__ import annotations
 
@@ -82,6 +82,21 @@ def _print_figures(fig: dict) -> None:
               "(SUMO cuts each edge at its junctions' shapes; internal lanes carry the rest)")
 
 
+def _calibrated(args) -> Network:
+    import os
+
+    from sumo_net import calibrated
+
+    out = args.out or calibrated.CALIBRATED_DIR
+    table = args.table or calibrated.CALIBRATION_CSV
+    if not (args.base / NET_FILE).is_file():
+        raise DataError(f"{args.base / NET_FILE} not found: build it first (python -m sumo_net "
+                        "build)")
+    path = calibrated.ensure_calibrated(args.base, out, table)
+    os.utime(path)  # up to date for make, whether it was rebuilt or not
+    return load_network(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog="python -m sumo_net", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -91,6 +106,15 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--out", type=Path, default=DEFAULT_BUILD_DIR,
                    help="output folder (default: build/shenzhen)")
     b.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    k = sub.add_parser("calibrated", help="the calibrated network (the SUMO worlds' default): the "
+                       "build with the committed per-edge speed factors applied")
+    k.add_argument("--base", type=Path, default=DEFAULT_BUILD_DIR,
+                   help="the base build (default: build/shenzhen)")
+    k.add_argument("--out", type=Path, default=None,
+                   help="output folder (default: build/shenzhen-calibrated)")
+    k.add_argument("--table", type=Path, default=None,
+                   help="calibration table (default: sumo_net/shenzhen_calibration.csv)")
+    k.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     c = sub.add_parser("check", help="print a network's figures")
     c.add_argument("--net", type=Path, default=DEFAULT_BUILD_DIR / NET_FILE,
                    help="SUMO network file or build folder (default: build/shenzhen/"
@@ -101,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "build":
             net = build_network(args.data_dir, args.out)
+        elif args.command == "calibrated":
+            net = _calibrated(args)
         else:
             net = load_network(args.net)
             tables = (args.net if args.net.is_dir() else args.net.parent) / EDGES_CSV

@@ -169,12 +169,14 @@ def test_a_published_study_restored_on_a_new_machine_tables_the_same_and_resumes
     from cosim.experiments.sweep_child import read_status
 
     study = _study(tmp_path)
-    # two runs of version 5, which version 6 changed only where a request stays within one
-    # edge: one holds such a request (outdated), one does not (current); restored, they must
-    # say the same without their requests.csv
+    # two runs of version 5 on a network of their own (which version 7, the calibrated default
+    # network, left as they were), which version 6 changed only where a request stays within
+    # one edge: one holds such a request (outdated), one does not (current); restored, they
+    # must say the same without their requests.csv
     older = sorted(p for p in study.iterdir() if (p / "summary.json").is_file())[:2]
     for k, run in enumerate(older):
         summary = json.loads((run / "summary.json").read_text())
+        summary["scenario"]["net"] = "own.net.xml"
         (run / "summary.json").write_text(json.dumps({**summary, "model_version": 5}))
         with open(run / "requests.csv", newline="") as f:
             rows = list(csv.DictReader(f))

@@ -253,11 +253,16 @@ def test_run_ids_proposed_unchanged_aware_settings_in_aware_ids_only():
     priced = load_scenario(None, ["policy=proposed", "planner.detour_price_per_km=3",
                                   "planner.replan_interval_s=0"])
     assert base.run_id() == priced.run_id()
-    # the ids the code gave before proposed-aware existed
-    assert base.run_id() == "shenzhen-proposed-s1-28ab137d6a"
+    # the ids the code gave before proposed-aware existed (SUMO: at the volume of the default
+    # before model version 7; the paper world's ids ignore the volume)
+    old = "background.vehicles_per_hour=10000"
+    assert load_scenario(None, ["policy=proposed", old]).run_id() \
+        == "shenzhen-proposed-s1-28ab137d6a"
+    assert base.run_id() == "shenzhen-proposed-s1-cf74f16c38"
     assert load_scenario(None, ["policy=proposed", "world=paper", "fleet.idle=stop"]).run_id() \
         == "shenzhen-proposed-s1-06700273fa"
-    assert load_scenario(None, ["policy=shortest"]).run_id() == "shenzhen-shortest-s1-a5cc88c15c"
+    assert load_scenario(None, ["policy=shortest", old]).run_id() \
+        == "shenzhen-shortest-s1-a5cc88c15c"
     a = load_scenario(None, ["policy=proposed-aware"])
     b = load_scenario(None, ["policy=proposed-aware", "planner.detour_price_per_km=7"])
     assert a.policy is Policy.PROPOSED_AWARE and a.run_id() != b.run_id()

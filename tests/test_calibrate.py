@@ -171,10 +171,110 @@ def test_speed_patched_network_changes_only_the_given_speeds(tiny_data, tmp_path
 
 @pytest.mark.parametrize("args, field", [(["--heldout-day", "D10"], "--heldout-day"),
                                          (["--damping", "0"], "--damping"),
-                                         (["--warmup", "900", "--duration", "600"], "--warmup")])
+                                         (["--warmup", "900", "--duration", "600"], "--warmup"),
+                                         (["--seeds", "1,1"], "--seeds"),
+                                         (["--seeds", "one"], "--seeds"),
+                                         (["--factor-max", "3"], "--factor-max")])
 def test_fit_command_refuses_bad_options(args, field, capsys):
     from cosim.__main__ import main
 
     assert main(["calibrate", "--fit", *args]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: {field} ") and err.count("\n") == 1
+
+
+# -- the fit's loop, the calibrated build and the default world (issue 32) --------------------
+
+def test_refine_recovers_known_factors_and_the_level_makes_up_for_capped_edges():
+    from cosim.experiments.calibrate import refine_factors
+
+    base = np.array([18.0, 15.0, 18.0, 15.0])
+    g = np.array([0.6, 0.7, 0.8, 0.5])  # SUMO's speed: g x limit (a fixed fraction lost)
+    truth = np.array([0.8, 1.2, 0.6, 1.0])
+    target = g * base * truth
+    seen = []
+
+    def linear(factor, level, it):
+        seen.append((it, level))
+        return g * base * factor
+
+    factor, level = refine_factors(linear, target, iterations=3)
+    np.testing.assert_allclose(factor, truth)
+    assert level == pytest.approx(1.0) and [it for it, _ in seen] == [0, 1, 2, 3]
+    # edge 3 cannot go above 6 m/s (junction delays, whatever its limit): its shortfall of
+    # 10.8 - 6 = 4.8 m/s is made up on the other three, each 1.6 m/s above its target
+    target = np.array([8.64, 12.6, 10.8, 7.5])
+
+    def capped(factor, level, it):
+        return np.minimum(g * base * factor, [99.0, 99.0, 6.0, 99.0])
+
+    factor, level = refine_factors(capped, target, iterations=40, damping=0.7)
+    sim = capped(factor, level, 0)
+    assert sim.mean() == pytest.approx(target.mean(), rel=1e-3)
+    np.testing.assert_allclose(sim[[0, 1, 3]], level * target[[0, 1, 3]], rtol=1e-3)
+    assert level == pytest.approx(1 + 4.8 / (target[[0, 1, 3]].sum()), rel=1e-3)
+    unlevelled, _ = refine_factors(capped, target, iterations=10, level=False)
+    np.testing.assert_allclose(capped(unlevelled, 1.0, 0)[[0, 1, 3]], target[[0, 1, 3]])
+
+
+TINY_ROUTES = {"loop": "l1f l2f l3f l4f", "back": "l4r l3r l2r l1r",
+               "spur": "l1f l2f l5f l5r l3f l4f"}
+
+
+def _tiny_sumo_speeds(net_dir, work, factor):
+    """SUMO's speed per tiny link (both directions pooled, time-weighted) with the class limits
+    times ``factor`` (one per link): a few flows round the square and down the spur."""
+    import subprocess
+    import xml.etree.ElementTree as ET
+
+    from analysis.edge_speeds import link_speeds
+    from sumo_net.binaries import sumo_binary, sumo_env
+    from sumo_net.build import build_speed_patched
+    from sumo_net.calibrated import link_speed_limits
+    from sumo_net.network import load_network
+
+    work.mkdir(parents=True, exist_ok=True)
+    base = load_network(net_dir)
+    links = [[1], [2], [3], [4], [5]]
+    patched = build_speed_patched(link_speed_limits(base, links, factor, (3.0, 30.0)), net_dir,
+                                  work / "net")
+    routes = work / "routes.rou.xml"
+    routes.write_text("<routes>\n" + "".join(
+        f'  <route id="{k}" edges="{e}"/>\n  <flow id="f{k}" route="{k}" begin="0" end="900" '
+        f'period="23"/>\n' for k, e in TINY_ROUTES.items()) + "</routes>\n")
+    add = work / "edgedata.add.xml"
+    out = work / "edgedata.xml"
+    add.write_text(f'<additional><edgeData id="d" file="{out}" begin="200" end="900"/>'
+                   "</additional>\n")
+    subprocess.run([sumo_binary("sumo"), "-n", patched.source, "-r", str(routes),
+                    "-a", str(add), "--seed", "1", "--end", "900", "--no-step-log", "true",
+                    "--no-warnings", "true"], check=True, env=sumo_env(), capture_output=True)
+    ids, n, nv = [], [], []
+    for e in ET.parse(out).getroot().iter("edge"):
+        if e.get("sampledSeconds") and e.get("speed"):
+            ids.append(e.get("id"))
+            n.append(float(e.get("sampledSeconds")))
+            nv.append(float(e.get("sampledSeconds")) * float(e.get("speed")))
+    v = link_speeds(ids, n, nv)
+    return np.array([v.get(k, np.nan) for k in range(1, 6)])
+
+
+def test_the_fit_recovers_known_speed_factors_in_sumo_on_a_tiny_network(tiny_data, tmp_path):
+    """The "observed" speeds are SUMO's own on the tiny network with known factors; the fit's
+    loop, started at factor 1, finds those factors again from the speeds alone."""
+    from cosim.experiments.calibrate import refine_factors
+    from sumo_net.build import build_network
+
+    build_network(tiny_data, tmp_path / "base")
+    truth = np.array([0.55, 0.9, 0.7, 0.45, 0.8])
+    observed = _tiny_sumo_speeds(tmp_path / "base", tmp_path / "truth", truth)
+    assert np.isfinite(observed).all()
+    baseline = _tiny_sumo_speeds(tmp_path / "base", tmp_path / "one", np.ones(5))
+    assert (baseline > observed * 1.05).all()  # the factors matter: uncalibrated is faster
+
+    def simulate(factor, level, it):
+        return _tiny_sumo_speeds(tmp_path / "base", tmp_path / f"it{it}", factor)
+
+    factor, level = refine_factors(simulate, observed, iterations=6)
+    np.testing.assert_allclose(factor, truth, rtol=0.05)
+    assert level == pytest.approx(1.0, abs=0.03)

@@ -210,7 +210,8 @@ def test_bad_match_model_settings_are_one_line_errors(override, message):
 
 
 def test_run_ids_unchanged_at_the_defaults():
-    assert load_scenario(None, ["policy=proposed"]).run_id() == "shenzhen-proposed-s1-28ab137d6a"
+    assert load_scenario(None, ["policy=proposed", "background.vehicles_per_hour=10000"]) \
+        .run_id() == "shenzhen-proposed-s1-28ab137d6a"  # the default's volume before version 7
     aware = load_scenario(None, ["policy=proposed-aware"]).run_id()
     assert load_scenario(None, ["policy=proposed-aware", "planner.competition=paper",
                                 "planner.competition_spread_s=5"]).run_id() == aware

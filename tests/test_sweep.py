@@ -118,25 +118,29 @@ def test_study_runs_every_point_then_a_rerun_skips_them(grid_net, tmp_path, caps
 
 def test_a_model_version_outdates_only_the_runs_it_changed(tmp_path):
     """Version 5 changed sumo-meso alone; version 6 both SUMO worlds, but only their runs with a
-    request within one edge (a ride from a point to itself). A version-4 meso run is outdated,
-    a version-4 paper run is not; a version-5 SUMO run is outdated when its requests.csv holds
-    such a request or cannot be read, current otherwise; nothing is current from before
-    version 4 or after today."""
+    request within one edge (a ride from a point to itself); version 7 (the calibrated default
+    world) every run of both SUMO worlds. A version-4 paper run stays current, every SUMO run
+    before version 7 is outdated; version 6's test on the run folder still says which runs it
+    changed (a request within one edge, or no readable requests.csv); nothing is current from
+    before version 4 or after today."""
+    from cosim import CHANGED_RUNS
     from cosim.experiments.sweep_child import read_status
 
-    assert MODEL_VERSION == 6 and current_version("sumo-meso") == current_version("sumo") == 6
+    assert MODEL_VERSION == 7 and current_version("sumo-meso") == current_version("sumo") == 7
     assert current_version("paper") == 4
     assert not is_current(3, "paper") and not is_current(MODEL_VERSION + 1, "paper")
     header = "request_id,origin_edge,destination_edge,status\n"
-    cases = (("sumo-meso", 4, "r1,a,b,completed\n", "outdated"),
-             ("paper", 4, "r1,a,a,completed\n", "complete"),
-             ("sumo", 5, "r1,a,b,completed\nr2,b,c,cancelled\n", "complete"),
-             ("sumo-meso", 5, "r1,a,b,completed\n", "complete"),
-             ("sumo", 5, "r1,a,b,completed\nr2,c,c,completed\n", "outdated"),
-             ("sumo-meso", 5, "r1,a,b,completed\nr2,c,c,riding_at_end\n", "outdated"),
-             ("sumo", 5, None, "outdated"),
-             ("sumo", 6, "r1,c,c,zero_length\n", "complete"))
-    for k, (world, version, rows, status) in enumerate(cases):
+    cases = (("sumo-meso", 4, "r1,a,b,completed\n", "outdated", None),
+             ("paper", 4, "r1,a,a,completed\n", "complete", None),
+             ("sumo", 5, "r1,a,b,completed\nr2,b,c,cancelled\n", "outdated", False),
+             ("sumo-meso", 5, "r1,a,b,completed\n", "outdated", False),
+             ("sumo", 5, "r1,a,b,completed\nr2,c,c,completed\n", "outdated", True),
+             ("sumo-meso", 5, "r1,a,b,completed\nr2,c,c,riding_at_end\n", "outdated", True),
+             ("sumo", 5, None, "outdated", True),
+             ("sumo", 6, "r1,c,c,zero_length\n", "outdated", True),
+             ("sumo", 7, "r1,c,c,zero_length\n", "complete", None),
+             ("sumo-meso", 7, "r1,a,b,completed\n", "complete", None))
+    for k, (world, version, rows, status, changed_by_6) in enumerate(cases):
         run = tmp_path / f"run{k}"
         run.mkdir()
         (run / "summary.json").write_text(json.dumps(
@@ -144,7 +148,9 @@ def test_a_model_version_outdates_only_the_runs_it_changed(tmp_path):
         if rows is not None:
             (run / "requests.csv").write_text(header + rows)
         assert read_status(run) == status, (world, version, rows)
-        assert is_current(version, world) == (status == "complete" and version != 5)
+        assert is_current(version, world) == (status == "complete")
+        if changed_by_6 is not None:
+            assert CHANGED_RUNS[6](run) is changed_by_6, (world, version, rows)
 
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parent.parent / "studies")

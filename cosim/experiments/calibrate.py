@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,7 +107,7 @@ def bare_run(scenario: Scenario, run_dir: Path, sample: bool = True,
                 if i * scenario.step_length_s >= warmup_s:
                     n_sum += s.vehicles
                     nv_sum += s.vehicles * s.mean_speed_mps
-                if i % record_every == 0 and s.vehicles.sum() > 0:
+                if mfd_log is not None and i % record_every == 0 and s.vehicles.sum() > 0:
                     mfd_log.write({"time_s": s.time_s,
                                    "accumulation_veh": world.vehicles_in_network(),
                                    "space_mean_speed_mps": float(
@@ -143,6 +144,7 @@ KNN_CHOICES = (3, 5, 8, 12)
 KNN_OFFSET_M = 50.0  # inverse-distance weights 1 / (d + offset): a neighbour at 0 m is not infinite
 FACTOR_BOUNDS = (0.25, 2.0)
 LIMIT_BOUNDS_MPS = (3.0, 80 / 3.6)
+LEVEL_BOUNDS = (0.8, 1.5)
 
 
 def observed_by_day(directory: Path | None = None) -> pd.DataFrame:
@@ -239,7 +241,7 @@ def choose_k(xy: np.ndarray, cls: np.ndarray, value: np.ndarray, seed: int,
             pred = knn_predict(xy[fit], cls[fit], value[fit], xy[part], cls[part], k)
             rs.append(np.corrcoef(pred, value[part])[0, 1])
         scores[k] = float(np.mean(rs))
-    return max(scores, key=scores.get), scores
+    return max(scores, key=scores.__getitem__), scores
 
 
 def edge_targets(observed: pd.DataFrame, geometry: pd.DataFrame, split: Split,
@@ -279,14 +281,10 @@ def update_factors(factor: np.ndarray, simulated: np.ndarray, target: np.ndarray
 def link_speed_limits(base: Network, observed: pd.DataFrame, factor: np.ndarray,
                       bounds: tuple[float, float] = LIMIT_BOUNDS_MPS) -> dict[str, float]:
     """SUMO edge id → speed limit: the base limit of each link (both directions) times its
-    simplified edge's factor, within ``bounds``."""
-    index = base.edge_index
-    out = {}
-    for links, f in zip(observed["links"], factor, strict=True):
-        for k in links:
-            for eid in (f"l{k}f", f"l{k}r"):
-                out[eid] = float(np.clip(base.edge_speed_mps[index[eid]] * f, *bounds))
-    return out
+    simplified edge's factor, within ``bounds`` (as the calibrated build applies them)."""
+    from sumo_net.calibrated import link_speed_limits as limits
+
+    return limits(base, observed["links"], factor, bounds)
 
 
 def agreement(simulated, observed) -> dict:
@@ -314,6 +312,7 @@ def validation(simulated: pd.Series, observed: pd.DataFrame, split: Split) -> di
         "heldout_edges_heldout_day": agreement(sim[held], df.loc[held, split.heldout_day]),
         "heldout_edges_train_days": agreement(sim[held], train_days[held]),
         "train_edges_heldout_day": agreement(sim[~held], df.loc[~held, split.heldout_day]),
+        "train_edges_train_days": agreement(sim[~held], train_days[~held]),
         "all_edges_heldout_day": everything,
         "network_mean_ratio_heldout_day": everything["sim_mean_mps"] / everything["obs_mean_mps"],
         "network_mean_ratio_all_days": everything["sim_mean_mps"] / float(
@@ -353,9 +352,61 @@ def _cached_bare_run(scenario: Scenario, runs_dir: Path, speeds: dict[str, float
     return info
 
 
+def update_level(level: float, simulated: np.ndarray, target: np.ndarray,
+                 damping: float = 1.0, bounds: tuple[float, float] = LEVEL_BOUNDS) -> float:
+    """One step of the network level: level × (mean target / mean simulated)^damping over the
+    edges with a simulated speed, within ``bounds``. The per-edge targets are multiplied by it,
+    so that the edges SUMO can follow make up for those it cannot (their speed set by junction
+    and signal delays, not by their limit) and the network mean lands on the targets' mean."""
+    sim, tgt = np.asarray(simulated, float), np.asarray(target, float)
+    ok = np.isfinite(sim) & (sim > 0) & np.isfinite(tgt)
+    if not ok.any():
+        return float(level)
+    return float(np.clip(level * (tgt[ok].mean() / sim[ok].mean()) ** damping, *bounds))
+
+
+def _seeded_bare_runs(scenario: Scenario, runs_dir: Path, speeds: dict[str, float] | None,
+                      warmup_s: float, label: str, seeds: tuple[int, ...]) -> tuple[dict, pd.Series]:
+    """One bare run per seed (cached); the per-edge speeds averaged over the seeds that saw
+    traffic on the edge, and the runs' figures summed (``run_dirs`` lists them)."""
+    infos, sims = [], []
+    for seed in seeds:
+        info = _cached_bare_run(dataclasses.replace(scenario, seed=seed), runs_dir, speeds,
+                                warmup_s, label)
+        infos.append(info)
+        sims.append(info["per_edge"].set_index("smoothed_edge")["sumo_mps"])
+    info = {**{k: v for k, v in infos[0].items() if k != "per_edge"},
+            "seeds": list(seeds), "run_dirs": [i["run_dir"] for i in infos]}
+    for key in ("vehicles_inserted", "teleports", "wall_s"):
+        info[key] = sum(i[key] for i in infos)
+    return info, pd.concat(sims, axis=1).mean(axis=1, skipna=True)
+
+
+def refine_factors(simulate: Callable[[np.ndarray, float, int], np.ndarray], target: np.ndarray,
+                   iterations: int, damping: float = 1.0, level: bool = True,
+                   bounds: tuple[float, float] = FACTOR_BOUNDS) -> tuple[np.ndarray, float]:
+    """The fit's fixed-point loop: ``simulate(factor, level, iteration)`` gives the simulated
+    speed per edge (NaN where none) on the network with those factors; iteration 0 runs all
+    factors at 1. From iteration 2 on (when the run has calibrated limits) the network level
+    (:func:`update_level`) scales the targets when ``level``. Returns the factors of the last
+    run and its level."""
+    target = np.asarray(target, float)
+    factor = np.ones(len(target))
+    net_level = 1.0
+    simulated = simulate(factor, net_level, 0)
+    for it in range(1, iterations + 1):
+        if level and it > 1:  # the baseline's mean says nothing about the edges that follow
+            net_level = update_level(net_level, simulated, target, damping)
+        factor = update_factors(factor, simulated, net_level * target, damping, bounds)
+        simulated = simulate(factor, net_level, it)
+    return factor, net_level
+
+
 def fit(scenario: Scenario, runs_dir: Path, calibration_dir: Path = DEFAULT_CALIBRATION_DIR,
         split_seed: int = 1, heldout_day: str = "D9", iterations: int = 3, warmup_s: float = 900.0,
-        k: int | None = None, damping: float = 1.0, report=print) -> dict:
+        k: int | None = None, damping: float = 1.0, level: bool = True,
+        publish: Path | None = None, command: str = "", factor_max: float = FACTOR_BOUNDS[1],
+        seeds: tuple[int, ...] = (1,), report=print) -> dict:
     """Calibrate per-edge speed limits (see the comment above) and validate every run.
 
     Writes into ``calibration_dir``: ``split.csv`` (edge, set, target), ``edge_speeds.csv`` (SUMO
@@ -367,6 +418,9 @@ def fit(scenario: Scenario, runs_dir: Path, calibration_dir: Path = DEFAULT_CALI
     from sumo_net.build import build_speed_patched
 
     calibration_dir = Path(calibration_dir)
+    # the fit starts from the uncalibrated build (class limits), whatever the default world is
+    scenario = dataclasses.replace(scenario, background=dataclasses.replace(
+        scenario.background, calibrated=False))
     base_dir = resolve_net(scenario).parent
     base = load_network(base_dir)
     if base.edge_data_length_m is None or not (base_dir / "edges.csv").is_file():
@@ -387,35 +441,40 @@ def fit(scenario: Scenario, runs_dir: Path, calibration_dir: Path = DEFAULT_CALI
            + ", ".join(f"{kk}: {v:.3f}" for kk, v in cv.items())
            + f"); target vs held-out day r = {prediction['r']:.3f}, RMSE "
            f"{prediction['rmse_mps']:.2f} m/s")
-    report(f"{'run':<10} {'held r':>7} {'held RMSE':>9} {'train r':>7} {'mean m/s':>8} "
-           f"{'vs obs':>7} {'teleport %':>10} {'wall s':>7}")
+    report(f"{'run':<10} {'held r':>7} {'held RMSE':>9} {'train r':>7} {'train RMSE':>10} "
+           f"{'mean m/s':>8} {'vs obs':>7} {'level':>6} {'teleport %':>10} {'wall s':>7}")
     order = targets["smoothed_edge"].to_numpy()
     target = targets["target_mps"].to_numpy()
-    factor = np.ones(len(order))
-    simulated = np.full(len(order), np.nan)  # set by the baseline run (iteration 0)
     speeds: dict[str, float] | None = None
-    sc = scenario
     history = []
-    for it in range(iterations + 1):
+
+    def simulate(factor: np.ndarray, net_level: float, it: int) -> np.ndarray:
+        nonlocal speeds
+        sc = scenario
         if it > 0:
-            factor = update_factors(factor, simulated, target, damping)
             speeds = link_speed_limits(base, observed, factor)
             net = build_speed_patched(speeds, base_dir, calibration_dir / f"iter-{it}")
             sc = dataclasses.replace(scenario, net=net.source)
         label = "before" if it == 0 else f"iter {it}"
-        info = _cached_bare_run(sc, runs_dir, speeds, warmup_s, label)
-        sim_by_edge = info["per_edge"].set_index("smoothed_edge")["sumo_mps"]
-        simulated = sim_by_edge.reindex(order).to_numpy()
+        info, sim_by_edge = _seeded_bare_runs(sc, runs_dir, speeds, warmup_s, label, seeds)
         v = validation(sim_by_edge, observed, split)
         tele = 100.0 * info["teleports"] / max(info["vehicles_inserted"], 1)
         h = v["heldout_edges_heldout_day"]
         report(f"{label:<10} {h['r']:7.3f} {h['rmse_mps']:9.2f} "
                f"{v['train_edges_heldout_day']['r']:7.3f} "
+               f"{v['train_edges_heldout_day']['rmse_mps']:10.2f} "
                f"{v['all_edges_heldout_day']['sim_mean_mps']:8.2f} "
-               f"{v['network_mean_ratio_heldout_day']:7.3f} {tele:10.2f} {info['wall_s']:7.0f}")
+               f"{v['network_mean_ratio_heldout_day']:7.3f} {net_level:6.3f} {tele:10.2f} "
+               f"{info['wall_s']:7.0f}")
         history.append({**{key: val for key, val in info.items() if key != "per_edge"},
                         "label": label, "teleport_pct": tele, "validation": v,
-                        "mean_factor": float(factor.mean())})
+                        "mean_factor": float(factor.mean()), "level": net_level})
+        pd.DataFrame({"smoothed_edge": order, "factor": factor}).to_csv(
+            calibration_dir / f"factors-{it}.csv", index=False, float_format="%.5f")
+        return sim_by_edge.reindex(order).to_numpy()
+
+    factor, _ = refine_factors(simulate, target, iterations, damping, level,
+                               (FACTOR_BOUNDS[0], factor_max))
     if speeds is not None:
         pd.DataFrame({"edge_id": list(speeds), "speed_mps": list(speeds.values())}).to_csv(
             calibration_dir / "edge_speeds.csv", index=False, float_format="%.4f")
@@ -428,7 +487,23 @@ def fit(scenario: Scenario, runs_dir: Path, calibration_dir: Path = DEFAULT_CALI
     result = {"split_seed": split_seed, "train_days": list(split.train_days),
               "heldout_day": heldout_day, "train_edges": split.train_edges.tolist(),
               "heldout_edges": split.heldout_edges.tolist(), "k": k, "cv_r_by_k": cv,
-              "target_prediction_heldout": prediction, "damping": damping,
+              "target_prediction_heldout": prediction, "damping": damping, "level": level,
+              "factor_max": factor_max, "seeds": list(seeds),
               "warmup_s": warmup_s, "runs": history}
     (calibration_dir / "report.json").write_text(json.dumps(result, indent=2))
+    if publish is not None:
+        from sumo_net.calibrated import write_calibration
+
+        last = history[-1]["validation"]
+        h, t = last["heldout_edges_heldout_day"], last["train_edges_heldout_day"]
+        write_calibration(publish, order, observed.set_index("smoothed_edge").loc[order, "links"],
+                          targets["set"], factor, header=[
+            "Per-edge speed factors of the calibrated Shenzhen world: limit = class limit x",
+            "factor on both directions of each link (3 m/s to 80 km/h); fitted on observed",
+            "speeds only (days " + "+".join(split.train_days) + f", split seed {split_seed}) by",
+            command or "python -m cosim calibrate --fit",
+            f"{scenario.background.vehicles_per_hour:g} veh/h background, level "
+            f"{history[-1]['level']:.4f}; against {heldout_day}: held-out edges r = {h['r']:.3f}, "
+            f"RMSE {h['rmse_mps']:.2f} m/s; training edges r = {t['r']:.3f}; network mean x "
+            f"{last['network_mean_ratio_heldout_day']:.3f}"])
     return result
