@@ -209,7 +209,13 @@ class TravelTimeSettings:
 class BackgroundSettings:
     """Private-car traffic from the same OD pattern."""
 
-    vehicles_per_hour: float = 10000.0  #: calibrated (README "Calibration")
+    #: fitted with the per-edge limits below (docs/design.md "Calibration of background traffic");
+    #: 10,000 with ``calibrated = false`` is the uncalibrated world of model versions up to 6
+    vehicles_per_hour: float = 3000.0
+    #: the SUMO worlds on the default network: true, per-edge speed limits fitted to the observed
+    #: speeds (sumo_net/shenzhen_calibration.csv); false, the build's class limits. No effect with
+    #: ``net`` set.
+    calibrated: bool = True
 
 
 @dataclass(frozen=True)
@@ -296,6 +302,17 @@ class Scenario:
                     for k, v in dataclasses.asdict(SumoSettings()).items()}
             d["sumo"] = {k: v for k, v in d["sumo"].items() if v != base[k]}
 
+    def _drop_world_fields(self, d: dict) -> None:
+        """The fields of worlds the run does not use, and ``world`` itself for sumo."""
+        if self.background.calibrated or self.net or self.world is WorldKind.PAPER:
+            del d["background"]["calibrated"]  # the default world keeps its ids (version 7)
+        if self.world is WorldKind.PAPER:  # simulates no background: its ids keep the volume
+            d["background"]["vehicles_per_hour"] = 10000.0  # they were made with (version <= 6)
+        if self.world is not WorldKind.PAPER:
+            del d["paper_world"]
+        if self.world is WorldKind.SUMO:
+            del d["world"]
+
     def run_id(self) -> str:
         """Short stable hash of the resolved scenario. The settings of a world the run does not
         use are left out of it, and so is ``world`` itself when it is ``sumo``: runs of the SUMO
@@ -320,7 +337,11 @@ class Scenario:
         person file, route and additional files) enter by what they contain, not by their path
         (:func:`input_digests`): an edited file gives a new id, the same file elsewhere the same
         id. A scenario that names no input file (the Shenzhen default: its network is the
-        build of ``make net``, which the model version covers) keeps the id it always had."""
+        build of ``make net``, which the model version covers) keeps the id it always had.
+        ``background.calibrated`` is left out unless false in a SUMO world on the default network
+        (model version 7 outdates the runs of the uncalibrated default). The paper world, which
+        simulates no background vehicle, is identified with the volume of its runs before
+        version 7 (10,000 veh/h), whatever ``background.vehicles_per_hour``."""
         d = scenario_to_dict(self)
         self._inputs_by_content(d)
         del d["record_positions_s"]
@@ -348,10 +369,7 @@ class Scenario:
             del d["planner"]["competition_radius_factor"]
         if "planner" in d:
             self._drop_default_match_model(d["planner"])
-        if self.world is not WorldKind.PAPER:
-            del d["paper_world"]
-        if self.world is WorldKind.SUMO:
-            del d["world"]
+        self._drop_world_fields(d)
         if not isinstance(self.policy, Policy):  # a user's policy: its file's contents too
             from cosim.policy import label, source_digest
 
