@@ -216,7 +216,7 @@ class BackgroundSettings:
 
     #: fitted with the per-edge limits below (docs/design.md "Calibration of background traffic");
     #: 10,000 with ``calibrated = false`` is the uncalibrated world of model versions up to 6
-    vehicles_per_hour: float = 3000.0
+    vehicles_per_hour: float = 1500.0
     #: the SUMO worlds on the default network: true, per-edge speed limits fitted to the observed
     #: speeds (sumo_net/shenzhen_calibration.csv); false, the build's class limits. No effect with
     #: ``net`` set.

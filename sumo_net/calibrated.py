@@ -38,7 +38,7 @@ LIMIT_BOUNDS_MPS = (3.0, 80 / 3.6)  #: a calibrated limit stays within 3 m/s and
 FACTOR_BOUNDS = (0.25, 2.0)
 #: the command that makes the committed table (docs/design.md, "Calibration of background traffic")
 FIT_COMMAND = ("python -m cosim calibrate --fit --duration 5400 --iterations 8 --damping 0.6 "
-               "--seeds 1,2,3 --set background.vehicles_per_hour=3000 "
+               "--seeds 1,2,3 --set background.vehicles_per_hour=1500 "
                "--publish sumo_net/shenzhen_calibration.csv")
 COLUMNS = ["smoothed_edge", "links", "set", "factor"]
 SETS = ("train", "heldout")  #: the fit's edge split: fitted on, or only validated on

@@ -258,7 +258,7 @@ def test_run_ids_proposed_unchanged_aware_settings_in_aware_ids_only():
     old = "background.vehicles_per_hour=10000"
     assert load_scenario(None, ["policy=proposed", old]).run_id() \
         == "shenzhen-proposed-s1-28ab137d6a"
-    assert base.run_id() == "shenzhen-proposed-s1-cf74f16c38"
+    assert base.run_id() == "shenzhen-proposed-s1-3e9a2bbf35"
     assert load_scenario(None, ["policy=proposed", "world=paper", "fleet.idle=stop"]).run_id() \
         == "shenzhen-proposed-s1-06700273fa"
     assert load_scenario(None, ["policy=shortest", old]).run_id() \

@@ -255,10 +255,10 @@ def test_paper_world_without_data_is_a_clear_error(tmp_path, monkeypatch):
 def test_sumo_run_ids_unchanged_by_the_world_fields():
     """Runs of the SUMO world keep their ids (the sweep must not redo them): this is the id
     of the 30-min default run before the world field existed, at the volume of the default
-    before model version 7 (the calibrated default runs 3,000 veh/h: a new id)."""
+    before model version 7 (the calibrated default runs 1,500 veh/h: a new id)."""
     old = ["duration_s=1800", "background.vehicles_per_hour=10000"]
     assert load_scenario(None, old).run_id() == "shenzhen-proposed-s1-d9f137b213"
-    assert load_scenario(None, ["duration_s=1800"]).run_id() == "shenzhen-proposed-s1-03dbc72ce5"
+    assert load_scenario(None, ["duration_s=1800"]).run_id() == "shenzhen-proposed-s1-cde891ef66"
     assert load_scenario(None, [*old, "world=paper"]).run_id() != \
         "shenzhen-proposed-s1-d9f137b213"
 
