@@ -328,7 +328,7 @@ class Scenario:
         if "planner" in d:
             self._drop_default_match_model(d["planner"])
         if self.background.calibrated or self.net or self.world is WorldKind.PAPER:
-            del d["background"]["calibrated"]  # the default world keeps its ids (version 7)
+            del d["background"]["calibrated"]  # at its default, or without effect
         if self.world is WorldKind.PAPER:  # simulates no background: its ids keep the volume
             d["background"]["vehicles_per_hour"] = 10000.0  # they were made with (version <= 6)
         if self.world is not WorldKind.PAPER:
