@@ -183,4 +183,5 @@ def test_the_committed_table_is_the_fit_of_the_observed_edges():
         pytest.skip("Shenzhen data not found")
     merged = cal.merge(observed[["smoothed_edge", "links"]], on="smoothed_edge")
     assert (merged["links_x"].map(tuple) == merged["links_y"].map(tuple)).all()
-    assert isinstance(pd.Series(cal["factor"]).mean(), float)
+    factor = pd.Series(cal["factor"])
+    assert factor.between(0.25, 2.0).all() and (factor.round(3) != 1.0).mean() > 0.9
