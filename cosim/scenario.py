@@ -211,7 +211,7 @@ class BackgroundSettings:
 
     #: fitted with the per-edge limits below (docs/design.md "Calibration of background traffic");
     #: 10,000 with ``calibrated = false`` is the uncalibrated world of model versions up to 6
-    vehicles_per_hour: float = 3000.0
+    vehicles_per_hour: float = 1500.0
     #: the SUMO worlds on the default network: true, per-edge speed limits fitted to the observed
     #: speeds (sumo_net/shenzhen_calibration.csv); false, the build's class limits. No effect with
     #: ``net`` set.
@@ -305,7 +305,7 @@ class Scenario:
     def _drop_world_fields(self, d: dict) -> None:
         """The fields of worlds the run does not use, and ``world`` itself for sumo."""
         if self.background.calibrated or self.net or self.world is WorldKind.PAPER:
-            del d["background"]["calibrated"]  # the default world keeps its ids (version 7)
+            del d["background"]["calibrated"]  # at its default, or without effect
         if self.world is WorldKind.PAPER:  # simulates no background: its ids keep the volume
             d["background"]["vehicles_per_hour"] = 10000.0  # they were made with (version <= 6)
         if self.world is not WorldKind.PAPER:

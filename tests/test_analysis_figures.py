@@ -145,3 +145,57 @@ def test_all_figures_reports_what_it_could_not_draw(runs, world, tmp_path):
                                tmp_path / "missing.csv")
     assert isinstance(done["edge_speeds"], str) and "missing.csv" in done["edge_speeds"]
     assert all(not isinstance(v, str) for k, v in done.items() if k != "edge_speeds")
+
+
+def _drawn(monkeypatch):
+    """The figures the plotting functions save, kept for inspection."""
+    kept = []
+    real = figures._save
+
+    def keep(fig, out_dir, name):
+        kept.append(fig)
+        return real(fig, out_dir, name)
+
+    monkeypatch.setattr(figures, "_save", keep)
+    return kept
+
+
+def test_answer_rate_vs_fleet_draws_each_policys_seed_means_at_its_fleets(runs, tmp_path,
+                                                                          monkeypatch):
+    """One line per policy (fleet on x, the mean of its seeds' answer rates on y, computed here
+    from the summaries), axes labelled, the paper's points only for the paper's scenario."""
+    import json
+    from collections import defaultdict
+
+    kept = _drawn(monkeypatch)
+    figures.plot_answer_rate_vs_fleet(runs, tmp_path)
+    (ax,) = kept[0].axes
+    assert ax.get_xlabel() == "fleet size (taxis)" and ax.get_ylabel() == "answer rate (%)"
+    by_hand: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for run_dir in sorted(p.parent for p in runs.rglob("summary.json")):
+        s = json.loads((run_dir / "summary.json").read_text())
+        by_hand[s["policy"]][s["fleet"]].append(s["answer_rate_pct"])
+    lines = {ln.get_label().split(" ")[0]: ln for ln in ax.get_lines()
+             if not ln.get_label().startswith("_")}
+    assert set(lines) >= set(by_hand)
+    for policy, fleets in by_hand.items():
+        x, y = lines[policy].get_xdata(), lines[policy].get_ydata()
+        assert list(x) == sorted(fleets)
+        assert list(y) == pytest.approx([np.mean(fleets[f]) for f in sorted(fleets)])
+
+
+def test_occupancy_draws_the_three_counts_of_network_csv_per_run(runs, tmp_path, monkeypatch):
+    import pandas as pd
+
+    kept = _drawn(monkeypatch)
+    run_dirs = sorted(p.parent for p in runs.rglob("network.csv"))
+    figures.plot_occupancy(run_dirs[:2], tmp_path)
+    axes = [ax for ax in kept[0].axes if ax.get_visible()]
+    assert len(axes) == 2
+    for ax in axes:
+        labels = [ln.get_label() for ln in ax.get_lines()]
+        assert labels == ["empty", "1 aboard", "2 aboard"]
+    df = pd.read_csv(run_dirs[0] / "network.csv")
+    shown = {ln.get_label(): ln.get_ydata() for ln in axes[0].get_lines()}
+    assert list(shown["2 aboard"]) == list(df.taxis_two_aboard) or \
+        list(shown["2 aboard"]) == list(pd.read_csv(run_dirs[1] / "network.csv").taxis_two_aboard)
