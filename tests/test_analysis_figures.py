@@ -172,12 +172,12 @@ def test_answer_rate_vs_fleet_draws_each_policys_seed_means_at_its_fleets(runs, 
     (ax,) = kept[0].axes
     assert ax.get_xlabel() == "fleet size (taxis)" and ax.get_ylabel() == "answer rate (%)"
     by_hand: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for run_dir in sorted(p.parent for p in runs.rglob("summary.json")):
+    for run_dir in runs:
         s = json.loads((run_dir / "summary.json").read_text())
         by_hand[s["policy"]][s["fleet"]].append(s["answer_rate_pct"])
-    lines = {ln.get_label().split(" ")[0]: ln for ln in ax.get_lines()
-             if not ln.get_label().startswith("_")}
-    assert set(lines) >= set(by_hand)
+    # each policy's curve is an errorbar: its label and its data line
+    lines = {c.get_label().split(" ")[0]: c.lines[0] for c in ax.containers}
+    assert set(lines) == set(by_hand)
     for policy, fleets in by_hand.items():
         x, y = lines[policy].get_xdata(), lines[policy].get_ydata()
         assert list(x) == sorted(fleets)
@@ -185,17 +185,22 @@ def test_answer_rate_vs_fleet_draws_each_policys_seed_means_at_its_fleets(runs, 
 
 
 def test_occupancy_draws_the_three_counts_of_network_csv_per_run(runs, tmp_path, monkeypatch):
+    import json
+
     import pandas as pd
 
     kept = _drawn(monkeypatch)
-    run_dirs = sorted(p.parent for p in runs.rglob("network.csv"))
-    figures.plot_occupancy(run_dirs[:2], tmp_path)
+    run_dirs = runs[:2]  # proposed and shortest, seed 1: two panels in the policies' order
+    figures.plot_occupancy(run_dirs, tmp_path)
     axes = [ax for ax in kept[0].axes if ax.get_visible()]
     assert len(axes) == 2
     for ax in axes:
         labels = [ln.get_label() for ln in ax.get_lines()]
         assert labels == ["empty", "1 aboard", "2 aboard"]
-    df = pd.read_csv(run_dirs[0] / "network.csv")
-    shown = {ln.get_label(): ln.get_ydata() for ln in axes[0].get_lines()}
-    assert list(shown["2 aboard"]) == list(df.taxis_two_aboard) or \
-        list(shown["2 aboard"]) == list(pd.read_csv(run_dirs[1] / "network.csv").taxis_two_aboard)
+    for ax, run_dir in zip(axes, run_dirs, strict=True):
+        df = pd.read_csv(run_dir / "network.csv")
+        shown = {ln.get_label(): list(ln.get_ydata()) for ln in ax.get_lines()}
+        assert shown == {"empty": list(df.taxis_empty), "1 aboard": list(df.taxis_one_aboard),
+                         "2 aboard": list(df.taxis_two_aboard)}
+        assert ax.get_title().startswith(json.loads((run_dir / "summary.json").read_text())
+                                         ["policy"])

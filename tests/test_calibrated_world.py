@@ -106,9 +106,9 @@ def test_a_table_naming_a_link_the_network_lacks_is_refused(tiny_build, tmp_path
 @pytest.fixture
 def default_world(tiny_build, tmp_path, monkeypatch):
     """The default network and its calibration pointed at the tiny build."""
-    import cosim.run
+    import cosim.worlds
 
-    monkeypatch.setattr(cosim.run, "DEFAULT_NET", tiny_build / "shenzhen.net.xml.gz")
+    monkeypatch.setattr(cosim.worlds, "DEFAULT_NET", tiny_build / "shenzhen.net.xml.gz")
     monkeypatch.setattr(calibrated, "CALIBRATION_CSV", _tiny_table(tmp_path / "cal.csv"))
     monkeypatch.setattr(calibrated, "CALIBRATED_DIR", tmp_path / "shenzhen-calibrated")
     return tmp_path

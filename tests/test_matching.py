@@ -191,7 +191,8 @@ def test_the_match_order_names_its_runs_only_where_it_can_matter():
     def run_id(*sets):
         return load_scenario(None, list(sets)).run_id()
 
-    assert run_id("policy=proposed") == "shenzhen-proposed-s1-28ab137d6a"  # default ids kept
+    # the default id (model version 7: the calibrated background at 1,500 veh/h)
+    assert run_id("policy=proposed") == "shenzhen-proposed-s1-3e9a2bbf35"
     assert run_id("policy=proposed", "matching.order=empty-first") == run_id("policy=proposed")
     assert run_id("policy=proposed", "matching.order=pool-first") != run_id("policy=proposed")
     assert run_id("policy=noshare", "matching.order=pool-first") == run_id("policy=noshare")
