@@ -203,12 +203,23 @@ def brake_gap_m(speed_mps: np.ndarray, decel_mps2: float, step_s: float) -> np.n
     return step_s * (steps * v - reduction * steps * (steps + 1) / 2)
 
 
+#: SUMO's taxi device ends a taxi's service at ``device.taxi.end``, 8 h by default: the taxi
+#: then leaves the network ("taxi vanished" in a longer run)
+TAXI_SERVICE_END_DEFAULT_S = 28800.0
+
+
 def taxi_additional_xml(capacity: int, pickup_s: float, dropoff_s: float,
-                        params: tuple[str, ...] | list[str] = ()) -> str:
+                        params: tuple[str, ...] | list[str] = (),
+                        run_end_s: float = 0.0) -> str:
     """The taxi vehicle type: SUMO's taxi device, ``capacity`` seats, stop dwell times, and the
-    user's ``device.taxi.*`` parameters (``KEY=VALUE``, ``sumo.taxi_params``)."""
+    user's ``device.taxi.*`` parameters (``KEY=VALUE``, ``sumo.taxi_params``). A run that lasts
+    past SUMO's default end of taxi service (``run_end_s``, s) keeps its taxis in service to
+    its end (``device.taxi.end``); a shorter one writes the type as it always was."""
     from xml.sax.saxutils import quoteattr
 
+    keys = {p.partition("=")[0] for p in params}
+    if run_end_s >= TAXI_SERVICE_END_DEFAULT_S and "device.taxi.end" not in keys:
+        params = (*params, f"device.taxi.end={run_end_s + 3600.0:g}")
     more = "".join(f"        <param key={quoteattr(k)} value={quoteattr(v)}/>\n"
                    for k, _, v in (p.partition("=") for p in params))
     return f"""<additional>

@@ -106,7 +106,8 @@ def sumo_setup(scenario: Scenario, net_path: Path, demand, run_dir: Path) -> lis
 
     (run_dir / "taxi.add.xml").write_text(taxi_additional_xml(
         scenario.fleet.capacity, scenario.fleet.pickup_duration_s,
-        scenario.fleet.dropoff_duration_s, scenario.sumo.taxi_params))
+        scenario.fleet.dropoff_duration_s, scenario.sumo.taxi_params,
+        run_end_s=scenario.duration_s + scenario.demand.wind_down_s))
     dispatch = sumo_dispatch(scenario.policy) or "traci"
     extra = sumo_outputs.dispatch_options(scenario) + user_sumo_args(scenario.sumo, run_dir)
 

@@ -428,3 +428,26 @@ def test_a_request_from_a_point_to_itself_is_never_offered_to_a_taxi(grid_net, t
     if world != "paper":
         persons = [p.get("id") for p in ET.parse(replay).getroot().iter("person")]
         assert persons == ["A"]
+
+
+@pytest.mark.sumo
+def test_a_run_past_eight_hours_keeps_its_taxis_in_service(grid_net, tmp_path):
+    """SUMO's taxi device ends service at 8 h by default (the taxi then leaves the network):
+    a 9-h run on the grid keeps its taxi, serves a rider after 8 h and passes its checks;
+    a 3-h run's taxi type is written as it always was."""
+    from cosim.run import run
+    from cosim.world import taxi_additional_xml
+
+    assert "device.taxi.end" not in taxi_additional_xml(2, 0.0, 0.0, (), run_end_s=10800.0)
+    assert 'value="36000"' in taxi_additional_xml(2, 0.0, 0.0, (), run_end_s=32400.0)
+    sc = load_scenario(None, [f"net={grid_net}", "demand.synthetic_uniform=true",
+                              "demand.requests_per_hour=[4,4,4,4,4,4,4,4,4]", "fleet.size=1",
+                              "background.vehicles_per_hour=0", "duration_s=32400",
+                              "record_positions_s=0", "outputs.sumocfg=false",
+                              "outputs.tripinfo=false"])
+    result = run(sc, tmp_path)
+    assert result.status == "complete", result.summary.get("error")
+    with open(result.run_dir / "requests.csv", newline="") as f:
+        late = [r for r in csv.DictReader(f) if r["status"] == "completed"
+                and float(r["pickup_time_s"]) > 28800.0]
+    assert late
