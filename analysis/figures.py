@@ -210,7 +210,7 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
         ax.set_title(f"hour {h + 1} ({rate_txt})" if p is None else
                      f"hour {h + 1} ({rate_txt}): {p.request_id} planned at "
                      f"{_clock(run_clock_hour(run), p.time_s)}")
-        if val is None:
+        if val is None or norm is None:  # no positive λ_Att anywhere: no colour scale
             lc = LineCollection(seg_xy, colors="#bbbbbb", linewidths=0.6)
         else:
             lc = LineCollection(seg_xy, cmap="GnBu", norm=norm, linewidths=1.1)
