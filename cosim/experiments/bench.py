@@ -164,7 +164,7 @@ def scale_table(rows: list[dict]) -> str:
     request from the first point to the last."""
     def cell(row: dict, key: str, fmt: str) -> str:
         v = row.get(key)
-        if key == "requests_per_hour":
+        if key == "requests_per_hour" and v is not None:
             v = v[0]
         return "-" if v is None else format(v, fmt)
 
