@@ -18,6 +18,8 @@ from sumo_net.network import EDGES_CSV, Network, NetworkError, load_network
 
 def network_figures(net: Network) -> dict:
     """The figures ``check`` prints, as a JSON-ready dict."""
+    lon: np.ndarray | list[float]
+    lat: np.ndarray | list[float]
     lon, lat = (net.junction_lonlat[:, 0], net.junction_lonlat[:, 1]) if net.has_georef else ([], [])
     fig = {
         "source": net.source,

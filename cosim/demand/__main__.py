@@ -262,7 +262,7 @@ def _column_fields() -> list[dataclasses.Field]:
 def _requests(args) -> dict:
     net = _network(args)
     rng = np.random.default_rng(args.seed)
-    report = {}
+    report: dict = {}
     if args.replay:
         columns = TripColumns(location=args.location, time_unit=args.time_unit,
                               **{f.name: getattr(args, f.name + "_column")

@@ -61,7 +61,7 @@ def screen(study, n_trips: int = 60, hour: int = 1, empty_taxis: int = 40, seed:
             objective=p.objective, backend=p.backend, time_limit_s=p.time_limit_s))
 
     first = planner(*pairs[0])
-    trips = []
+    trips: list[tuple[int, int]] = []
     for r in demand.requests:
         if len(trips) == n_trips:
             break
