@@ -124,9 +124,11 @@ def _row(rows: Sequence[TableRow], policy: str, fleet: int | None = None) -> Tab
     return None
 
 
-def _paired(runs: Sequence[Run], a: tuple[str, int], b: tuple[str, int]) -> dict[str, MeanCI]:
-    """(policy, fleet) a minus b, seed by seed, over the seeds both have."""
-    def by_seed(policy: str, fleet: int) -> dict[int, Run]:
+def _paired(runs: Sequence[Run], a: tuple[str, int | None],
+            b: tuple[str, int | None]) -> dict[str, MeanCI]:
+    """(policy, fleet) a minus b, seed by seed, over the seeds both have (a fleet of None
+    matches no run: every metric's MeanCI then has n = 0)."""
+    def by_seed(policy: str, fleet: int | None) -> dict[int, Run]:
         return {r.seed: r for r in runs if r.policy == policy and r.fleet == fleet}
     ra, rb = by_seed(*a), by_seed(*b)
     seeds = sorted(set(ra) & set(rb))
@@ -198,13 +200,15 @@ def analyse(rungs: Sequence[Rung]) -> list[RungResult]:
         rows = tuple(build_table(rung.runs, by_variant=False)) if rung.runs else ()
         prop = _row(rows, "proposed")
         fleet = prop.fleet if prop else None
+        # fleet is None exactly when there is no proposed row
         vs_s = _paired(rung.runs, ("proposed", fleet), ("shortest", fleet)) if prop else {}
         vs_n = _paired(rung.runs, ("proposed", fleet), ("noshare", fleet)) if prop else {}
         aware = _row(rows, "proposed-aware", fleet)
         vs_a = _paired(rung.runs, ("proposed-aware", fleet), ("shortest", fleet)) if aware else {}
-        match, pct, note = _fleet_match(rung.runs, fleet) if prop else (None, None, "")
+        match, pct, note = _fleet_match(rung.runs, fleet) if fleet is not None \
+            else (None, None, "")
         sign = _sign(vs_s.get("answer_rate_pct"))
-        one = _one_run_share(rung.runs, fleet) if prop else None
+        one = _one_run_share(rung.runs, fleet) if fleet is not None else None
         out.append(RungResult(rung, rows, vs_s, vs_n, vs_a, match, pct, note, sign, "", one))
     return [dataclasses.replace(r, sign_change=c)
             for r, c in zip(out, sign_changes([r.sign for r in out]), strict=True)]
@@ -321,8 +325,8 @@ def write_csvs(results: Sequence[RungResult], out: Path) -> list[Path]:
             vals = []
             for d in (r.vs_shortest, r.vs_noshare, r.aware_vs_shortest):
                 for k in PAIRED_KEYS:
-                    v = d.get(k)
-                    vals += [_num(v.mean), _num(v.half_width)] if v else ["", ""]
+                    pair = d.get(k)
+                    vals += [_num(pair.mean), _num(pair.half_width)] if pair else ["", ""]
             n = r.vs_shortest.get("answer_rate_pct")
             w.writerow([i, r.rung.label, n.n if n else 0, r.rung.missing, *vals,
                         _num(r.noshare_match_fleet), _num(r.noshare_match_pct), r.match_note,

@@ -18,6 +18,7 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -25,7 +26,7 @@ import pandas as pd
 from analysis.network import OBSERVED_CSV, load_network, shortest_walk
 from cosim.schema import RunStatus
 
-SCENARIO = {
+SCENARIO: dict[str, Any] = {
     "name": "fake", "net": "", "duration_s": 7200.0, "step_length_s": 1.0, "seed": 1,
     "policy": "proposed", "record_interval_s": 60.0, "record_positions_s": 30.0,
     "demand": {"requests_per_hour": [400.0, 800.0, 400.0], "start_hour": 5.0,
@@ -257,11 +258,11 @@ def _positions(rng, net, duration_s: float, fleet: int, network_csv: str,
                        "taxi": np.tile([f"taxi{k}" for k in range(fleet)], len(times)),
                        "x_m": p[:, 0].round(2), "y_m": p[:, 1].round(2), "edge": net.edge_ids[e]})
     aboard = np.zeros((len(times), fleet), dtype=int)
-    for f, (one, two) in enumerate(zip(at.taxis_one_aboard.astype(int),
-                                       at.taxis_two_aboard.astype(int), strict=True)):
-        order = (np.arange(fleet) + f) % fleet
-        aboard[f, order[:two]] = 2
-        aboard[f, order[two:two + one]] = 1
+    for frame, (one, two) in enumerate(zip(at.taxis_one_aboard.astype(int),
+                                           at.taxis_two_aboard.astype(int), strict=True)):
+        order = (np.arange(fleet) + frame) % fleet
+        aboard[frame, order[:two]] = 2
+        aboard[frame, order[two:two + one]] = 1
     df["aboard"] = aboard.ravel()
     df["state"] = np.array(["empty", "occupied", "occupied"])[df.aboard]
     return df.to_csv(index=False)

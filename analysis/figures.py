@@ -15,6 +15,7 @@ import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -70,7 +71,8 @@ def _print_style(func):
     return wrapper
 
 
-def _figure(width_in: float, height_in: float, layout: str | None = "constrained") -> Figure:
+def _figure(width_in: float, height_in: float,
+            layout: Literal["constrained", "compressed", "tight"] | None = "constrained") -> Figure:
     return Figure(figsize=(width_in, height_in), layout=layout)
 
 
@@ -192,7 +194,7 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
                         net.junction_xy[net.edge_to[first]]], axis=1) / 1000.0
               if shapes is None else
               [np.asarray(shapes[int(e)], dtype=float).reshape(-1, 2) / 1000.0 for e in first])
-    values = []
+    values: list[np.ndarray | None] = []
     for h, p in zip(hours, picks, strict=True):
         if p is None or od is None:
             values.append(None)
@@ -210,10 +212,12 @@ def plot_route_map(runs: RunsLike, out_dir: str | Path, network_dir: str | Path 
         ax.set_title(f"hour {h + 1} ({rate_txt})" if p is None else
                      f"hour {h + 1} ({rate_txt}): {p.request_id} planned at "
                      f"{_clock(run_clock_hour(run), p.time_s)}")
+        # LineCollection's stub wants a Sequence of lines, which seg_xy as one (lines, points, 2)
+        # array is not to the type checker; matplotlib iterates it line by line all the same
         if val is None or norm is None:  # no positive λ_Att anywhere: no colour scale
-            lc = LineCollection(seg_xy, colors="#bbbbbb", linewidths=0.6)
+            lc = LineCollection(seg_xy, colors="#bbbbbb", linewidths=0.6)  # type: ignore[arg-type]
         else:
-            lc = LineCollection(seg_xy, cmap="GnBu", norm=norm, linewidths=1.1)
+            lc = LineCollection(seg_xy, cmap="GnBu", norm=norm, linewidths=1.1)  # type: ignore[arg-type]
             lc.set_array(np.clip(val, norm.vmin, None))
             mappable = lc
         ax.add_collection(lc)
@@ -516,7 +520,9 @@ def plot_plan_times(runs: RunsLike, out_dir: str | Path, name: str = "plan_times
             continue
         color, _, ls = _style(policy)
         p50, p95 = np.percentile(v, [50, 95])
-        ax.hist(v, bins=bins, histtype="step", color=color, ls=ls, lw=2,
+        # bins: matplotlib's stub says Sequence[float], which an ndarray of edges is not to the
+        # type checker; hist documents and accepts any sequence (it hands bins to np.histogram)
+        ax.hist(v, bins=bins, histtype="step", color=color, ls=ls, lw=2,  # type: ignore[arg-type]
                 label=f"{policy}{'' if policy == 'proposed' else ' (shortest-path query)'}: "
                       f"{len(v)} plans, p50 {p50:.1f} ms, p95 {p95:.1f} ms, "
                       f"max {v.max():.0f} ms")

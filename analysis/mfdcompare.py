@@ -137,7 +137,7 @@ def mode_groups(runs: Sequence[Run]) -> list[tuple[list[Run], list[Run]]]:
     groups: dict[str, list[Run]] = {}
     for r in runs:
         groups.setdefault(scenario_key(r, ("travel_time.mode", "seed", *MFD_FIELDS)), []).append(r)
-    out = []
+    out: list[tuple[list[Run], list[Run]]] = []
     for members in groups.values():
         meas = [r for r in members if r.mode == "measured"]
         by_params: dict[tuple, list[Run]] = {}

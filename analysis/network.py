@@ -10,6 +10,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -18,6 +19,9 @@ from scipy.sparse.csgraph import dijkstra
 
 from analysis.runs import PROJECT_ROOT, MissingInputError, RunError
 from sumo_net.network import Network, NetworkError
+
+if TYPE_CHECKING:  # imported where used: the planner is needed only for λ_Att
+    from planner.probability import MatchProbabilityModel
 
 log = logging.getLogger(__name__)
 
@@ -235,4 +239,4 @@ def attraction_per_s(net: Network, od: OdShare, rate_per_s: float, origin: int,
     return model.attraction(origin, dest, rates, np.arange(n))
 
 
-_MODELS: dict[int, object] = {}
+_MODELS: dict[int, MatchProbabilityModel] = {}

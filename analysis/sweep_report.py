@@ -196,7 +196,7 @@ def tune_report(result: StudyResult, metric: str = "answer_rate_pct") -> str:
                     and r["values"]["planner.eta"] == e]
             done = [r for r in recs if r["status"] == RunStatus.COMPLETE]
             ci = mean_ci([values[r["run_id"]] for r in done])
-            vals = [values[r["run_id"]] for r in done if values[r["run_id"]] is not None]
+            vals = [x for x in (values[r["run_id"]] for r in done) if x is not None]
             rows.append({"zeta": z, "eta": e, "runs": len(recs), "complete": ci.n,
                          metric: ci.mean, "ci95": ci.half_width, "std": ci.sd,
                          "min": min(vals) if vals else math.nan,
@@ -207,7 +207,7 @@ def tune_report(result: StudyResult, metric: str = "answer_rate_pct") -> str:
     best = ranked[0] if ranked else None
     paper = next((r for r in rows if r["zeta"] == 1.0 and r["eta"] == 0.001), None)
     doc = {"metric": metric, "best": best, "runner_up": ranked[1] if len(ranked) > 1 else None,
-           "best_separated": (len(ranked) > 1 and math.isfinite(best["ci95"])
+           "best_separated": (best is not None and len(ranked) > 1 and math.isfinite(best["ci95"])
                               and best[metric] - best["ci95"] > ranked[1][metric]),
            "paper_default": paper, "grid": rows}
     (result.out / "tune_best.json").write_text(

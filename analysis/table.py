@@ -105,8 +105,8 @@ class MeanCI:
         return f"{self.mean:{fmt}} ± {self.half_width:{fmt}}"
 
 
-def mean_ci(values: Sequence[float], level: float = 0.95) -> MeanCI:
-    """Mean and Student-t confidence interval of the finite ``values``."""
+def mean_ci(values: Sequence[float | None], level: float = 0.95) -> MeanCI:
+    """Mean and Student-t confidence interval of the finite ``values`` (None: skipped)."""
     x = np.asarray([v for v in values if v is not None], dtype=float)
     x = x[np.isfinite(x)]
     n = len(x)
