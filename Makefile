@@ -80,7 +80,7 @@ notebooks: $(NB_STAMP) $(NET) $(DEMAND)
 
 # ruff on everything; mypy on every package, strict on the policy protocol ([tool.mypy]).
 lint: $(STAMP)
-	$(PY) -m ruff check sumo_net cosim planner analysis tests
+	$(PY) -m ruff check sumo_net cosim planner analysis tests examples
 	$(PY) -m mypy
 
 # Build products and caches only: runs/ holds results (hours of simulation) and is never deleted
