@@ -13,7 +13,7 @@ from cosim.world import World
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class AddPassenger:
     """A request becomes a person with a taxi ride (edge ids, positions in m)."""
 

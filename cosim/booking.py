@@ -72,7 +72,8 @@ def issue_request(trip: Trip, pickup_fraction: float, dropoff_fraction: float,
         return None
     trip.status = TripStatus.WAITING
     ids = graph.net.edge_ids
-    return AddPassenger(r.id, str(ids[o]), trip.depart_pos_m, str(ids[d]), trip.arrival_pos_m)
+    return AddPassenger(person=r.id, from_edge=str(ids[o]), from_pos_m=trip.depart_pos_m,
+                        to_edge=str(ids[d]), to_pos_m=trip.arrival_pos_m)
 
 
 def board(taxi: TaxiState, trip: Trip, t: int, trips: list[Trip], now: float,

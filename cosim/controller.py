@@ -246,7 +246,7 @@ class Controller:
                 if d.stage is not None:
                     trip.partial = d.stage
                 elif trip.partial is None:
-                    trip.partial = PartialStage(0, 0, 0, float("nan"))
+                    trip.partial = PartialStage(taxis=0, failed_a=0, failed_b=0, best_a_slack_m=np.nan)
             elif isinstance(d, Pool):
                 gone.add(d.trip)
                 actions += book_pool(d, self.taxis[d.taxi], self.trips, now, snap, self.graph,
@@ -262,8 +262,10 @@ class Controller:
             return w
         trip = self.trips[t]
         r = trip.request
-        w = Waiting(t, r.time_s, bool(trip.reservation), r.shares, r.origin_edge,
-                    trip.depart_pos_m, r.destination_edge, trip.arrival_pos_m, trip.direct_m)
+        w = Waiting(trip=t, request_time_s=r.time_s, booked=bool(trip.reservation),
+                    shares=r.shares, origin_edge=r.origin_edge, pickup_pos_m=trip.depart_pos_m,
+                    destination_edge=r.destination_edge, dropoff_pos_m=trip.arrival_pos_m,
+                    direct_m=trip.direct_m)
         if w.booked:  # nothing of a booked request in the pool changes any more
             self._booked_waiting[t] = w
         return w

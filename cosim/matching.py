@@ -24,7 +24,7 @@ import numpy as np
 from cosim.kinds import DetourRule
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Waiting:
     """A request in the pool, as matching sees it (edges are indices, positions in m)."""
 
@@ -39,7 +39,7 @@ class Waiting:
     direct_m: float
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Rider:
     """Rider A aboard a partially occupied taxi."""
 
@@ -49,7 +49,7 @@ class Rider:
     direct_m: float
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Fleet:
     """Every taxi's edge, position and braking gap, which are empty (free and in the network)
     and which carry one sharing rider and can take a second (with that rider), in taxi order."""
@@ -61,7 +61,7 @@ class Fleet:
     partial: dict[int, Rider]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MatchParams:
     now_s: float
     max_wait_s: float  #: T_w
@@ -94,7 +94,7 @@ class Routes(Protocol):
         ...
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PartialStage:
     """A request at the partial-taxi stage (no empty taxi within T_w): the partial taxis that
     could take it, how many of them fail rider A's α check and how many B's, and the largest
@@ -131,7 +131,7 @@ class PartialChecked:
     stage: PartialStage | None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Pool:
     """A partial taxi takes the request as its second rider: ``a_first`` drops rider A first;
     both predicted whole rides and A's bound under the detour rule (m)."""
@@ -271,8 +271,8 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
         check = PoolingCheck(*(a[row][cols] for a in checks))
         etas = routes.etas(w, *at_partial)
         decisions.append(PartialChecked(w.trip, PartialStage(
-            len(partial), int((~check.ok_a).sum()), int((~check.ok_b).sum()),
-            float(check.slack_a.max()))))
+            taxis=len(partial), failed_a=int((~check.ok_a).sum()),
+            failed_b=int((~check.ok_b).sum()), best_a_slack_m=float(check.slack_a.max()))))
         by_eta = np.argsort(etas)
         if params.partial_within_wait:
             by_eta = by_eta[etas[by_eta] * params.eta_factor <= params.max_wait_s]
@@ -284,9 +284,9 @@ def match(pool: Sequence[Waiting], fleet: Fleet, routes: Routes,
         i = int(feasible[0])
         if etas[i] * params.eta_factor > max_eta_s:
             return False
-        decisions.append(Pool(w.trip, partial.pop(i), float(etas[i]), bool(check.order_a[i]),
-                              float(check.ride_a[i]), float(check.ride_b[i]),
-                              float(check.bound_a[i])))
+        decisions.append(Pool(trip=w.trip, taxi=partial.pop(i), eta_s=float(etas[i]),
+                              a_first=bool(check.order_a[i]), ride_a_m=float(check.ride_a[i]),
+                              ride_b_m=float(check.ride_b[i]), bound_a_m=float(check.bound_a[i])))
         columns.pop(i)
         at_partial = _without(at_partial, i)
         return True

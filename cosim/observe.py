@@ -99,9 +99,12 @@ class StepSnapshot:
                 if in_network[k]:
                     empty.append(k)
             elif tx.is_partial and (a := trips[tx.aboard[0]]).request.shares:
-                partial[k] = Rider(a.request.destination_edge, a.arrival_pos_m,
-                                   snap.odometer_m[k] - a.odometer_pickup_m, a.direct_m)
-        return Fleet(edges, pos, snap.brake_gap_m, tuple(empty), partial)
+                partial[k] = Rider(destination_edge=a.request.destination_edge,
+                                   dropoff_pos_m=a.arrival_pos_m,
+                                   ridden_m=snap.odometer_m[k] - a.odometer_pickup_m,
+                                   direct_m=a.direct_m)
+        return Fleet(edge=edges, pos_m=pos, brake_gap_m=snap.brake_gap_m, empty=tuple(empty),
+                     partial=partial)
 
     def planner_fleet(self, k_self: int, taxis: list[TaxiState], trips: list[Trip],
                       eta_factor: float, planned: dict[int, list[int]],

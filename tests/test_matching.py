@@ -47,18 +47,20 @@ def at(x: float) -> tuple[int, float]:
 def request(trip: int, pickup_x: float, dropoff_x: float, time_s: float = 0.0,
             shares: bool = True, booked: bool = True) -> Waiting:
     (o, po), (d, pd) = at(pickup_x), at(dropoff_x)
-    return Waiting(trip, time_s, booked, shares, o, po, d, pd, abs(dropoff_x - pickup_x))
+    return Waiting(trip=trip, request_time_s=time_s, booked=booked, shares=shares, origin_edge=o,
+                   pickup_pos_m=po, destination_edge=d, dropoff_pos_m=pd,
+                   direct_m=abs(dropoff_x - pickup_x))
 
 
 def fleet(xs: list[float], empty: list[int], partial: dict[int, Rider] | None = None) -> Fleet:
     places = [at(x) for x in xs]
-    return Fleet(np.array([e for e, _ in places]), np.array([p for _, p in places]),
-                 np.zeros(len(xs)), tuple(empty), partial or {})
+    return Fleet(edge=np.array([e for e, _ in places]), pos_m=np.array([p for _, p in places]),
+                 brake_gap_m=np.zeros(len(xs)), empty=tuple(empty), partial=partial or {})
 
 
 def rider(dropoff_x: float, direct_m: float, ridden_m: float = 0.0) -> Rider:
     e, p = at(dropoff_x)
-    return Rider(e, p, ridden_m, direct_m)
+    return Rider(destination_edge=e, dropoff_pos_m=p, ridden_m=ridden_m, direct_m=direct_m)
 
 
 def params(**kw) -> MatchParams:
@@ -107,9 +109,11 @@ def test_pooling_takes_the_shorter_drop_off_order_within_alpha():
     f = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0)})
     # B from 100 to 500: B first (100 + 400 + 500 = 1000 m for A) beats A first (1400 m)
     [checked, pooled] = match([request(1, 100.0, 500.0)], f, Street(), params())
-    assert checked == PartialChecked(1, PartialStage(1, 0, 0, pytest.approx(200.0)))
-    assert pooled == Pool(1, 0, pytest.approx(10.0), False, pytest.approx(1000.0),
-                          pytest.approx(400.0), pytest.approx(1200.0))
+    assert checked == PartialChecked(1, PartialStage(taxis=1, failed_a=0, failed_b=0,
+                                                     best_a_slack_m=pytest.approx(200.0)))
+    assert pooled == Pool(trip=1, taxi=0, eta_s=pytest.approx(10.0), a_first=False,
+                          ride_a_m=pytest.approx(1000.0), ride_b_m=pytest.approx(400.0),
+                          bound_a_m=pytest.approx(1200.0))
     # B from 100 to 1500: A first (A rides 1000 m, B 1400 m ≤ 1.2 · 1400)
     [_, pooled] = match([request(1, 100.0, 1500.0)], f, Street(), params())
     assert (pooled.a_first, pooled.ride_a_m, pooled.ride_b_m) == (True, 1000.0, 1400.0)
@@ -119,12 +123,14 @@ def test_pooling_refused_when_a_rider_would_exceed_alpha():
     f = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0)})
     # B from 100 back to -400: the shorter order (B first) makes A ride 100 + 500 + 1400 = 2000 m
     got = match([request(1, 100.0, -400.0)], f, Street(), params())
-    assert got == [PartialChecked(1, PartialStage(1, 1, 0, pytest.approx(-800.0)))]
+    assert got == [PartialChecked(1, PartialStage(taxis=1, failed_a=1, failed_b=0,
+                                                  best_a_slack_m=pytest.approx(-800.0)))]
     # A bound for x = 50: dropping A first is shorter (50 + 950 m after B's pickup vs 900 + 950),
     # and B from 100 to 1000 then rides 1000 m > 1.1 · 900 m
     f = fleet([0.0], empty=[], partial={0: rider(50.0, 1000.0)})
     got = match([request(1, 100.0, 1000.0)], f, Street(), params(alpha=1.1))
-    assert got == [PartialChecked(1, PartialStage(1, 0, 1, pytest.approx(1100.0 - 150.0)))]
+    assert got == [PartialChecked(1, PartialStage(taxis=1, failed_a=0, failed_b=1,
+                                                  best_a_slack_m=pytest.approx(1100.0 - 150.0)))]
     assert isinstance(match([request(1, 100.0, 1000.0)], f, Street(), params(alpha=1.12))[-1],
                       Pool)
 
@@ -136,8 +142,9 @@ def test_the_remaining_rule_bounds_a_from_where_the_taxi_is():
     b = request(1, 100.0, 500.0)
     assert not any(isinstance(d, Pool) for d in match([b], f, Street(), params()))
     pooled = match([b], f, Street(), params(detour_rule=DetourRule.REMAINING))[-1]
-    assert pooled == Pool(1, 0, pytest.approx(10.0), False, pytest.approx(1500.0),
-                          pytest.approx(400.0), pytest.approx(1700.0))
+    assert pooled == Pool(trip=1, taxi=0, eta_s=pytest.approx(10.0), a_first=False,
+                          ride_a_m=pytest.approx(1500.0), ride_b_m=pytest.approx(400.0),
+                          bound_a_m=pytest.approx(1700.0))
 
 
 def test_the_nearest_feasible_partial_taxi_and_each_taxi_once():
@@ -150,7 +157,8 @@ def test_the_nearest_feasible_partial_taxi_and_each_taxi_once():
     assert [(d.trip, d.taxi) for d in pools] == [(1, 1)]
     # the second request (100 -> 600) sees taxi 0 alone (taxi 1 is taken): B first is shorter and
     # A rides 50 + 500 + 2600 = 3150 m, 510 m over 1.2 · 2200
-    assert got[-1] == PartialChecked(2, PartialStage(1, 1, 0, pytest.approx(-510.0)))
+    assert got[-1] == PartialChecked(2, PartialStage(taxis=1, failed_a=1, failed_b=0,
+                                                     best_a_slack_m=pytest.approx(-510.0)))
 
 
 def test_noshare_and_non_sharing_requests_never_pool():
@@ -167,7 +175,8 @@ def test_pool_first_tries_the_partial_taxis_within_max_wait_before_the_empty_one
     b = request(1, 100.0, 500.0)  # feasible for taxi 0 (B first: A rides 1000 m), 10 s away
     assert match([b], f, Street(), params()) == [AssignEmpty(1, 1, pytest.approx(0.0))]
     [checked, pooled] = match([b], f, Street(), params(pool_first=True))
-    assert checked == PartialChecked(1, PartialStage(1, 0, 0, pytest.approx(200.0)))
+    assert checked == PartialChecked(1, PartialStage(taxis=1, failed_a=0, failed_b=0,
+                                                     best_a_slack_m=pytest.approx(200.0)))
     assert (pooled.trip, pooled.taxi, pooled.eta_s) == (1, 0, pytest.approx(10.0))
     # the partial taxi 10 s away is beyond T_w = 9 s: the empty taxi takes the request
     got = match([b], f, Street(), params(pool_first=True, max_wait_s=9.0))
@@ -177,7 +186,8 @@ def test_pool_first_tries_the_partial_taxis_within_max_wait_before_the_empty_one
     assert isinstance(match([far], f, Street(), params(pool_first=True))[-1], AssignEmpty)
     alone = fleet([0.0], empty=[], partial={0: rider(1000.0, 1000.0)})
     got = match([far], alone, Street(), params(pool_first=True))
-    assert got == [PartialChecked(1, PartialStage(1, 1, 0, pytest.approx(-800.0)))]
+    assert got == [PartialChecked(1, PartialStage(taxis=1, failed_a=1, failed_b=0,
+                                                  best_a_slack_m=pytest.approx(-800.0)))]
     # requests that do not share, and noshare, never see the partial stage first
     assert match([request(1, 100.0, 500.0, shares=False)], f, Street(),
                  params(pool_first=True)) == [AssignEmpty(1, 1, pytest.approx(0.0))]
@@ -230,8 +240,9 @@ def test_the_papers_literal_reading_checks_only_the_nearest_partial_taxi_within_
               partial={0: rider(4950.0, 100.0), 1: rider(9000.0, 4000.0)})
     b = request(1, 5000.0, 8000.0)
     ours = match([b], f, Street(), params(max_wait_s=30.0))
-    assert ours[-1] == Pool(1, 1, pytest.approx(40.0), False, pytest.approx(4400.0),
-                            pytest.approx(3000.0), pytest.approx(4800.0))
+    assert ours[-1] == Pool(trip=1, taxi=1, eta_s=pytest.approx(40.0), a_first=False,
+                            ride_a_m=pytest.approx(4400.0), ride_b_m=pytest.approx(3000.0),
+                            bound_a_m=pytest.approx(4800.0))
     for literal in (dict(partial_nearest_only=True), dict(partial_within_wait=True)):
         got = match([b], f, Street(), params(max_wait_s=30.0, **literal))
         assert not any(isinstance(d, Pool) for d in got), literal
