@@ -201,3 +201,77 @@ def test_the_schema_names_columns_the_records_write():
     for table in (schema.COLUMNS, schema.NUMERIC_COLUMNS):
         assert {f: sorted(set(c) - set(written[f])) for f, c in table.items()} == \
             {f: [] for f in table}
+
+
+#: the modules whose value objects follow "more than three fields: built with keywords"
+KW_ONLY_MODULES = ("matching.py", "planning.py", "actions.py")
+
+
+def positional_dataclasses(source: str) -> list[str]:
+    """The ``@dataclass`` classes of ``source`` with more than three fields (annotated names,
+    ClassVar and the KW_ONLY marker left out) whose decorator does not say ``kw_only=True``."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, ast.ClassDef):
+            continue
+        for dec in node.decorator_list:
+            func = dec.func if isinstance(dec, ast.Call) else dec
+            name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+            if name != "dataclass":
+                continue
+            fields = [s for s in node.body if isinstance(s, ast.AnnAssign)
+                      and isinstance(s.target, ast.Name)
+                      and not any(marker in ast.unparse(s.annotation)
+                                  for marker in ("ClassVar", "KW_ONLY"))]
+            kw_only = isinstance(dec, ast.Call) and any(
+                k.arg == "kw_only" and isinstance(k.value, ast.Constant) and k.value.value is True
+                for k in dec.keywords)
+            if len(fields) > 3 and not kw_only:
+                found.append(node.name)
+    return found
+
+
+def test_the_dataclass_walk_sees_positional_value_objects():
+    source = '''
+from dataclasses import dataclass
+import dataclasses
+from typing import ClassVar
+
+@dataclass(frozen=True)
+class Four:
+    a: int
+    b: int
+    c: int
+    d: int
+
+@dataclasses.dataclass
+class FourBare:
+    a: int
+    b: int
+    c: int
+    d: int = 0
+
+@dataclass(frozen=True, kw_only=True)
+class Keywords:
+    a: int
+    b: int
+    c: int
+    d: int
+
+@dataclass(frozen=True)
+class Three:
+    a: int
+    b: int
+    c: int
+    LIMIT: ClassVar[int] = 3
+'''
+    assert positional_dataclasses(source) == ["Four", "FourBare"]
+
+
+def test_value_objects_with_more_than_three_fields_are_built_with_keywords():
+    """Every dataclass of more than three fields in the step's value-object modules is
+    ``kw_only=True``: its constructor calls name each field."""
+    files = {p.name: p for p in sorted((ROOT / "cosim").glob("*.py"))}
+    assert set(KW_ONLY_MODULES) <= set(files)
+    bad = {name: positional_dataclasses(files[name].read_text()) for name in KW_ONLY_MODULES}
+    assert {name: classes for name, classes in bad.items() if classes} == {}
