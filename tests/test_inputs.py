@@ -54,11 +54,15 @@ def test_editing_the_person_file_changes_the_run_id(tmp_path):
 
 
 def test_default_ids_and_outputs_stay_as_they_were():
-    """No input file named: the id is the one published studies hold, and no [sumo] section
-    enters scenario.toml or summary.json."""
+    """No input file named: the id depends on the scenario alone (model version 7's calibrated
+    default, 1,500 veh/h of background), and no [sumo] section enters scenario.toml or
+    summary.json; the uncalibrated world is a run of its own (background.calibrated=false in
+    its id), apart from the version-6 runs the sweep redoes."""
     s = load_scenario(None)
-    assert s.run_id() == "shenzhen-proposed-s1-28ab137d6a"
-    assert load_scenario(None, ["policy=shortest"]).run_id() == "shenzhen-shortest-s1-a5cc88c15c"
+    assert s.run_id() == "shenzhen-proposed-s1-3e9a2bbf35"
+    assert load_scenario(None, ["policy=shortest"]).run_id() == "shenzhen-shortest-s1-1653445a2f"
+    old = ["background.calibrated=false", "background.vehicles_per_hour=10000"]
+    assert load_scenario(None, old).run_id() == "shenzhen-proposed-s1-ec6786103d"
     assert input_digests(s) == {}
     from cosim.scenario import scenario_to_dict, scenario_to_toml
 
