@@ -165,7 +165,7 @@ def _fmt(v) -> str:
 
 
 def to_csv(rows: Sequence[dict], columns: Sequence[str] | None = None) -> str:
-    cols = list(columns or (rows[0].keys() if rows else ()))
+    cols = list(columns or dict.fromkeys(k for r in rows for k in r))
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
     w.writerow(cols)
@@ -187,6 +187,44 @@ def format_text(rows: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+def _pm(row: dict, key: str, fmt: str, signed: bool = False) -> str:
+    v, h = row.get(key, math.nan), row.get(key + "_ci", math.nan)
+    if not isinstance(v, float) or not math.isfinite(v):
+        return "–"
+    text = f"{v:+{fmt}}" if signed else f"{v:{fmt}}"
+    return text + (f" ± {h:{fmt}}" if isinstance(h, float) and math.isfinite(h) else "")
+
+
+def format_markdown(capture_rows: Sequence[dict], metric_rows: Sequence[dict]) -> str:
+    """Two markdown tables: the policies' figures (mean ± 95 % over seeds; differences with
+    the reference paired by seed) and the shares of the headroom (served_pct)."""
+    lines = ["| seeds | scenario | policy | served % | Δ served pts | Δ answer rate pts | wait s "
+             "| shared orders | shared km | empty km | veh-km / served | routes ≠ shortest % "
+             "| route / shortest | plan CPU p50 / p95 ms |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- "
+             "| --- |"]
+    for r in metric_rows:
+        lines.append(" | ".join([
+            f"| {r['seed_use']} ({r['seeds']})", r["scenario"], r["policy"],
+            _pm(r, "served_pct", ".2f"), _pm(r, "diff_served_pct", ".2f", True),
+            _pm(r, "diff_answer_rate_pct", ".2f", True), _pm(r, "avg_wait_s", ".1f"),
+            _pm(r, "shared_orders", ".0f"), _pm(r, "shared_km", ".0f"), _pm(r, "empty_km", ".0f"),
+            _pm(r, "vehicle_km_per_served", ".3f"), _pm(r, "route_differs_pct", ".1f"),
+            _pm(r, "route_ratio_mean", ".4f"),
+            f"{r.get('plan_cpu_ms_p50', math.nan):.2f} / {r.get('plan_cpu_ms_p95', math.nan):.2f}"
+        ]) + " |")
+    lines += ["", "| seeds | scenario | policy | headroom | Δ served pts [95 %] | headroom pts "
+              "| share [95 %] |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in capture_rows:
+        if r["metric"] != "served_pct":
+            continue
+        lines.append(f"| {r['seed_use']} ({r['seeds']}) | {r['scenario']} | {r['policy']} | "
+                     f"{r['headroom_kind']} | {r['diff_points']:+.2f} [{r['ci_low']:+.2f}, "
+                     f"{r['ci_high']:+.2f}] | {r['headroom_points']:.2f} | {r['share']:+.2f} "
+                     f"[{r['share_low']:+.2f}, {r['share_high']:+.2f}] |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m analysis.capture", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -198,6 +236,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--reference", default="shortest")
     ap.add_argument("--csv", help="write the capture rows here")
     ap.add_argument("--metrics", help="write the per-policy metrics here")
+    ap.add_argument("--markdown", help="write both as markdown tables here")
     args = ap.parse_args(argv)
     sets = [(use, paths) for use, paths in ((args.seed_use, args.paths),
                                             ("tuning", args.tuning),
@@ -221,6 +260,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         Path(args.csv).write_text(to_csv(rows, CSV_COLUMNS), encoding="utf-8")
     if args.metrics:
         Path(args.metrics).write_text(to_csv(metrics), encoding="utf-8")
+    if args.markdown:
+        Path(args.markdown).write_text(format_markdown(rows, metrics), encoding="utf-8")
     print(format_text(rows))
     return 0
 
