@@ -370,11 +370,12 @@ class Scenario:
         if "planner" in d:
             self._drop_default_match_model(d["planner"])
         self._drop_world_fields(d)
-        if not isinstance(self.policy, Policy):  # a user's policy: its file's contents too
+        if not isinstance(self.policy, Policy):  # a user's policy: its class and file contents
             from cosim.policy import label, source_digest
 
-            d["policy_source_sha256"] = source_digest(self.policy)
             name = label(self.policy)
+            d["policy"] = name  # not its path: the same file elsewhere is the same run
+            d["policy_source_sha256"] = source_digest(self.policy)
         else:
             name = str(self.policy)
         blob = json.dumps(d, sort_keys=True).encode()

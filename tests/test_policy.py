@@ -155,3 +155,12 @@ def test_a_route_over_the_riders_budget_is_replaced_by_the_shortest(tmp_path):
     over = [p for p in plans if p["status"] == "over_budget"]
     assert len(over) > 0.9 * len(plans) > 0
     assert all(float(p["planned_ride_m"]) <= float(p["ride_budget_m"]) + 1e-6 for p in plans)
+
+
+def test_a_user_policys_run_id_is_its_class_and_contents_not_its_path(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    for d in (a, b):
+        (d / "mine.py").write_text(SHORTEST_AGAIN.read_text())
+    ids = {load_scenario(None, [f"policy={d / 'mine.py'}:ShortestAgain"]).run_id() for d in (a, b)}
+    assert len(ids) == 1

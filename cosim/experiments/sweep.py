@@ -319,9 +319,14 @@ def _check_type(where: str, key: str, value, current) -> None:
 
 
 def _absolute(key: str, value, base: Path):
-    """A relative path value of a PATH_KEYS field, made absolute against the study's folder."""
+    """A relative path value of a PATH_KEYS field, or of a user policy's file
+    (``policy = "path/to/file.py:Name"``), made absolute against the study's folder."""
     if key in PATH_KEYS and isinstance(value, str) and value and not Path(value).is_absolute():
         return str((base / value).resolve())
+    if key == "policy" and isinstance(value, str) and ".py:" in value:
+        where, _, name = value.rpartition(":")
+        if not Path(where).is_absolute():
+            return f"{(base / where).resolve()}:{name}"
     return value
 
 
