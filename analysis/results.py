@@ -358,6 +358,17 @@ def _render_routes(rows: list[dict]) -> list[str]:
     return _markdown(head, body)
 
 
+def _render_headroom(rows: list[dict]) -> list[str]:
+    head = ["policy", "fleet", "seeds", "first-order bound", "displacing nothing",
+            "with freed empty taxis"]
+    body = [[r["policy"] + (f" [{r['variant']}]" if r["variant"] else ""), r["fleet"],
+             str(len(r["seeds"].split())),
+             *[_cell(r[k], half=r[f"{k}_ci95"], digits=2) for k in
+               ("headroom_points", "headroom_free_points", "headroom_chain_points")]]
+            for r in rows]
+    return _markdown(head, body)
+
+
 def _render_ladder(groups: list[dict], pairs: list[dict]) -> list[str]:
     head = list(ablation.HEADINGS)
     body = []
@@ -471,6 +482,10 @@ def render(docs: Path = DOCS) -> str:
             out += ["### Planned routes against the shortest route (plans at pick-up; re-plans "
                     "of `proposed-aware`)", ""]
             out += _render_routes(_read(d / ROUTES_FILE))
+        if (d / HEADROOM_FILE).is_file() and _read(d / HEADROOM_FILE):
+            out += ["### Headroom: what routing partially occupied taxis could add "
+                    "(answer-rate points, clairvoyant; docs/design.md \"Headroom\")", ""]
+            out += _render_headroom(_read(d / HEADROOM_FILE))
         notes = d / "notes.md"
         if notes.is_file():
             out += [notes.read_text(encoding="utf-8").strip(), ""]
