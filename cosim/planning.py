@@ -191,11 +191,12 @@ def _within_budget(ask: RouteAsk, view: PlanView, route: Route) -> Route:
     if ride <= view.alpha * ask.direct_m + 1e-6:
         return route
     shortest = shortest_route(ask, view)
-    if route.edges == shortest.edges:
-        return route
-    if ride > budget + 1e-6:
+    if ride > budget + 1e-6 and route.edges != shortest.edges:
         return dataclasses.replace(shortest, status="over_budget")
-    return dataclasses.replace(route, ride_bound_m=budget)
+    # the shortest length is known now: decide_route need not search it again
+    known = route.shortest_length_m if route.shortest_length_m is not None else shortest.length_m
+    bound = route.ride_bound_m if route.edges == shortest.edges else budget
+    return dataclasses.replace(route, shortest_length_m=known, ride_bound_m=bound)
 
 
 def decide_route(ask: RouteAsk, view: PlanView, policy: Router,
