@@ -560,9 +560,9 @@ class SumoWorld:
         self._ts.vehicle.subscribe(taxi_id, self._taxi_vars)
         self._taxis.append(taxi_id)
 
-    def taxis(self) -> TaxiSnapshot:
-        """Positions, odometers and occupancy of every taxi after the last step."""
-        c = self._ts.constants
+    def _taxi_columns(self) -> list[tuple]:
+        """The subscribed variables of every taxi after the last step: one tuple per
+        variable, in the order of ``self._taxi_vars``."""
         results = self._taxi_results  # one taxi at a time: 2-3× cheaper than all at once
         try:
             rows = [self._taxi_row(results(t)) for t in self._taxis]
@@ -570,9 +570,15 @@ class SumoWorld:
             missing = next(t for t in self._taxis if not results(t))
             raise SumoError(f"taxi {missing} vanished from the simulation at "
                             f"t={self.time_s:.0f} s") from None
-        # one tuple per variable, in the order of self._taxi_vars
-        road, lane_pos, distance, persons, ri, speed, xy = (
-            zip(*rows, strict=True) if rows else ((),) * len(self._taxi_vars))
+        return list(zip(*rows, strict=True)) if rows else [()] * len(self._taxi_vars)
+
+    def _columns_now(self) -> list[tuple]:
+        return self._taxi_columns()
+
+    def taxis(self) -> TaxiSnapshot:
+        """Positions, odometers and occupancy of every taxi after the last step."""
+        c = self._ts.constants
+        road, lane_pos, distance, persons, ri, speed, xy = self._columns_now()[:7]
         route_index = np.array(ri, dtype=int)
         # before insertion SUMO answers INVALID_INT/INVALID_DOUBLE (about -1.07e9); a teleporting
         # taxi has departed (valid route index and odometer) but no road
@@ -769,22 +775,23 @@ class SumoMesoWorld(SumoWorld):
         self._segment: dict[str, _MesoSegment] = {}
         #: taxi -> (edge the taxi must leave first, stops to insert then)
         self._held: dict[str, tuple[str, list]] = {}
-        # the compiled functions behind libsumo's wrappers: called per taxi every step
-        native = getattr(self._ts, "_libsumo", None)
-        veh = self._ts.vehicle
-        self._segment_of = getattr(native, "vehicle_getSegmentID", veh.getSegmentID)
-        self._speed_of = getattr(native, "vehicle_getSpeed", veh.getSpeed)
+        # the segment is read with the other variables, once a step (it is needed every step)
+        self._taxi_vars.append(self._ts.constants.VAR_SEGMENT_ID)
+        self._taxi_row = operator.itemgetter(*self._taxi_vars)
+        self._columns: tuple[int, list[tuple]] = (-1, [])  # (step, columns) read after it
+        self._places: dict[str, tuple[str, float, float | None]] = {}  # see _place
+
+    def _columns_now(self) -> list[tuple]:
+        if self._columns[0] != self.steps:
+            self._columns = (self.steps, self._taxi_columns())
+        return self._columns[1]
 
     def step(self) -> None:
         super().step()
         now = self.time_s
         veh = self._ts.vehicle
-        segment_of, failed = self._segment_of, self._ts.TraCIException
-        for taxi in self._taxis:
-            try:
-                segment = segment_of(taxi)
-            except failed:  # not inserted yet
-                continue
+        # a taxi not inserted yet is on segment "" until it is
+        for taxi, segment in zip(self._taxis, self._columns_now()[-1], strict=True):
             seen = self._segment.get(taxi)
             if seen is None or seen.segment_id != segment:
                 self._segment[taxi] = _MesoSegment(segment, now)
@@ -860,22 +867,23 @@ class SumoMesoWorld(SumoWorld):
         """As micro, with the positions, brake gaps and odometer above."""
         snap = super().taxis()
         now = self.time_s
+        speeds = self._columns_now()[5]
         road = list(snap.road)
         pos = snap.lane_pos_m.copy()
         gap = np.zeros(len(snap.ids))
         in_network = snap.in_network.tolist()
+        places = self._places
         for k, taxi in enumerate(snap.ids):
             seen = self._segment.get(taxi)
             if seen is None or not in_network[k]:
                 continue
-            edge, index = seen.segment_id.rsplit(":", 1)
+            edge, start, length = (places.get(seen.segment_id)
+                                   or self._place(seen.segment_id))
             road[k] = edge
-            if edge not in self._length:  # a junction
+            if length is None:  # a junction
                 pos[k] = 0.0
                 continue
-            length = self._segment_m[edge]
-            start = int(index) * length
-            driven = float(self._speed_of(taxi)) * (now - seen.entered_s)
+            driven = float(speeds[k]) * (now - seen.entered_s)
             seen.pos_m = max(seen.pos_m, start + min(driven, 0.99 * length))
             pos[k] = seen.pos_m
             gap[k] = start + length - seen.pos_m + MESO_BOUNDARY_M
@@ -884,6 +892,14 @@ class SumoMesoWorld(SumoWorld):
                                  strict=True)])
         return dataclasses.replace(snap, road=tuple(road), lane_pos_m=pos, odometer_m=odometer,
                                    brake_gap_m=gap)
+
+    def _place(self, segment_id: str) -> tuple[str, float, float | None]:
+        """A segment's edge, start (m) and length (m; None on a junction), kept by id."""
+        edge, index = segment_id.rsplit(":", 1)
+        length = self._segment_m.get(edge)
+        place = (edge, 0.0 if length is None else int(index) * length, length)
+        self._places[segment_id] = place
+        return place
 
     def _drive(self, taxi_id: str, edge: str, pos: float, route_index: int) -> float:
         """Metres from where the taxi was last seen to ``pos`` on ``edge``, along its route
