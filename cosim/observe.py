@@ -94,13 +94,11 @@ class StepSnapshot:
         in_network = snap.in_network.tolist()
         empty = []
         partial = {}
-        for k, tx in enumerate(taxis):  # TaxiState.is_empty and is_partial, inlined
-            aboard = tx.aboard
-            if not aboard:
-                if not tx.to_pick and in_network[k]:
+        for k, tx in enumerate(taxis):
+            if tx.is_empty:
+                if in_network[k]:
                     empty.append(k)
-            elif len(aboard) == 1 and not tx.to_pick and not tx.pooled \
-                    and (a := trips[aboard[0]]).request.shares:
+            elif tx.is_partial and (a := trips[tx.aboard[0]]).request.shares:
                 partial[k] = Rider(destination_edge=a.request.destination_edge,
                                    dropoff_pos_m=a.arrival_pos_m,
                                    ridden_m=snap.odometer_m[k] - a.odometer_pickup_m,

@@ -776,8 +776,10 @@ class SumoMesoWorld(SumoWorld):
         #: taxi -> (edge the taxi must leave first, stops to insert then)
         self._held: dict[str, tuple[str, list]] = {}
         # the segment is read with the other variables, once a step (it is needed every step)
-        self._taxi_vars.append(self._ts.constants.VAR_SEGMENT_ID)
+        c = self._ts.constants
+        self._taxi_vars.append(c.VAR_SEGMENT_ID)
         self._taxi_row = operator.itemgetter(*self._taxi_vars)
+        self._speed_column = self._taxi_vars.index(c.VAR_SPEED)
         self._columns: tuple[int, list[tuple]] = (-1, [])  # (step, columns) read after it
         self._places: dict[str, tuple[str, float, float | None]] = {}  # see _place
 
@@ -791,7 +793,8 @@ class SumoMesoWorld(SumoWorld):
         now = self.time_s
         veh = self._ts.vehicle
         # a taxi not inserted yet is on segment "" until it is
-        for taxi, segment in zip(self._taxis, self._columns_now()[-1], strict=True):
+        segments = self._columns_now()[-1]  # VAR_SEGMENT_ID, the last variable
+        for taxi, segment in zip(self._taxis, segments, strict=True):
             seen = self._segment.get(taxi)
             if seen is None or seen.segment_id != segment:
                 self._segment[taxi] = _MesoSegment(segment, now)
@@ -867,7 +870,7 @@ class SumoMesoWorld(SumoWorld):
         """As micro, with the positions, brake gaps and odometer above."""
         snap = super().taxis()
         now = self.time_s
-        speeds = self._columns_now()[5]
+        speeds = self._columns_now()[self._speed_column]
         road = list(snap.road)
         pos = snap.lane_pos_m.copy()
         gap = np.zeros(len(snap.ids))
