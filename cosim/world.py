@@ -768,8 +768,6 @@ class SumoMesoWorld(SumoWorld):
     def __init__(self, command: list[str], edge_ids: list[str]):
         super().__init__(command, edge_ids)
         self._length = {e: float(self._ts.lane.getLength(f"{e}_0")) for e in edge_ids}
-        #: each edge's segment length (its length / its number of segments)
-        self._segment_m = {e: n / meso_segments(n) for e, n in self._length.items()}
         self._odometer: dict[str, float] = {}
         self._last_seen: dict[str, tuple[str, float]] = {}  # taxi -> (edge, position)
         self._segment: dict[str, _MesoSegment] = {}
@@ -899,7 +897,8 @@ class SumoMesoWorld(SumoWorld):
     def _place(self, segment_id: str) -> tuple[str, float, float | None]:
         """A segment's edge, start (m) and length (m; None on a junction), kept by id."""
         edge, index = segment_id.rsplit(":", 1)
-        length = self._segment_m.get(edge)
+        edge_m = self._length.get(edge)
+        length = None if edge_m is None else edge_m / meso_segments(edge_m)
         place = (edge, 0.0 if length is None else int(index) * length, length)
         self._places[segment_id] = place
         return place
