@@ -9,6 +9,7 @@
   python -m analysis calibration RUN_DIR...  the plans' predicted J against pooled or not, binned
   python -m analysis calibration RUN_DIR... --fit --save FIT.json   fit the match model's correction
   python -m analysis calibration RUN_DIR... --model FIT.json        the paper's and the fitted J
+  python -m analysis detour-model RUN_DIR... [--save FILE]   the learned detour rule, from Reach's runs
   python -m analysis report                  HTML report of the latest comparison in runs/
   python -m analysis ablation STUDY_DIR      the ablation ladder: proposed vs shortest rung by rung
   python -m analysis publish STUDY_DIR --name NAME   a study's tables into docs/studies/NAME/
@@ -119,6 +120,16 @@ def main(argv: list[str] | None = None) -> int:
     cb.add_argument("--model", type=Path, metavar="FILE",
                     help="a fit written by --fit --save: show each group's fitted J beside "
                          "the paper's (for held-out runs)")
+    dm = sub.add_parser("detour-model", help="fit the learned detour rule (issue 33): P(pooled) "
+                                             "of Reach's first plans against their route's "
+                                             "poolable demand, the ride left and the clock")
+    _runs_arg(dm)
+    dm.add_argument("--save", type=Path, metavar="FILE", help="write the fit to FILE (JSON)")
+    dm.add_argument("--json", action="store_true", help="print the fit as one JSON object")
+    dm.add_argument("--model", type=Path, metavar="FILE",
+                    help="a fit written by --save: how well it predicts these runs' first plans "
+                         "(log-likelihood and Brier score per plan, against Reach's own "
+                         "1 − exp(−V)), instead of fitting")
     r = sub.add_parser("report", help="HTML report of the latest comparison")
     r.add_argument("--runs", type=Path, default=DEFAULT_RUNS, help="runs folder (default runs/)")
     r.add_argument("--out", type=Path, help="output folder (default <runs>/report)")
@@ -229,6 +240,8 @@ def _analyse(args, runs) -> int:
         return _headroom(args, runs)
     if args.command == "calibration":
         return _calibration(args, runs)
+    if args.command == "detour-model":
+        return _detour_model(args, runs)
     if args.command == "edge-speeds":
         return _edge_speeds(args, runs)
     if args.command == "mfd-compare":
@@ -338,6 +351,36 @@ def _calibration(args, runs) -> int:
         return 0
     model = MatchFit.read(args.model) if args.model is not None else None
     print(format_calibration(calibration_table(runs, model)), end="")
+    return 0
+
+
+def _detour_model(args, runs) -> int:
+    import dataclasses
+    import json
+
+    from analysis.detour_model import (
+        DetourModel,
+        fit_runs,
+        format_held_out,
+        format_model,
+        held_out,
+    )
+
+    if args.model is not None:
+        if args.save is not None:
+            raise RunError("--save writes a fit; with --model nothing is fitted")
+        result = held_out(DetourModel.read(args.model), runs)
+        print(json.dumps(dataclasses.asdict(result)) if args.json
+              else format_held_out(result), end="\n" if args.json else "")
+        return 0
+    model = fit_runs(runs)
+    if args.json:
+        print(json.dumps({**dataclasses.asdict(model), "overrides": model.overrides()}))
+    else:
+        print(format_model(model), end="")
+    if args.save is not None:
+        model.write(args.save)
+        print(f"wrote {args.save}", file=sys.stderr if args.json else sys.stdout)
     return 0
 
 

@@ -79,7 +79,8 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 
 
 def plan_outcomes(run: Run) -> pd.DataFrame:
-    """The run's plans with a J: columns J, pooled (bool), kind ("pickup" or "replan")."""
+    """The run's plans with a J: columns J, pooled (bool), kind ("pickup" or "replan"),
+    backend, time_s and shortest_length_m."""
     plans = run.read_csv("plans.csv", "the calibration")
     req = run.read_csv("requests.csv", "the calibration")
     plans = plans[pd.to_numeric(plans["J"], errors="coerce").notna()].copy()
@@ -89,7 +90,12 @@ def plan_outcomes(run: Run) -> pd.DataFrame:
     done = req[req.status == "completed"].set_index("request_id")["shared"].astype(bool)
     plans = plans[plans.request_id.isin(done.index)]
     plans["pooled"] = done.loc[plans.request_id].to_numpy()
-    return plans[["J", "pooled", "kind"]]
+    for column in ("time_s", "shortest_length_m"):
+        plans[column] = pd.to_numeric(plans[column], errors="coerce") if column in plans \
+            else np.nan
+    if "backend" not in plans:
+        plans["backend"] = ""
+    return plans[["J", "pooled", "kind", "backend", "time_s", "shortest_length_m"]]
 
 
 def calibration_table(runs: Sequence[Run], model: MatchFit | None = None

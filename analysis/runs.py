@@ -115,7 +115,11 @@ class Run:
 
     @property
     def policy(self) -> str:
-        return str(self.scenario.get("policy", self.summary.get("policy", "")))
+        """The policy's name: a built-in's, or a policy file's name and class
+        (``beyond2.py:Reach``: the folder it ran from is not part of the name)."""
+        name = str(self.scenario.get("policy", self.summary.get("policy", "")))
+        where, sep, cls = name.rpartition(":")
+        return f"{Path(where).name}:{cls}" if sep and where.endswith(".py") else name
 
     @property
     def seed(self) -> int:

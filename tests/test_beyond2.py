@@ -1,7 +1,7 @@
-"""Issue 33, second round (examples/policies/beyond2.py, ``Reach``): the objective V(R) and the
-route chosen against brute force on the 5×5 grid (every demand pair checked one by one with
-Floyd–Warshall distances; every via edge tried), and, on a scripted grid run, every rider inside
-their detour rule and every planned ride within α × direct."""
+"""Issue 33, second and third rounds (examples/policies/beyond2.py, ``Reach`` and ``Learned``):
+the objective V(R) and the route chosen against brute force on the 5×5 grid (every demand pair
+checked one by one with Floyd–Warshall distances; every via edge tried), and, on a scripted grid
+run, every rider inside their detour rule and every planned ride within α × direct."""
 
 from __future__ import annotations
 
@@ -123,6 +123,20 @@ def make_view(graph, lam, speed=10.0, rule=DetourRule.CUMULATIVE):
                     inputs=inputs)
 
 
+def one_via_family(net, graph, ask, shortest_edges, limit_m):
+    """Reach's family by brute force: the shortest route, then every edge as the via point
+    (simple routes with A's ride within ``limit_m``), once each."""
+    family = [tuple(shortest_edges)]
+    for v in range(net.n_edges):
+        if v in (ask.edge, ask.dest_edge):
+            continue
+        r = tuple(graph.shortest_path(ask.edge, v) + graph.shortest_path(v, ask.dest_edge)[1:])
+        ride = graph.route_ride_length(list(r), ask.pos_m, ask.dropoff_pos_m)
+        if len(set(r)) == len(r) and ride <= limit_m + 1e-6 and r not in family:
+            family.append(r)
+    return family
+
+
 def reach_policy(mod, L, free, **settings):
     policy = mod.Reach(mod.Reach.Settings(**settings))
     policy.model = FakeModel(L, free)
@@ -131,7 +145,10 @@ def reach_policy(mod, L, free, **settings):
 
 @pytest.mark.parametrize("seed, edge, dest, ridden", [
     (0, "A0B0", "D4E4", 0.0), (1, "A0A1", "E3E4", 0.0), (2, "B1C1", "D4E4", 150.0),
-    (3, "A0B0", "E0E1", 0.0)])
+    (3, "A0B0", "E0E1", 0.0),
+    # the prune at the taxi's junction keeps what rounding gives back one bin later (A2's pairs)
+    (2, "B1C1", "D4E4", 0.0), (4, "C0C1", "A4B4", 0.0), (5, "E0D0", "A3A4", 80.0),
+    (6, "B0B1", "E2E3", 0.0), (7, "A1B1", "D3D4", 40.0)])
 def test_value_and_choice_match_brute_force(grid, seed, edge, dest, ridden):
     mod = _module()
     net, graph, L, lam, free = setup(grid, seed)
@@ -141,16 +158,8 @@ def test_value_and_choice_match_brute_force(grid, seed, edge, dest, ridden):
     speed = 10.0
     limit = ALPHA * ask.direct_m - ask.ridden_m
     tail = float(net.edge_length_m[ask.dest_edge]) - ask.dropoff_pos_m
-    # the family by brute force: every edge as the via point
     short = shortest_route(ask, view).edges
-    family = [tuple(short)]
-    for v in range(net.n_edges):
-        if v in (ask.edge, ask.dest_edge):
-            continue
-        r = tuple(graph.shortest_path(ask.edge, v) + graph.shortest_path(v, ask.dest_edge)[1:])
-        ride = graph.route_ride_length(list(r), ask.pos_m, ask.dropoff_pos_m)
-        if len(set(r)) == len(r) and ride <= limit + 1e-6 and r not in family:
-            family.append(r)
+    family = one_via_family(net, graph, ask, short, limit)
     assert len(family) > 3
     naive = [naive_value(net, graph, L, lam, free, r, ask.pos_m, limit + tail, speed)
              for r in family]
@@ -221,14 +230,16 @@ def rows(path: Path) -> list[dict]:
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("settings", [
-    (), ("policy.replan_interval_s=60", "policy.pool_first=true"),
-    ("policy.cost_per_km=0.05", "policy.use_free=false")])
-def test_reach_keeps_both_riders_inside_their_detour_rule(grid_net, tmp_path, settings):
+@pytest.mark.parametrize("name, settings", [
+    ("Reach", ()), ("Reach", ("policy.replan_interval_s=60", "policy.pool_first=true")),
+    ("Reach", ("policy.cost_per_km=0.05", "policy.use_free=false")),
+    ("Learned", ("policy.cost_per_km=0", "policy.b_const=-0.7", "policy.b_log_reach=0.8",
+                 "policy.b_ride_km=0.2", "policy.b_time_h=-0.3"))])
+def test_reach_keeps_both_riders_inside_their_detour_rule(grid_net, tmp_path, name, settings):
     from cosim.run import run
     from cosim.scenario import load_scenario
 
-    sc = load_scenario(None, [f"net={grid_net}", "world=paper", f"policy={BEYOND2}:Reach",
+    sc = load_scenario(None, [f"net={grid_net}", "world=paper", f"policy={BEYOND2}:{name}",
                               "demand.synthetic_uniform=true", "demand.requests_per_hour=[1500]",
                               "background.vehicles_per_hour=0", "fleet.size=6",
                               f"matching.alpha={ALPHA}", "duration_s=1500",
@@ -249,3 +260,48 @@ def test_reach_keeps_both_riders_inside_their_detour_rule(grid_net, tmp_path, se
         detours += float(p["length_m"]) > float(p["shortest_length_m"]) + 0.1
     if "policy.cost_per_km=0.05" not in settings:
         assert detours > 0  # the rule is tested on real detours
+
+
+# -- Learned: Reach's family valued by a learned chance of a second pickup ---------------------
+
+def learned_policy(mod, L, free, coefficients, **settings):
+    names = ("b_const", "b_log_reach", "b_ride_km", "b_time_h")
+    policy = mod.Learned(mod.Learned.Settings(**dict(zip(names, coefficients, strict=True)),
+                                              **settings))
+    policy.model = FakeModel(L, free)
+    return policy
+
+
+@pytest.mark.parametrize("seed, edge, dest, coefficients, cost", [
+    (0, "A0B0", "D4E4", (-0.7, 0.8, 0.2, -0.3), 0.15),
+    (1, "A0A1", "E3E4", (-2.0, 1.5, 0.0, 0.0), 0.0),
+    (3, "A0B0", "E0E1", (0.5, 0.3, -0.1, 0.2), 0.05),
+    (2, "B1C1", "D4E4", (-1.0, 0.0, 0.3, 0.0), 0.1)])   # V plays no part: the shortest
+def test_learned_choice_matches_brute_force(grid, seed, edge, dest, coefficients, cost):
+    """Learned takes, of every one-via route within A's rule, the one with the highest
+    σ(b · [1, log(V + V0), ride_km, time_h]) − cost × detour km, V by brute force."""
+    mod = _module()
+    net, graph, L, lam, free = setup(grid, seed)
+    ask = make_ask(net, graph, edge, dest)
+    view = PlanView(**{**make_view(graph, lam).__dict__, "now_s": 5400.0})
+    limit = ALPHA * ask.direct_m
+    tail = float(net.edge_length_m[ask.dest_edge]) - ask.dropoff_pos_m
+    short = shortest_route(ask, view)
+    family = one_via_family(net, graph, ask, short.edges, limit)
+    values = [naive_value(net, graph, L, lam, free, r, ask.pos_m, limit + tail, 10.0)
+              for r in family]
+    lengths = [graph.route_ride_length(list(r), ask.pos_m, float(net.edge_length_m[r[-1]]))
+               for r in family]
+    b0, b1, b2, b3 = coefficients
+    score = [1 / (1 + math.exp(-(b0 + b1 * math.log(v + 0.01) + b2 * short.length_m / 1000
+                                 + b3 * 1.5))) - cost * max(ln - lengths[0], 0) / 1000
+             for v, ln in zip(values, lengths, strict=True)]
+    got = learned_policy(mod, L, free, coefficients, cost_per_km=cost, max_vias=0).route(ask, view)
+    assert got.edges in family
+    assert score[family.index(got.edges)] == pytest.approx(max(score), abs=1e-9)
+    if max(score) <= score[0] + 1e-12:
+        assert got.edges == tuple(short.edges)
+    if b1 == 0.0:  # V plays no part: no detour buys anything
+        assert got.edges == tuple(short.edges)
+    # J is still Reach's 1 − exp(−V) of the route taken (what a later fit reads)
+    assert got.J == pytest.approx(1 - math.exp(-values[family.index(got.edges)]), abs=1e-12)

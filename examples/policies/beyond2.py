@@ -46,7 +46,20 @@ move and A's slack is spent. Settings: ``policy.cost_per_km``, ``policy.replan_i
     python -m cosim run --world paper --policy examples/policies/beyond2.py:Reach \\
         --set policy.cost_per_km=0.05
 
-Evaluated in docs/studies/beyond/ (studies/beyond2_tune.toml, studies/beyond2_eval.toml).
+**Learned** (issue 33, "detour only where it pays") is Reach with its guess of the chance of a
+second pickup, 1 − exp(−V), replaced by one fitted on logged runs of Reach
+(:mod:`analysis.detour_model`, a logistic regression on the first plans of tuning seeds):
+
+    P(pooled | R) = σ(b_const + b_log_reach · log(V(R) + V0) + b_ride_km · ride_km + b_time_h · time_h)
+
+(``ride_km`` the shortest ride left in km, as plans.csv logs it, ``time_h`` the run's clock).
+It takes the route of Reach's family with the highest P(pooled | R) − ``cost_per_km`` × km of
+detour (default 0.15, Reach's a-priori price): a detour is driven only where the fitted gain
+pays for the busy time. The coefficients are the settings ``policy.b_*``; ``python -m analysis
+detour-model RUNS`` fits them and prints the ``--set`` overrides.
+
+Evaluated in docs/studies/beyond/ (studies/beyond2_tune.toml, studies/beyond2_eval.toml;
+Learned: studies/beyond3_tune.toml, studies/beyond3_eval.toml).
 """
 
 import math
@@ -55,6 +68,7 @@ from typing import Any
 
 import numpy as np
 
+from analysis.detour_model import FEATURES, features, sigmoid
 from cosim.kinds import DetourRule, MatchOrder
 from cosim.planning import PlanView, Route, RouteAsk, shortest_route
 from cosim.policy import BasePolicy, PolicyEnv
@@ -98,13 +112,15 @@ def up(metres: np.ndarray, bin_m: float) -> np.ndarray:
 def poolable_demand(L: Any, rates: Any, free: Any, x0: int, d: int, slack0_m: float,
                     alpha: float, bin_m: float) -> Demand:
     """Every pair with λ > 0 that some route could make poolable: ⌈L(x0, o)⌉ + ⌈T(o, j)⌉ ≤
-    ⌊``slack0_m``⌋ on the grid (along any route the slack falls at least as fast as the way to o
-    shortens, and L obeys the triangle inequality). ``free(origins)``: P_free per origin."""
+    ⌊``slack0_m``⌋ + 1 on the grid (along any route the slack falls at least as fast as the way
+    to o shortens, and L obeys the triangle inequality; the one bin is what rounding L up and
+    the slack down can give back at a later point) and ⌈T(o, j)⌉ ≤ ⌊``slack0_m``⌋.
+    ``free(origins)``: P_free per origin."""
     n = rates.shape[0]
     top = int(math.floor(slack0_m / bin_m + 1e-9))
     cand = np.arange(n)
     reach = up(_rows(L, np.full(n, x0), cand), bin_m) + up(_rows(L, cand, np.full(n, d)), bin_m)
-    near = cand[reach <= top]
+    near = cand[reach <= top + 1]
     empty = Demand(np.zeros(0, np.intp), np.zeros((0, 1)), bin_m)
     if top < 0 or not len(near):
         return empty
@@ -116,7 +132,7 @@ def poolable_demand(L: Any, rates: Any, free: Any, x0: int, d: int, slack0_m: fl
     fin = np.isfinite(tails)
     o, lam, tails = o[fin], lam[fin], tails[fin]
     tb = up(tails, bin_m)
-    ok = up(_rows(L, np.full(len(o), x0), o), bin_m) + tb <= top
+    ok = (up(_rows(L, np.full(len(o), x0), o), bin_m) + tb <= top + 1) & (tb <= top)
     o, lam, tb = o[ok], lam[ok], tb[ok]
     if not len(o):
         return empty
@@ -297,8 +313,7 @@ class Reach(BasePolicy):
         points = [route_points(graph, r, ask.pos_m, speed) for r in candidates]
         values = route_values(L, demand, points, slack_taxi)
         lengths = np.array([p[1][-1] for p in points])
-        score = (1.0 - np.exp(-values)) - self.settings.cost_per_km * \
-            np.maximum(lengths - lengths[0], 0.0) / 1000.0
+        score = self.score(values, np.maximum(lengths - lengths[0], 0.0), ask, view, shortest)
         best = int(np.argmax(score))  # the first of equals: the shortest route
         if score[best] <= score[0] + 1e-12:
             best = 0
@@ -308,9 +323,40 @@ class Reach(BasePolicy):
                      J_shortest=float(1.0 - math.exp(-values[0])),
                      objective=float(score[best]), shortest_length_m=shortest.length_m)
 
+    def score(self, values: np.ndarray, extra_m: np.ndarray, ask: RouteAsk, view: PlanView,
+              shortest: Route) -> np.ndarray:
+        """The expected value of each candidate route (V = ``values``, ``extra_m`` metres
+        longer than the ``shortest`` route): the chance of a second pickup, 1 − exp(−V), less
+        ``cost_per_km`` per km of detour."""
+        return (1.0 - np.exp(-values)) - self.settings.cost_per_km * extra_m / 1000.0
+
 
 def ride_ok(graph: Any, route: tuple[int, ...], ask: RouteAsk, limit_m: float) -> bool:
     """A's ride along ``route`` stays within the metres left of α × direct."""
     if route[0] != ask.edge or route[-1] != ask.dest_edge:
         return False
     return graph.route_ride_length(list(route), ask.pos_m, ask.dropoff_pos_m) <= limit_m + _EPS
+
+
+class Learned(Reach):
+    """Reach's routes valued by a chance of a second pickup learned from logged runs (module
+    docstring, "Learned")."""
+
+    @dataclass(frozen=True)
+    class Settings(Reach.Settings):
+        cost_per_km: float = 0.15  #: chance of a second pickup a detour km must buy
+        b_const: float = 0.0  #: the learned model's coefficients (analysis.detour_model)
+        b_log_reach: float = 0.0
+        b_ride_km: float = 0.0
+        b_time_h: float = 0.0
+
+    def __init__(self, settings: Settings | None = None) -> None:
+        settings = settings or Learned.Settings()
+        super().__init__(settings)
+        self.coefficients = np.array([getattr(settings, name) for name in FEATURES])
+
+    def score(self, values: np.ndarray, extra_m: np.ndarray, ask: RouteAsk, view: PlanView,
+              shortest: Route) -> np.ndarray:
+        assert shortest.length_m is not None
+        x = features(values, shortest.length_m / 1000.0, view.now_s / 3600.0)
+        return sigmoid(x @ self.coefficients) - self.settings.cost_per_km * extra_m / 1000.0
