@@ -31,6 +31,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -130,8 +131,10 @@ class DetourModel:
     def read(cls, path: Path) -> DetourModel:
         try:
             data = json.loads(Path(path).read_text())
-            return cls(**{k: (tuple(data[k]) if k in ("coefficients", "standard_errors")
-                              else data[k]) for k in cls.__dataclass_fields__ if k in data})
+            fields: dict[str, Any] = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+            for k in ("coefficients", "standard_errors"):
+                fields[k] = tuple(float(x) for x in fields[k])
+            return cls(**fields)
         except (OSError, ValueError, TypeError, KeyError) as exc:
             raise RunError(f"detour model file {path}: not a fit written by detour-model "
                            f"--save ({exc})") from None
