@@ -114,10 +114,6 @@ class DetourModel:
     log_likelihood: float
     source: str = ""
 
-    def probability(self, reach: np.ndarray, ride_km: float, time_h: float) -> np.ndarray:
-        """The fitted chance of a second pickup of routes with V = ``reach``."""
-        return sigmoid(features(reach, ride_km, time_h) @ np.asarray(self.coefficients))
-
     def overrides(self) -> list[str]:
         """The ``--set`` overrides that plan with this model (``Learned``'s settings)."""
         return [f"policy.{name}={value:.6g}"
@@ -152,14 +148,19 @@ def reach_outcomes(run: Run) -> pd.DataFrame:
                          "pooled": plans.pooled.to_numpy(bool)})
 
 
-def fit_runs(runs: Sequence[Run]) -> DetourModel:
-    """The model fitted on the first plans of ``runs`` (those with Reach's plans)."""
+def runs_outcomes(runs: Sequence[Run], what: str) -> tuple[pd.DataFrame, list[Run]]:
+    """:func:`reach_outcomes` of every run, together, and the runs that had such plans."""
     tables = [(r, reach_outcomes(r)) for r in runs]
     used = [(r, t) for r, t in tables if len(t)]
     if not used:
-        raise RunError("detour-model found no plan of Reach (plans.csv backend 'reach') in the "
+        raise RunError(f"{what} found no plan of Reach (plans.csv backend 'reach') in the "
                        "runs given")
-    data = pd.concat([t for _, t in used], ignore_index=True)
+    return pd.concat([t for _, t in used], ignore_index=True), [r for r, _ in used]
+
+
+def fit_runs(runs: Sequence[Run]) -> DetourModel:
+    """The model fitted on the first plans of ``runs`` (those with Reach's plans)."""
+    data, used = runs_outcomes(runs, "detour-model")
     y = data.pooled.to_numpy(bool)
     k = int(y.sum())
     if len(y) < MIN_PLANS or min(k, len(y) - k) < MIN_OUTCOME:
@@ -168,7 +169,7 @@ def fit_runs(runs: Sequence[Run]) -> DetourModel:
                        f"and {MIN_OUTCOME} not (give more seeds)")
     beta, se, ll = fit_logistic(features_at(data), y)
     return DetourModel(tuple(float(b) for b in beta), tuple(float(s) for s in se), len(y),
-                       len(used), k, ll, ", ".join(sorted(r.path.name for r, _ in used)))
+                       len(used), k, ll, ", ".join(sorted(r.path.name for r in used)))
 
 
 @dataclass(frozen=True)
@@ -190,11 +191,7 @@ class HeldOut:
 
 def held_out(model: DetourModel, runs: Sequence[Run]) -> HeldOut:
     """The ``model`` on the first plans of ``runs`` (Reach's or Learned's plans)."""
-    tables = [t for t in (reach_outcomes(r) for r in runs) if len(t)]
-    if not tables:
-        raise RunError("detour-model --model found no plan of Reach (plans.csv backend "
-                       "'reach') in the runs given")
-    data = pd.concat(tables, ignore_index=True)
+    data, used = runs_outcomes(runs, "detour-model --model")
     y = data.pooled.to_numpy(float)
     eps = 1e-12
     p_model = np.clip(sigmoid(features_at(data) @ np.asarray(model.coefficients)), eps, 1 - eps)
@@ -203,7 +200,7 @@ def held_out(model: DetourModel, runs: Sequence[Run]) -> HeldOut:
     def loglik(p: np.ndarray) -> float:
         return float(np.mean(y * np.log(p) + (1 - y) * np.log1p(-p)))
 
-    return HeldOut(len(y), len(tables), float(y.mean()), float(p_model.mean()),
+    return HeldOut(len(y), len(used), float(y.mean()), float(p_model.mean()),
                    float(p_reach.mean()), loglik(p_model), loglik(p_reach),
                    float(np.mean((p_model - y) ** 2)), float(np.mean((p_reach - y) ** 2)))
 

@@ -115,11 +115,7 @@ class Run:
 
     @property
     def policy(self) -> str:
-        """The policy's name: a built-in's, or a policy file's name and class
-        (``beyond2.py:Reach``: the folder it ran from is not part of the name)."""
-        name = str(self.scenario.get("policy", self.summary.get("policy", "")))
-        where, sep, cls = name.rpartition(":")
-        return f"{Path(where).name}:{cls}" if sep and where.endswith(".py") else name
+        return policy_label(str(self.scenario.get("policy", self.summary.get("policy", ""))))
 
     @property
     def seed(self) -> int:
@@ -210,6 +206,13 @@ def record_problems(run: Run) -> list[str]:
             problems.append(f"{path} holds {rows} rows but summary.json counts {expected} "
                             f"{field_name}: the file is truncated or damaged")
     return problems
+
+
+def policy_label(name: str) -> str:
+    """A policy's name in tables: a built-in's, or a policy file's name and class
+    (``beyond2.py:Reach``: the folder it ran from is not part of the name)."""
+    where, sep, cls = name.rpartition(":")
+    return f"{Path(where).name}:{cls}" if sep and where.endswith(".py") else name
 
 
 @dataclass(frozen=True)

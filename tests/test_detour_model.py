@@ -61,9 +61,8 @@ def test_the_fit_is_the_maximum_of_the_likelihood():
     assert beta == pytest.approx(other.x, abs=2e-3)
     assert ll == pytest.approx(-other.fun, abs=1e-6) and ll >= -other.fun - 1e-9
     # standard errors: the spread of the coefficients over fresh synthetic logs
-    draws = np.array([fit_logistic(features(*synthetic_logs(np.random.default_rng(s), 4000)[:3]),
-                                   synthetic_logs(np.random.default_rng(s), 4000)[3])[0]
-                      for s in range(100, 140)])
+    logs = [synthetic_logs(np.random.default_rng(s), 4000) for s in range(100, 140)]
+    draws = np.array([fit_logistic(features(*log[:3]), log[3])[0] for log in logs])
     assert draws.std(axis=0, ddof=1) == pytest.approx(se, rel=0.35)
 
 

@@ -19,11 +19,7 @@ from pathlib import Path
 
 import pandas as pd
 
-
-def policy_label(name: str | None) -> str | None:
-    """A policy file's name and class (``beyond2.py:Reach``), as the analysis names it."""
-    where, sep, cls = (name or "").rpartition(":")
-    return f"{Path(where).name}:{cls}" if sep and where.endswith(".py") else name
+from analysis.runs import policy_label
 
 
 def row(run: Path) -> dict | None:
@@ -40,7 +36,7 @@ def row(run: Path) -> dict | None:
     ratio = detour.length_m / detour.shortest_length_m
     req = pd.read_csv(run / "requests.csv").set_index("request_id")
     pooled = req.loc[first.request_id, "shared"].astype(bool)
-    return {"run": run.name, "policy": policy_label(summary.get("policy")), "seed": summary.get("seed"),
+    return {"run": run.name, "policy": policy_label(summary.get("policy") or ""), "seed": summary.get("seed"),
             "fleet": fleet, "min_ride_m": ride, "pickup_plans": len(first),
             "detour_pct": round(100 * len(detour) / max(len(first), 1), 2),
             "detour_ratio_mean": round(float(ratio.mean()), 4) if len(detour) else 1.0,
