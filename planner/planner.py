@@ -265,7 +265,7 @@ class RoutePlanner:
         rates = sp.csr_matrix((np.full(n, 1e-4), (np.arange(n), np.zeros(n, dtype=int))),
                               shape=(n, n))  # every junction sends requests to junction 0
         searching = self.params.backend in (Backend.AUTO, Backend.BNB)
-        tried = 0
+        tried, planned = 0, None
         for origin in range(net.n_edges):
             dest = _edge_hops_away(eg, origin, WARM_UP_HOPS)
             if dest is None:
@@ -279,9 +279,17 @@ class RoutePlanner:
                                  pool_slack_m=1e9 if self.params.budget_aware else None)
             except PlannerError:
                 plan = None
+            if plan is not None:
+                planned = (origin, dest, fleet)
             if (plan is not None and (plan.backend == "bnb" or not searching)) \
                     or tried >= WARM_UP_TRIPS:
                 break
+        if searching and planned is not None:
+            # the search's budget table, which only searches of many nodes reach
+            origin, dest, fleet = planned
+            g = self._prepare(origin, dest, rates, fleet, net.edge_length_m / 10.0, 10.0).graph
+            if g is not None:
+                bnb.budget_table(g, np.zeros(g.n_arcs), g.budget_m)
 
     # -- public API -----------------------------------------------------------------------------
     def plan(self, origin_edge, dest_edge, rates, fleet: FleetSnapshot, edge_time_s,

@@ -330,7 +330,8 @@ class MatchProbabilityModel:
             raise InvalidInputError("FleetSnapshot.partial_routes refer to an edge index outside "
                                     f"0..{net.n_edges - 1}")
         spacing = max(radius_m / 8.0, 25.0)
-        seg_route = np.repeat(np.arange(len(kept)), [len(r) for r in kept])
+        n_seg = np.fromiter(map(len, kept), np.int64, len(kept))
+        seg_route = np.repeat(np.arange(len(kept)), n_seg)
         seg_a = net.junction_xy[net.edge_from[edges]]
         seg_b = net.junction_xy[net.edge_to[edges]]
         # a route is sampled as connected pieces (a well-formed route is a single piece)
@@ -344,7 +345,6 @@ class MatchProbabilityModel:
         near, inside = _near_and_inside(np.ascontiguousarray(xy, dtype=float), samples,
                                         route_of_sample, len(kept), float(radius_m),
                                         radius_m + spacing / 2)
-        n_seg = np.array([len(r) for r in kept])
         _inside_by_segments(np.ascontiguousarray(xy, dtype=float), seg_a, seg_b,
                             np.cumsum(n_seg) - n_seg, n_seg, near, inside, float(radius_m))
         return inside.sum(axis=1).astype(float)
@@ -505,18 +505,42 @@ def _near_and_inside(xy, samples, route_of_sample, n_routes, radius,
                      reach) -> tuple[np.ndarray, np.ndarray]:
     """(point, route) pairs with some sample of the route within ``reach`` of the point: all
     of them, and those with one within ``radius``. Distances as scipy's k-d tree measures
-    them (the square root of dx² + dy², compared squared with reach²)."""
+    them (the square root of dx² + dy², compared squared with reach²). A route whose samples'
+    box is farther than ``reach`` from a point is skipped whole, and a route's samples are
+    read only until one is within ``radius`` (both answers are then known)."""
     near = np.zeros((len(xy), n_routes), np.bool_)
     inside = np.zeros((len(xy), n_routes), np.bool_)
+    order = np.argsort(route_of_sample, kind="mergesort")
+    first = np.searchsorted(route_of_sample[order], np.arange(n_routes + 1))
+    box = np.empty((n_routes, 4))  # x min, x max, y min, y max of each route's samples
+    for r in range(n_routes):
+        box[r, 0] = box[r, 2] = np.inf
+        box[r, 1] = box[r, 3] = -np.inf
+        for q in range(first[r], first[r + 1]):
+            k = order[q]
+            box[r, 0] = min(box[r, 0], samples[k, 0])
+            box[r, 1] = max(box[r, 1], samples[k, 0])
+            box[r, 2] = min(box[r, 2], samples[k, 1])
+            box[r, 3] = max(box[r, 3], samples[k, 1])
     bound = reach * reach
+    # a sample's d² can round below its box's: skip a box only when clearly farther
+    box_bound = bound * (1.0 + 1e-9) + 1e-9
     for i in range(len(xy)):
-        for k in range(len(samples)):
-            dx, dy = xy[i, 0] - samples[k, 0], xy[i, 1] - samples[k, 1]
-            d2 = dx * dx + dy * dy
-            if d2 <= bound:
-                near[i, route_of_sample[k]] = True
-                if np.sqrt(d2) <= radius:
-                    inside[i, route_of_sample[k]] = True
+        x, y = xy[i, 0], xy[i, 1]
+        for r in range(n_routes):
+            bx = max(box[r, 0] - x, 0.0, x - box[r, 1])
+            by = max(box[r, 2] - y, 0.0, y - box[r, 3])
+            if bx * bx + by * by > box_bound:
+                continue
+            for q in range(first[r], first[r + 1]):
+                k = order[q]
+                dx, dy = x - samples[k, 0], y - samples[k, 1]
+                d2 = dx * dx + dy * dy
+                if d2 <= bound:
+                    near[i, r] = True
+                    if np.sqrt(d2) <= radius:
+                        inside[i, r] = True
+                        break
     return near, inside
 
 

@@ -28,6 +28,17 @@ ladder is the single line μ = 0, V_0 the best walk's gain, finite because no cy
 positive. The length cut and the repeat cut do not read weights. So the search stays exact
 for Σ w − μ·length; ``tests/test_aware.py`` checks it against brute force.
 
+A second bound, for trips the first does not settle within ``BUDGET_TABLE_AFTER_NODES``
+nodes (big grids, where a walk can circle a dense block and μ·r + V_μ is loose): the best
+walk to the sink *within the remaining budget*, relaxing only simplicity. With
+δ_a = ℓ_a + L(head) − L(tail) ≥ 0 the length arc a takes out of the slack (L: ``to_sink_m``),
+a route entered at t with e metres of slack left has Σ_P δ_a ≤ e, hence
+Σ_P ⌊δ_a/Δ⌋ ≤ ⌊e/Δ⌋: the table U(t, j), the best walk gain from t with Σ ⌊δ_a/Δ⌋ ≤ j
+(bins of Δ = ``BUDGET_TABLE_BIN_M`` metres), bounds every route of the search from t. Arcs
+with ⌊δ/Δ⌋ = 0 stay in their bin; they form no cycle (else the table is skipped), so one pass
+per bin over the segments in their topological order fills it. The search takes the smaller
+bound; it only prunes more, so it returns the same route.
+
 Optimality is exact up to a relative tolerance of 1e-12 on the objective.
 """
 
@@ -49,6 +60,14 @@ BISECTION_STEPS = 4
 RELATIVE_TOLERANCE = 1e-12
 #: how many search nodes between two looks at the clock
 NODES_PER_CLOCK_CHECK = 512
+#: the search computes the budget table (module docstring) once it has expanded this many nodes
+BUDGET_TABLE_AFTER_NODES = 20_480
+#: the budget table's bin, metres of slack, and the most entries it may have (bins × segments;
+#: a bigger trip gets wider bins)
+BUDGET_TABLE_BIN_M = 25.0
+BUDGET_TABLE_MAX_ENTRIES = 4_000_000  # 32 MB
+#: metres added to a slack before binning it: float error of the lengths summed along a route
+_SLACK_MARGIN_M = 1e-3
 
 
 @dataclass(frozen=True)
@@ -220,11 +239,13 @@ def _envelopes(tables, r_lo: np.ndarray, r_hi: np.ndarray):
 
 
 def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
-           arc_weight: np.ndarray | None = None, node_limit: int | None = None) -> SearchOutcome:
+           arc_weight: np.ndarray | None = None, node_limit: int | None = None,
+           table_after_nodes: int = BUDGET_TABLE_AFTER_NODES) -> SearchOutcome:
     """The maximum-weight simple route of ``g`` within its budget (segment weights given, and
     optionally a weight per arc on top, e.g. −arc_length for the shortest route). The search
     stops unproven after ``node_limit`` nodes (deterministic) or ``time_limit_s`` (a safety
-    net, which makes the outcome depend on the machine's speed)."""
+    net, which makes the outcome depend on the machine's speed); it adds the budget table to
+    its bounds after ``table_after_nodes`` nodes (rounded up to a clock check)."""
     deadline = time.perf_counter() + time_limit_s
     n = g.n_segments
     budget = g.budget_m * (1 + BUDGET_RTOL)
@@ -253,11 +274,18 @@ def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
     counts = np.zeros(3, np.int64)  # depth, nodes, length of the best route
     best_value = np.array([-np.inf, -np.inf])  # its value, and what a route must beat
     kid_length, kid_to_sink, kid_gain = g.arc_length[order], g.to_sink_m[kid], gain[order]
-    while (status := _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain,
-                          jun_ptr, jun, line_ptr, line_mu, line_v, g.sink, budget,
-                          -1 if node_limit is None else node_limit, path, child, used, value,
-                          visited, best, counts, best_value)) == _CLOCK_CHECK:
-        if time.perf_counter() > deadline:
+    # the budget table, its bin (0: not made yet, −1: none, arcs of less than a bin's slack
+    # close a cycle) and the margin its slacks take
+    table, bin_m, margin = np.zeros((0, 0)), 0.0, 0.0
+    while True:
+        if bin_m == 0.0 and counts[1] >= table_after_nodes:
+            table, bin_m, margin = budget_table(g, gain, budget)
+            bin_m = bin_m if table.size else -1.0
+        status = _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr,
+                      line_mu, line_v, table, bin_m, margin, g.sink, budget,
+                      -1 if node_limit is None else node_limit, path, child, used, value,
+                      visited, best, counts, best_value)
+        if status != _CLOCK_CHECK or time.perf_counter() > deadline:
             break
     route = tuple(best[:counts[2]].tolist()) if counts[2] else None
     return SearchOutcome(route, float(best_value[0]), status == _DONE, int(counts[1]))
@@ -270,11 +298,13 @@ _DONE, _NODE_LIMIT, _CLOCK_CHECK = 0, 1, 2
 
 @njit(cache=True)
 def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr, line_mu,
-         line_v, sink, budget, node_limit, path, child, used, value, visited, best, counts,
-         best_value) -> int:
+         line_v, table, bin_m, margin, sink, budget, node_limit, path, child, used, value, visited,
+         best, counts, best_value) -> int:
     """The depth-first search of :func:`search`, resumed from and saved into its state:
     per depth the segment, its next child, length and weight so far; the junctions on the
-    route; the best route. Children of segment s are ``kid_ptr[s]:kid_ptr[s + 1]``."""
+    route; the best route. Children of segment s are ``kid_ptr[s]:kid_ptr[s + 1]``. The budget
+    table ``table[j, t]`` (bins of ``bin_m`` metres, slacks widened by ``margin``) bounds too
+    when ``bin_m > 0``."""
     depth, nodes, best_len = counts[0], counts[1], counts[2]
     found, threshold = best_value[0], best_value[1]
     status = _DONE
@@ -308,6 +338,11 @@ def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr
                 bound = line
         if new_value + bound <= threshold:
             continue
+        if bin_m > 0.0:
+            j = min(int((remaining - kid_to_sink[c] + margin) / bin_m),
+                    table.shape[0] - 1)
+            if new_value + table[j, t] <= threshold:
+                continue
         nodes += 1
         if nodes == node_limit:
             status = _NODE_LIMIT
@@ -322,3 +357,84 @@ def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr
     counts[0], counts[1], counts[2] = depth, nodes, best_len
     best_value[0], best_value[1] = found, threshold
     return status
+
+
+def budget_table(g: TripGraph, gain: np.ndarray,
+                 budget: float) -> tuple[np.ndarray, float, float]:
+    """U[j, t], the best gain of a walk from segment t to the sink (ending there) whose arcs'
+    binned slack ⌊δ_a/Δ⌋ sums to at most j; the bin Δ and the margin m, in metres: a route
+    entered at t with e metres of slack is bounded by U[⌊(e + m)/Δ⌋, t] (module docstring). An
+    empty table if arcs of less than a bin's slack close a cycle. ``gain``: per arc, the head's
+    weight and the arc's own."""
+    n = g.n_segments
+    slack_used = g.arc_length + g.to_sink_m[g.arc_head] - g.to_sink_m[g.arc_tail]
+    # δ ≥ 0 up to float error; a negative δ taken as 0 costs a route at most its |δ|
+    margin = _SLACK_MARGIN_M - n * min(float(slack_used.min(initial=0.0)), 0.0)
+    slack = budget - g.seg_length[g.source] - g.to_sink_m[g.source] + margin
+    bin_m = max(BUDGET_TABLE_BIN_M, slack * n / BUDGET_TABLE_MAX_ENTRIES)
+    bins = np.floor(np.maximum(slack_used, 0.0) / bin_m).astype(np.int64)
+    n_bins = int(max(slack, 0.0) / bin_m) + 1
+    order, placed = _children_first(n, g.arc_tail, g.arc_head, bins == 0)
+    if placed < n:
+        return np.zeros((0, 0)), bin_m, margin
+    by_tail = np.argsort(g.arc_tail, kind="stable")
+    ptr = np.searchsorted(g.arc_tail[by_tail], np.arange(n + 1))
+    return (_fill_budget_table(order, ptr, g.arc_head[by_tail], bins[by_tail], gain[by_tail],
+                               g.sink, n, n_bins), bin_m, margin)
+
+
+@njit(cache=True)
+def _fill_budget_table(order, ptr, head, bins, gain, sink, n, n_bins):
+    table = np.full((n_bins, n), -np.inf)
+    for j in range(n_bins):
+        table[j, sink] = 0.0
+        for t in order:
+            if t == sink:
+                continue
+            top = -np.inf
+            for k in range(ptr[t], ptr[t + 1]):
+                if bins[k] <= j:
+                    v = gain[k] + table[j - bins[k], head[k]]
+                    if v > top:
+                        top = v
+            table[j, t] = top
+    return table
+
+
+@njit(cache=True)
+def _children_first(n, tail, head, keep):
+    """A topological order of the arcs ``keep``, each head before its tail, and how many
+    segments it places (fewer than n: the arcs close a cycle)."""
+    waiting = np.zeros(n, np.int64)  # kept arcs out of each segment not yet placed
+    into_ptr = np.zeros(n + 1, np.int64)
+    for a in range(len(tail)):
+        if keep[a]:
+            waiting[tail[a]] += 1
+            into_ptr[head[a] + 1] += 1
+    into_ptr = np.cumsum(into_ptr)
+    fill = into_ptr[:-1].copy()
+    into = np.empty(into_ptr[-1], np.int64)  # the tails of the kept arcs into each segment
+    for a in range(len(tail)):
+        if keep[a]:
+            into[fill[head[a]]] = tail[a]
+            fill[head[a]] += 1
+    stack = np.empty(n, np.int64)
+    top = 0
+    for v in range(n):
+        if waiting[v] == 0:
+            stack[top] = v
+            top += 1
+    order = np.empty(n, np.int64)
+    placed = 0
+    while top > 0:
+        top -= 1
+        v = stack[top]
+        order[placed] = v
+        placed += 1
+        for q in range(into_ptr[v], into_ptr[v + 1]):
+            u = into[q]
+            waiting[u] -= 1
+            if waiting[u] == 0:
+                stack[top] = u
+                top += 1
+    return order, placed

@@ -464,6 +464,38 @@ def test_partial_route_counts_match_point_to_polyline_distances():
         assert counts.tolist() == expected.tolist()
 
 
+def test_near_and_inside_equals_every_pair_compared():
+    """The route-by-route scan with its box skip and early stop gives the (point, route)
+    answers of comparing every point with every sample, d² ≤ reach² and √d² ≤ radius."""
+    from planner.probability import _near_and_inside
+
+    rng = np.random.default_rng(11)
+    for trial in range(30):
+        n_routes = int(rng.integers(1, 40))
+        centres = rng.uniform(0, 20_000, (n_routes, 2))
+        per_route = rng.integers(1, 30, n_routes)
+        route_of_sample = np.repeat(np.arange(n_routes), per_route)
+        samples = centres[route_of_sample] + rng.normal(0, rng.uniform(10, 3000),
+                                                        (len(route_of_sample), 2))
+        shuffle = rng.permutation(len(samples)) if trial % 2 else np.arange(len(samples))
+        samples, route_of_sample = samples[shuffle], route_of_sample[shuffle]
+        points = rng.uniform(-2000, 22_000, (200, 2))
+        points[:20] = samples[rng.integers(0, len(samples), 20)]  # on a sample
+        radius = float(rng.choice([0.0, 30.0, 800.0, 3000.0, 30_000.0]))
+        reach = radius + max(radius / 8.0, 25.0) / 2
+        near, inside = _near_and_inside(points, samples, route_of_sample, n_routes, radius,
+                                        reach)
+        d2 = ((points[:, None, :] - samples[None]) ** 2).sum(axis=2)
+        want_near = np.zeros((len(points), n_routes), bool)
+        want_inside = np.zeros((len(points), n_routes), bool)
+        for r in range(n_routes):
+            of_r = d2[:, route_of_sample == r]
+            want_near[:, r] = (of_r <= reach * reach).any(axis=1)
+            want_inside[:, r] = (np.sqrt(of_r) <= radius).any(axis=1)
+        assert (near == want_near).all() and (inside == want_inside).all()
+        assert want_near.any() and not want_near.all() or radius in (0.0, 30_000.0)
+
+
 def test_planner_never_imports_the_sumo_bindings():
     import subprocess
 

@@ -11,8 +11,10 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
+import planner.search as bnb
 from planner import FleetSnapshot, NoRouteError, PlannerParams, PlanStatus, RoutePlanner
 from planner.graph import (
+    BUDGET_RTOL,
     EdgeGraph,
     build_trip_graph,
     forced_ends,
@@ -20,7 +22,7 @@ from planner.graph import (
     walk_distances,
 )
 from planner.ilp import BackendMissing, LicenceRefused, build_path_model, split_solution
-from planner.search import search
+from planner.search import budget_table, search
 from sumo_net.network import Network
 
 BACKENDS = ["auto", "bnb", "gurobi", "highs"]
@@ -243,6 +245,10 @@ def test_search_and_ilps_match_brute_force_with_arbitrary_segment_weights(seed):
     assert found.proven_optimal
     assert found.value + fixed == pytest.approx(best, rel=1e-9, abs=1e-12)
     assert ends.route(g.route_edges(found.segments)) in routes
+    # with the budget table from the first node: it only prunes, so the same route
+    tabled = search(g, seg_w, 30.0, table_after_nodes=0)
+    assert tabled.proven_optimal and tabled.segments == found.segments
+    assert tabled.nodes <= found.nodes
     if g.source == g.sink:
         return
     model = build_path_model(g, seg_w)
@@ -262,3 +268,106 @@ def test_search_and_ilps_match_brute_force_with_arbitrary_segment_weights(seed):
         assert ends.route(g.route_edges(path)) in routes
         assert model.c[outcome.arcs].sum() + model.c0 + fixed == pytest.approx(best, rel=1e-6,
                                                                               abs=1e-9)
+
+
+def random_trip_graph(rng: np.random.Generator, alpha: float):
+    """The trip graph of a random trip on a random network with a budget of ``alpha`` × its
+    shortest simple route (None: no simple route, or the route is forced)."""
+    net = random_network(rng)
+    o, d = (int(x) for x in rng.choice(net.n_edges, 2, replace=False))
+    routes = simple_routes(net, o, d)
+    eg = EdgeGraph.of(net)
+    ends = forced_ends(eg, o, d)
+    if not routes or ends.complete:
+        return None
+    shortest = min(route_length(net, r) for r in routes)
+    walks = walk_distances(eg, ends.prefix[-1], ends.suffix[0], avoid=ends.avoid)
+    return build_trip_graph(eg, walks, alpha * shortest - ends.fixed_length(eg))
+
+
+def _segment_routes(g, budget):
+    """Every route of a trip graph by brute force: segment sequences from the source to the
+    sink entering no junction twice, with their lengths, within ``budget``."""
+    succ = {}
+    for a, (t, h) in enumerate(zip(g.arc_tail.tolist(), g.arc_head.tolist(), strict=True)):
+        succ.setdefault(t, []).append((h, float(g.arc_length[a])))
+    routes = []
+    stack = [([g.source], set(g.seg_junctions[g.source].tolist()), float(g.seg_length[g.source]))]
+    while stack:
+        path, seen, length = stack.pop()
+        if path[-1] == g.sink:
+            routes.append((path, length))
+            continue
+        for h, arc_m in succ.get(path[-1], []):
+            junctions = set(g.seg_junctions[h].tolist())
+            if not junctions & seen and length + arc_m <= budget:
+                stack.append((path + [h], seen | junctions, length + arc_m))
+    return routes
+
+
+def test_budget_table_bounds_every_route_from_every_point():
+    """U[⌊(e + m)/Δ⌋, t] ≥ what the rest of any route collects, at every segment t of every
+    route within the budget (e: the slack left there), on random trips with bins of 25 m and
+    of 1–400 m, random weights and, in half the cases, a price per metre on the arcs; and
+    equal to it somewhere (the table is not loose everywhere)."""
+    graphs = points = tight = 0
+    for seed in range(150):
+        rng = np.random.default_rng(20_000 + seed)
+        g = random_trip_graph(rng, float(rng.choice([1.0, 1.3, 2.0, 3.0])))
+        if g is None:
+            continue
+        weight = rng.exponential(1.0, g.n_segments) * (rng.random(g.n_segments) < 0.7)
+        gain = weight[g.arc_head]
+        if rng.random() < 0.5:
+            gain = gain - float(rng.uniform(0, 0.01)) * g.arc_length
+        budget = g.budget_m * (1 + BUDGET_RTOL)
+        arc_of = {(int(t), int(h)): a for a, (t, h) in enumerate(zip(g.arc_tail, g.arc_head,
+                                                                     strict=True))}
+        # bins of 25 m, of 1–400 m, and widened to keep the table within 10 entries
+        for bin_m, most in ((25.0, None), (float(rng.uniform(1, 400)), None), (25.0, 10)):
+            saved = bnb.BUDGET_TABLE_BIN_M, bnb.BUDGET_TABLE_MAX_ENTRIES
+            bnb.BUDGET_TABLE_BIN_M = bin_m
+            bnb.BUDGET_TABLE_MAX_ENTRIES = most or saved[1]
+            try:
+                table, used_bin, margin = budget_table(g, gain, budget)
+            finally:
+                bnb.BUDGET_TABLE_BIN_M, bnb.BUDGET_TABLE_MAX_ENTRIES = saved
+            if not table.size:
+                continue
+            assert used_bin >= bin_m and (used_bin == bin_m or table.size <= 10 + g.n_segments)
+            graphs += 1
+            for path, _ in _segment_routes(g, budget):
+                arcs = [arc_of[(a, b)] for a, b in zip(path, path[1:], strict=False)]
+                used = float(g.seg_length[g.source])
+                for i, t in enumerate(path[1:]):
+                    used += float(g.arc_length[arcs[i]])
+                    slack = budget - used - float(g.to_sink_m[t])
+                    j = min(int((slack + margin) / used_bin), table.shape[0] - 1)
+                    rest = float(gain[arcs[i + 1:]].sum())
+                    assert rest <= table[j, t] + 1e-9 * (1 + abs(table[j, t]))
+                    tight += rest >= table[j, t] - 1e-9 * (1 + abs(table[j, t]))
+                    points += 1
+    assert graphs >= 50 and points >= 1000 and tight >= 100, (graphs, points, tight)
+
+
+def test_budget_table_is_skipped_when_arcs_in_one_bin_close_a_cycle():
+    """With one bin wider than the whole slack every arc stays in bin 0: a trip graph with a
+    cycle gets no table, and the search (told to use it from the first node) is still exact."""
+    for seed in range(200):
+        rng = np.random.default_rng(30_000 + seed)
+        g = random_trip_graph(rng, 3.0)
+        if g is None:
+            continue
+        weight = rng.exponential(1.0, g.n_segments)
+        bnb.BUDGET_TABLE_BIN_M, saved = 1e9, bnb.BUDGET_TABLE_BIN_M
+        try:
+            table, _, _ = budget_table(g, weight[g.arc_head], g.budget_m)
+            tabled = search(g, weight, 30.0, table_after_nodes=0)
+        finally:
+            bnb.BUDGET_TABLE_BIN_M = saved
+        if table.size:
+            continue  # no cycle in this trip graph
+        plain = search(g, weight, 30.0)
+        assert tabled.proven_optimal and tabled.segments == plain.segments
+        return
+    pytest.fail("no random trip graph with a cycle")
