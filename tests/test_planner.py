@@ -464,6 +464,25 @@ def test_partial_route_counts_match_point_to_polyline_distances():
         assert counts.tolist() == expected.tolist()
 
 
+def test_budget_table_built_mid_search_prunes_and_keeps_the_route():
+    """On an 8×8 grid (about 10,800 nodes without the table) the budget table, built at the
+    first node or at a clock check part-way, gives the same route and value in fewer nodes."""
+    net = grid_network(8)
+    planner_ = RoutePlanner(net, PlannerParams(backend="bnb", alpha=1.6))
+    trip = planner_._prepare(0, net.n_edges - 1, *grid_inputs(net))
+    probs = planner_._probabilities(trip)
+    weight = np.zeros(net.n_edges)
+    weight[probs.edges] = probs.weight
+    g, seg_w = trip.graph, trip.graph.segment_sums(weight)
+    plain = planner.search.search(g, seg_w, 600.0, table_after_nodes=10**9)
+    assert plain.proven_optimal and plain.nodes > 5000
+    for after in (0, 512, 2048):
+        tabled = planner.search.search(g, seg_w, 600.0, table_after_nodes=after)
+        assert tabled.proven_optimal
+        assert tabled.segments == plain.segments and tabled.value == plain.value
+        assert after <= tabled.nodes < plain.nodes
+
+
 def test_near_and_inside_equals_every_pair_compared():
     """The route-by-route scan with its box skip and early stop gives the (point, route)
     answers of comparing every point with every sample, d² ≤ reach² and √d² ≤ radius."""
