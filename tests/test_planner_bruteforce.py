@@ -350,6 +350,33 @@ def test_budget_table_bounds_every_route_from_every_point():
     assert graphs >= 50 and points >= 1000 and tight >= 100, (graphs, points, tight)
 
 
+def test_budget_table_margin_gives_back_a_bin_a_negative_slack_took():
+    """By hand: the chain 0 → 1 → 2 → 3 (sink) of 10-m arcs, segment 0 of 10 m, budget 40.5 m,
+    and a distance to the sink at 2 one metre short (9 m instead of 10, the kind of error a
+    float sum makes, here large): arc 1 → 2 then takes −1 m of slack, counted as 0, and
+    2 → 3 takes +1 m. Entered at 1 with 0.5 m of slack, the route's rest is within it (−1 + 1
+    = 0), yet its binned slacks sum to 1 bin of 1 m: only the margin (n × 1 m + 1 mm) lets the
+    table see it."""
+    from types import SimpleNamespace
+
+    g = SimpleNamespace(
+        n_segments=4, source=0, sink=3, seg_length=np.array([10.0, 10.0, 10.0, 10.0]),
+        arc_tail=np.array([0, 1, 2]), arc_head=np.array([1, 2, 3]),
+        arc_length=np.array([10.0, 10.0, 10.0]), to_sink_m=np.array([30.0, 20.0, 9.0, 0.0]))
+    gain = np.array([1.0, 2.0, 4.0])  # the heads' weights: segments 1, 2, 3
+    saved = bnb.BUDGET_TABLE_BIN_M
+    bnb.BUDGET_TABLE_BIN_M = 1.0
+    try:
+        table, bin_m, margin = budget_table(g, gain, 40.5)
+    finally:
+        bnb.BUDGET_TABLE_BIN_M = saved
+    assert bin_m == 1.0 and margin == pytest.approx(4.001)
+    slack_at_1 = 40.5 - 10.0 - 10.0 - 20.0
+    j = min(int((slack_at_1 + margin) / bin_m), table.shape[0] - 1)
+    assert table[j, 1] == 6.0  # the rest of the route: segments 2 and 3
+    assert table[int(slack_at_1 / bin_m), 1] == -np.inf  # without the margin: no route
+
+
 def test_budget_table_is_skipped_when_arcs_in_one_bin_close_a_cycle():
     """With one bin wider than the whole slack every arc stays in bin 0: a trip graph with a
     cycle gets no table, and the search (told to use it from the first node) is still exact."""
