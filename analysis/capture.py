@@ -20,9 +20,10 @@ divided by that mean (the headroom taken as known).
 ``--csv`` writes one row per scenario × policy × metric × headroom figure with the columns
 ``world, scenario, policy, seeds, seed_use, diff_points, ci_low, ci_high, headroom_points,
 share, metric, headroom_kind, share_low, share_high``. ``--metrics`` writes, per scenario and
-policy, the mean and 95 % half-width of Table I's metrics, served_pct, km per served rider,
-the planner's CPU time per plan (p50, p95) and the route figures of :mod:`analysis.detours`,
-and each one's paired difference with the reference.
+policy (``seeds``: how many it shares with the reference; ``seed_range``: the first and last
+of its own, which its means are over), the mean and 95 % half-width of Table I's metrics,
+served_pct, km per served rider, the planner's CPU time per plan (p50, p95) and the route
+figures of :mod:`analysis.detours`, and each one's paired difference with the reference.
 """
 
 from __future__ import annotations
@@ -124,10 +125,12 @@ def capture(runs: Sequence[Run], seed_use: str, reference: str = "shortest"
         for policy in sorted(by_policy, key=lambda p: (p != reference, p)):
             own, ref = values[policy], values[reference]
             seeds = sorted(set(own) & set(ref))
+            mine = sorted(own)
             row: dict = {"world": world, "scenario": scen, "policy": policy,
-                         "seeds": len(seeds), "seed_use": seed_use}
+                         "seeds": len(seeds), "seed_range": f"{mine[0]}-{mine[-1]}",
+                         "seed_use": seed_use}
             for k in SUMMARY_FIELDS + TIMING_FIELDS + ROUTE_FIELDS:
-                m = mean_ci([own[s].get(k, math.nan) for s in sorted(own)])
+                m = mean_ci([own[s].get(k, math.nan) for s in mine])
                 row[k], row[k + "_ci"] = m.mean, m.half_width
                 if policy != reference:
                     d = mean_ci([own[s].get(k, math.nan) - ref[s].get(k, math.nan)

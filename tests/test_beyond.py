@@ -116,3 +116,4 @@ def test_capture_pairs_by_seed_and_divides_by_the_references_headroom(grid_net, 
             assert math.isnan(row["share"])
         assert row["ci_low"] <= row["diff_points"] <= row["ci_high"]
     assert {m["policy"] for m in metrics} == {"shortest", "PoolFirst"}
+    assert all(m["seeds"] == 2 and m["seed_range"] == "1-2" for m in metrics)
