@@ -72,8 +72,10 @@ LOCK_FILE = "run.lock"
 SUMMARY_ROOM = 4096  #: bytes the "running" summary.json reserves for an in-place "failed"
 
 
-class RunInterrupted(Exception):
-    """SIGTERM or Ctrl-C arrived; the run stops and keeps what it has written."""
+class RunInterrupted(BaseException):
+    """SIGTERM or Ctrl-C arrived; the run stops and keeps what it has written. A BaseException,
+    as KeyboardInterrupt is: raised by the signal handler wherever set-up happens to be, it must
+    pass the ``except Exception`` that turn a library's error into a clear one (SUMO's start)."""
 
 
 class RunRefused(RunInputError):

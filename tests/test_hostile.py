@@ -680,6 +680,8 @@ def test_rerun_of_a_failed_run_redoes_it_in_its_folder(grid_net, world, capsys):
 
 @pytest.mark.parametrize("phase, sig", [
     ("setup", signal.SIGINT), ("setup", signal.SIGTERM),
+    # inside SUMO's start, whose errors are caught as Exception (a stop used to end "failed")
+    ("sumo-start", signal.SIGINT), ("sumo-start", signal.SIGTERM),
     ("stepping", signal.SIGINT), ("stepping", signal.SIGTERM),
     ("writing", signal.SIGINT), ("writing", signal.SIGTERM),
 ])
@@ -697,6 +699,16 @@ def test_signal_at_every_phase_leaves_a_consistent_run(phase, sig, grid_net, wor
             return real(*a, **k)
 
         monkeypatch.setattr(cosim.demand.source, "prepare_demand", hit)
+    elif phase == "sumo-start":
+        import libsumo
+
+        real_start = libsumo.start
+
+        def hit(*a, **k):
+            os.kill(os.getpid(), sig)
+            return real_start(*a, **k)
+
+        monkeypatch.setattr(libsumo, "start", hit)
     elif phase == "stepping":
         real_step = Controller.step
 
@@ -721,7 +733,7 @@ def test_signal_at_every_phase_leaves_a_consistent_run(phase, sig, grid_net, wor
     s = summary_of(run_dir)
     assert snapshot(world, skip=out) == {k: v for k, v in before.items()}
     assert "Traceback" not in err
-    if phase == "setup":
+    if phase in ("setup", "sumo-start"):
         assert rc == 1 and s["status"] == "interrupted" and s["phase"] == "setup"
         assert stdout.startswith("interrupted:")
         return
@@ -1521,23 +1533,47 @@ def _summaries_under(out: Path) -> dict[str, str]:
     return found
 
 
-@pytest.mark.parametrize("sig, rc, name", [(signal.SIGTERM, 143, "SIGTERM"),
-                                           (signal.SIGINT, 130, "Ctrl-C")],
-                         ids=["SIGTERM", "SIGINT"])
-def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, grid_net, tmp_path):
+_REMOTE_CLUSTER = (
+    "import sys, logging\nfrom distributed import LocalCluster\n"
+    "c = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host='127.0.0.1', "
+    "dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR)\n"
+    "print(c.scheduler_address, flush=True)\nsys.stdin.read()\nc.close()\n")
+
+
+@pytest.mark.parametrize("sig, rc, name, remote", [(signal.SIGTERM, 143, "SIGTERM", False),
+                                                   (signal.SIGINT, 130, "Ctrl-C", False),
+                                                   (signal.SIGTERM, 143, "SIGTERM", True)],
+                         ids=["SIGTERM", "SIGINT", "SIGTERM-scheduler"])
+def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, remote, grid_net,
+                                                         tmp_path):
     """One run complete, one running, one never started when the driver is signalled: study.csv
     says complete, interrupted, pending (SIGTERM used to kill the driver with study.csv still
-    saying queued, or not there at all), and no process of the sweep is left."""
+    saying queued, or not there at all), the running run is stopped (on a scheduler of its own
+    too, whose workers outlive the sweep: it used to run on and end "complete" while study.csv
+    said interrupted) and no process of the sweep is left."""
+    scheduler: list[str] = []
+    if remote:
+        cluster = subprocess.Popen([sys.executable, "-c", _REMOTE_CLUSTER], stdin=subprocess.PIPE,
+                                   stdout=subprocess.PIPE, text=True)
+        scheduler = ["--scheduler", cluster.stdout.readline().strip()]
+    try:
+        _signal_a_sweep(sig, rc, name, scheduler, grid_net, tmp_path)
+    finally:
+        if remote:
+            cluster.communicate("", timeout=60)
+
+
+def _signal_a_sweep(sig, rc, name, scheduler, grid_net, tmp_path):
     import csv as csv_module
 
     study = tmp_path / "study.toml"
     study.write_text(f'name = "sig"\n[set]\nnet = "{grid_net}"\n"fleet.size" = 3\n'
                      '"background.vehicles_per_hour" = 0\n"demand.synthetic_uniform" = true\n'
                      '"demand.requests_per_hour" = [600]\n[grid]\n'
-                     'duration_s = [300, 28000, 28001]\n')
+                     'duration_s = [300, 200000, 200001]\n')
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "cosim", "sweep", "--config", str(study),
-                             "--out", str(out), "--workers", "1", "--no-progress"],
+                             "--out", str(out), "--workers", "1", "--no-progress", *scheduler],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -1561,10 +1597,16 @@ def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, grid_net
                                                    f"; what finished is in {out}")
     with open(out / "study.csv", newline="") as fh:
         rows = {r["duration_s"]: r for r in csv_module.DictReader(fh)}
-    assert [rows[d]["status"] for d in ("300.0", "28000.0", "28001.0")] == \
+    assert [rows[d]["status"] for d in ("300.0", "200000.0", "200001.0")] == \
         ["complete", "interrupted", "pending"], rows
-    assert rows["28000.0"]["attempts"] == "1" and rows["28001.0"]["attempts"] == "0"
-    assert rows["28000.0"]["error"] == f"sweep interrupted ({name})"
+    assert rows["200000.0"]["attempts"] == "1" and rows["200001.0"]["attempts"] == "0"
+    assert rows["200000.0"]["error"] == f"sweep interrupted ({name})"
+    # the run's own folder agrees: it was stopped, not failed, and wrote its end
+    run_dir = Path(rows["200000.0"]["run_dir"])
+    deadline = time.monotonic() + 60  # a remote worker installs it after the driver has gone
+    while summary_of(run_dir)["status"] == "running" and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert summary_of(run_dir)["status"] == "interrupted"
     assert json.loads((out / "study.json").read_text())["counts"] == \
         {"complete": 1, "interrupted": 1, "pending": 1}
     gone, alive = psutil.wait_procs(children, timeout=30)

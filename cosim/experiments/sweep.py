@@ -151,6 +151,7 @@ from cosim.experiments.sweep_child import (
     read_status,
     read_summary,
     reset_attempts,
+    stop_runs,
 )
 from cosim.scenario import (
     DEFAULT_SCENARIO,
@@ -771,6 +772,7 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
                 bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in sorted(c.items())))
             write_study_files(result)
     except KeyboardInterrupt:
+        _stop_live_runs(client, live)
         client.cancel([f for f, _ in live.values()])
         for rec in result.records.values():
             if rec["status"] in ("queued", "retrying"):
@@ -778,6 +780,26 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
                 rec["status"] = RunStatus.INTERRUPTED if rec["attempts"] else RunStatus.PENDING
                 rec["error"] = f"sweep interrupted ({_STOP_SIGNAL.get('name') or 'Ctrl-C'})"
         raise
+
+
+STOP_WAIT_S = 60.0  #: how long an interrupted sweep waits for its stopped runs to write their end
+
+
+def _stop_live_runs(client, live: dict) -> None:
+    """SIGTERM this sweep's running runs on every worker and wait (at most STOP_WAIT_S) for
+    their tasks to keep what the runs wrote. Closing the cluster alone stops them too, but only
+    once each worker process has been killed (seconds later: a short run could finish first),
+    and a worker of a remote scheduler is not closed at all."""
+    from distributed import wait
+
+    run_ids = [p.run_id for _, p in live.values()]
+    if not run_ids:
+        return
+    try:
+        client.run(stop_runs, run_ids)
+        wait([f for f, _ in live.values()], timeout=STOP_WAIT_S)
+    except Exception as exc:  # noqa: BLE001 - a stop must not fail: the cluster's close follows
+        log.warning("stopping the running runs: %s", " ".join(str(exc).split()))
 
 
 STUDY_COLUMNS = ("run_id", "status", "attempts")

@@ -257,6 +257,23 @@ def execute_run(spec: dict) -> dict:
                 os.close(held)
 
 
+#: run id -> the process running it, on this worker (read by :func:`stop_runs`)
+_RUNNING: dict[str, subprocess.Popen] = {}
+
+
+def stop_runs(run_ids: list[str]) -> list[str]:
+    """SIGTERM the processes of these runs on this worker (an interrupted sweep calls it on
+    every worker through ``client.run``, which does not wait for the busy task thread): each
+    writes what it has and ends as ``interrupted`` within a step. Returns the ids it stopped."""
+    stopped = []
+    for run_id in run_ids:
+        proc = _RUNNING.get(run_id)
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            stopped.append(run_id)
+    return stopped
+
+
 def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
                     held: int | None) -> dict:
     meta = sweep_dir(run_dir)
@@ -275,6 +292,7 @@ def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
     with open(work / "sweep.log", "wb") as log:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log,
                                 stderr=subprocess.STDOUT, pass_fds=(fd,))
+        _RUNNING[run_id] = proc
         try:
             rc = proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -289,6 +307,8 @@ def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
             proc.kill()
             proc.wait()
             raise
+        finally:
+            _RUNNING.pop(run_id, None)
     wall = time.perf_counter() - t0
     cpu = _children_cpu_s() - cpu0  # one task at a time per worker: this run's CPU time
     summary = read_summary(work)
