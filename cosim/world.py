@@ -728,15 +728,6 @@ def meso_segments(length_m: float, segment_m: float = MESO_EDGE_LENGTH_M) -> int
     return max(1, int(np.floor(length_m / segment_m + 0.5)))
 
 
-@dataclass
-class _MesoSegment:
-    """The segment a meso taxi was last seen on and when it entered it."""
-
-    segment_id: str
-    entered_s: float
-    pos_m: float = 0.0  #: the last position reported on it (positions never go back)
-
-
 class SumoMesoWorld(SumoWorld):
     """SUMO's mesoscopic model (start it with :data:`MESO_OPTIONS` on the command line): the
     same taxis, persons and dispatch, with what meso lacks made up here.
@@ -768,9 +759,19 @@ class SumoMesoWorld(SumoWorld):
     def __init__(self, command: list[str], edge_ids: list[str]):
         super().__init__(command, edge_ids)
         self._length = {e: float(self._ts.lane.getLength(f"{e}_0")) for e in edge_ids}
-        self._odometer: dict[str, float] = {}
-        self._last_seen: dict[str, tuple[str, float]] = {}  # taxi -> (edge, position)
-        self._segment: dict[str, _MesoSegment] = {}
+        self._edge_index = {e: i for i, e in enumerate(edge_ids)}
+        # Per taxi (aligned with self._taxis), so that a step's bookkeeping is array work and
+        # only the taxis that changed segment or edge are visited one by one:
+        self._index: dict[str, int] = {}  # taxi -> its position in self._taxis
+        self._seg_id: list[str | None] = []  # segment last seen on (None: none yet)
+        self._seg_edge: list[str] = []  # its edge (a junction's id on a junction)
+        self._seg_start = np.zeros(0)  # metres from the edge's start to it (NaN: no segment)
+        self._seg_len = np.zeros(0)  # the segment's length (NaN: a junction or no segment)
+        self._seg_entered = np.zeros(0)  # when the taxi entered it (s)
+        self._seg_pos = np.zeros(0)  # the last position reported on it (never goes back)
+        self._last_edge = np.zeros(0, dtype=int)  # edge index last seen on (-1: none yet)
+        self._last_pos = np.zeros(0)  # and the position there
+        self._odometer = np.zeros(0)
         #: taxi -> (edge the taxi must leave first, stops to insert then)
         self._held: dict[str, tuple[str, list]] = {}
         # the segment is read with the other variables, once a step (it is needed every step)
@@ -786,16 +787,28 @@ class SumoMesoWorld(SumoWorld):
             self._columns = (self.steps, self._taxi_columns())
         return self._columns[1]
 
+    def add_taxi(self, taxi_id: str, edge_id: str, depart_pos: str = "random",
+                 group: str = "") -> None:
+        super().add_taxi(taxi_id, edge_id, depart_pos, group)
+        self._index[taxi_id] = len(self._taxis) - 1
+        self._seg_id.append(None)
+        self._seg_edge.append("")
+        self._seg_entered, self._seg_pos, self._last_pos, self._odometer = (
+            np.append(a, 0.0) for a in (self._seg_entered, self._seg_pos, self._last_pos,
+                                        self._odometer))
+        self._seg_start = np.append(self._seg_start, np.nan)
+        self._seg_len = np.append(self._seg_len, np.nan)
+        self._last_edge = np.append(self._last_edge, -1)
+
     def step(self) -> None:
         super().step()
         now = self.time_s
         veh = self._ts.vehicle
         # a taxi not inserted yet is on segment "" until it is
         segments = self._columns_now()[-1]  # VAR_SEGMENT_ID, the last variable
-        for taxi, segment in zip(self._taxis, segments, strict=True):
-            seen = self._segment.get(taxi)
-            if seen is None or seen.segment_id != segment:
-                self._segment[taxi] = _MesoSegment(segment, now)
+        for k in [k for k, (was, seg) in enumerate(zip(self._seg_id, segments, strict=True))
+                  if was != seg]:
+            self._enter(k, segments[k], now)
         for taxi in list(self._held):
             if veh.getRoadID(taxi) != self._held[taxi][0]:  # SUMO's edge: none on a junction
                 self._insert_held(taxi)
@@ -836,10 +849,10 @@ class SumoMesoWorld(SumoWorld):
     def _behind(self, taxi_id: str, pos_m: float) -> bool:
         """Whether a stop at ``pos_m`` on the edge SUMO has the taxi on lies on the taxi's
         segment or behind it (always, while it crosses the junction at the edge's end)."""
-        seen = self._segment.get(taxi_id)
-        if seen is None:  # not inserted yet: at the start of its edge
+        segment_id = self._seg_id[self._index[taxi_id]]
+        if segment_id is None:  # not inserted yet: at the start of its edge
             return False
-        edge, index = seen.segment_id.rsplit(":", 1)
+        edge, index = segment_id.rsplit(":", 1)
         if edge not in self._length:
             return True
         length = self._length[edge]
@@ -867,32 +880,38 @@ class SumoMesoWorld(SumoWorld):
     def taxis(self) -> TaxiSnapshot:
         """As micro, with the positions, brake gaps and odometer above."""
         snap = super().taxis()
-        now = self.time_s
-        speeds = self._columns_now()[self._speed_column]
-        road = list(snap.road)
+        n = len(snap.ids)
+        speeds = np.array(self._columns_now()[self._speed_column], dtype=float)
+        # a taxi with a segment, inserted: on its segment's edge, or on a junction
+        placed = ~np.isnan(self._seg_start[:n]) & snap.in_network
+        on_edge = placed & ~np.isnan(self._seg_len[:n])
+        road = [e if p else r for e, p, r in zip(self._seg_edge, placed.tolist(), snap.road,
+                                                 strict=True)]
+        start, length = self._seg_start[on_edge], self._seg_len[on_edge]
+        driven = speeds[on_edge] * (self.time_s - self._seg_entered[on_edge])
+        self._seg_pos[on_edge] = np.maximum(self._seg_pos[on_edge],
+                                            start + np.minimum(driven, 0.99 * length))
         pos = snap.lane_pos_m.copy()
-        gap = np.zeros(len(snap.ids))
-        in_network = snap.in_network.tolist()
-        places = self._places
-        for k, taxi in enumerate(snap.ids):
-            seen = self._segment.get(taxi)
-            if seen is None or not in_network[k]:
-                continue
-            edge, start, length = (places.get(seen.segment_id)
-                                   or self._place(seen.segment_id))
-            road[k] = edge
-            if length is None:  # a junction
-                pos[k] = 0.0
-                continue
-            driven = float(speeds[k]) * (now - seen.entered_s)
-            seen.pos_m = max(seen.pos_m, start + min(driven, 0.99 * length))
-            pos[k] = seen.pos_m
-            gap[k] = start + length - seen.pos_m + MESO_BOUNDARY_M
-        odometer = np.array([self._drive(t, e, p, i) for t, e, p, i in
-                             zip(snap.ids, road, pos.tolist(), snap.route_index.tolist(),
-                                 strict=True)])
+        pos[placed] = 0.0
+        pos[on_edge] = self._seg_pos[on_edge]
+        gap = np.zeros(n)
+        gap[on_edge] = start + length - self._seg_pos[on_edge] + MESO_BOUNDARY_M
+        odometer = self._drive(snap.ids, road, pos, snap.route_index)
         return dataclasses.replace(snap, road=tuple(road), lane_pos_m=pos, odometer_m=odometer,
                                    brake_gap_m=gap)
+
+    def _enter(self, k: int, segment_id: str, now: float) -> None:
+        """Taxi ``k`` is on ``segment_id`` (``""``: not inserted) since ``now``."""
+        self._seg_id[k] = segment_id
+        self._seg_entered[k] = now
+        self._seg_pos[k] = 0.0
+        if ":" not in segment_id:  # no segment (not inserted): no place
+            self._seg_start[k] = self._seg_len[k] = np.nan
+            return
+        edge, start, length = self._places.get(segment_id) or self._place(segment_id)
+        self._seg_edge[k] = edge
+        self._seg_start[k] = start
+        self._seg_len[k] = np.nan if length is None else length
 
     def _place(self, segment_id: str) -> tuple[str, float, float | None]:
         """A segment's edge, start (m) and length (m; None on a junction), kept by id."""
@@ -903,31 +922,38 @@ class SumoMesoWorld(SumoWorld):
         self._places[segment_id] = place
         return place
 
-    def _drive(self, taxi_id: str, edge: str, pos: float, route_index: int) -> float:
-        """Metres from where the taxi was last seen to ``pos`` on ``edge``, along its route
-        (edges it passed within the step included), added to its odometer. ``route_index``
-        (SUMO's, of the taxi's current edge) says which pass of an edge the route is on: a
-        route round the block holds some edges twice."""
-        last = self._last_seen.get(taxi_id)
-        if edge not in self._length:  # not inserted yet
-            return self._odometer.setdefault(taxi_id, 0.0)
-        self._last_seen[taxi_id] = (edge, pos)
-        if last is None:
-            return self._odometer.setdefault(taxi_id, 0.0)
-        e0, p0 = last
-        if e0 == edge:
-            d = max(pos - p0, 0.0)
+    def _drive(self, ids: tuple[str, ...], road: list[str], pos: np.ndarray,
+               route_index: np.ndarray) -> np.ndarray:
+        """Every taxi's odometer: the metres from where it was last seen on an edge to ``pos``
+        on ``road`` (on a junction, or not inserted: nothing yet) added to it."""
+        edge = np.array([self._edge_index.get(r, -1) for r in road], dtype=int)
+        last = self._last_edge[:len(ids)]
+        known = edge >= 0
+        same = known & (edge == last)
+        d = np.zeros(len(ids))
+        d[same] = np.maximum(pos[same] - self._last_pos[same], 0.0)
+        for k in np.flatnonzero(known & (last >= 0) & (edge != last)):
+            d[k] = self._route_gap_m(ids[k], self._edge_ids[last[k]], float(self._last_pos[k]),
+                                     road[k], float(pos[k]), int(route_index[k]))
+        self._odometer[:len(ids)] += d
+        self._last_edge[:len(ids)][known] = edge[known]
+        self._last_pos[:len(ids)][known] = pos[known]
+        return self._odometer[:len(ids)].copy()
+
+    def _route_gap_m(self, taxi_id: str, e0: str, p0: float, edge: str, pos: float,
+                     route_index: int) -> float:
+        """Metres along the taxi's route from ``p0`` on ``e0`` to ``pos`` on ``edge`` (the edges
+        it passed within the step included). ``route_index`` (SUMO's, of the taxi's current
+        edge) says which pass of an edge the route is on: a route round the block holds some
+        edges twice."""
+        route = self.route(taxi_id)
+        if 0 <= route_index < len(route) and route[route_index] == edge:
+            i = route_index
         else:
-            route = self.route(taxi_id)
-            if 0 <= route_index < len(route) and route[route_index] == edge:
-                i = route_index
-            else:
-                i = route.index(edge) if edge in route else -1
-            j = max((k for k in range(i) if route[k] == e0), default=-1) if i > 0 else -1
-            between = route[j + 1:i] if j >= 0 else ()
-            d = (self._length[e0] - p0 + sum(self._length[x] for x in between) + pos)
-        self._odometer[taxi_id] += d
-        return self._odometer[taxi_id]
+            i = route.index(edge) if edge in route else -1
+        j = max((k for k in range(i) if route[k] == e0), default=-1) if i > 0 else -1
+        between = route[j + 1:i] if j >= 0 else ()
+        return self._length[e0] - p0 + sum(self._length[x] for x in between) + pos
 
 
 def close_stray_simulation() -> None:

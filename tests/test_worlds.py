@@ -281,15 +281,23 @@ def test_the_meso_odometer_counts_the_pass_of_an_edge_the_route_is_on():
     S is the 40 m between them, not the loop from the first pass of R (the first occurrence of
     S in the route is the wrong one). Lengths: R 10 m, S 30 m, A 100 m, B 200 m, C 50 m."""
     world = object.__new__(SumoMesoWorld)
+    world._edge_ids = ["R", "S", "A", "B", "C"]
     world._length = {"R": 10.0, "S": 30.0, "A": 100.0, "B": 200.0, "C": 50.0}
-    world._odometer, world._last_seen = {}, {}
+    world._edge_index = {e: i for i, e in enumerate(world._edge_ids)}
+    world._last_edge, world._last_pos, world._odometer = np.array([-1]), np.zeros(1), np.zeros(1)
     route = ("R", "A", "S", "B", "C", "R", "S")
     world.route = lambda taxi_id: route
-    assert world._drive("t", "R", 2.0, 0) == 0.0  # first seen
-    assert world._drive("t", "A", 50.0, 1) == pytest.approx(8.0 + 50.0)
-    assert world._drive("t", "C", 5.0, 4) == pytest.approx(58.0 + 50.0 + 30.0 + 200.0 + 5.0)
-    assert world._drive("t", "R", 4.0, 5) == pytest.approx(343.0 + 45.0 + 4.0)
-    assert world._drive("t", "S", 10.0, 6) == pytest.approx(392.0 + 6.0 + 10.0)
+
+    def drive(edge, pos, index):
+        return float(world._drive(("t",), [edge], np.array([pos]), np.array([index]))[0])
+
+    assert drive("R", 2.0, 0) == 0.0  # first seen
+    assert drive(":J_0", 0.0, 0) == 0.0  # on a junction: counted once it is on the next edge
+    assert drive("A", 50.0, 1) == pytest.approx(8.0 + 50.0)
+    assert drive("A", 49.0, 1) == pytest.approx(58.0)  # nothing for a step back; from 49 on
+    assert drive("C", 5.0, 4) == pytest.approx(58.0 + 51.0 + 30.0 + 200.0 + 5.0)
+    assert drive("R", 4.0, 5) == pytest.approx(344.0 + 45.0 + 4.0)
+    assert drive("S", 10.0, 6) == pytest.approx(393.0 + 6.0 + 10.0)
 
 
 def test_meso_positions_move_with_the_taxi_and_a_stop_on_its_segment_is_behind(grid_net,
