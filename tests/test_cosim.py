@@ -315,7 +315,7 @@ def test_sigterm_leaves_consistent_files_and_status_interrupted(grid, tmp_path):
 
     net_path, _ = grid
     out = tmp_path / "runs"
-    cmd = [sys.executable, "-m", "cosim", "run", "--net", str(net_path), "--duration", "36000",
+    cmd = [sys.executable, "-m", "cosim", "run", "--net", str(net_path), "--duration", "200000",
            "--fleet", "3", "--policy", "shortest", "--no-progress", "--out", str(out),
            "--set", "demand.synthetic_uniform=true", "--set", "background.vehicles_per_hour=0",
            "--set", "demand.requests_per_hour=[600]"]

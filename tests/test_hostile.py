@@ -846,7 +846,7 @@ def _wait_for_rows(out: Path, n: int, proc, timeout: float = 60) -> Path:
 
 def test_concurrent_runs_on_one_folder(grid_net, world, capsys):
     out = world / "runs"
-    argv = ["--net", str(grid_net), "--out", str(out), "--duration", "36000", *SHORT]
+    argv = ["--net", str(grid_net), "--out", str(out), "--duration", "200000", *SHORT]
     first = subprocess.Popen([sys.executable, "-m", "cosim", "run", *argv],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
