@@ -240,3 +240,22 @@ def test_the_phase_clock_books_each_lap_to_its_phase(monkeypatch):
     clock.lap("observe")
     clock.lap("world")
     assert clock.cpu_s == {"observe": 0.5 + 5.75, "world": 2.5 + 0.5}
+
+
+def _stopped_in_set_up(*args):
+    from cosim.run import RunInterrupted
+
+    raise RunInterrupted("SIGTERM during set-up")
+
+
+def test_a_run_stopped_in_its_set_up_comes_back_from_the_pool_worker():
+    """RunInterrupted is a BaseException: raised in a Pool worker it killed the worker and
+    left ``apply`` waiting for ever; through in_pool_worker it is an error the caller sees."""
+    import multiprocessing
+
+    from cosim.experiments.bench import in_pool_worker
+
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        job = pool.apply_async(in_pool_worker, (_stopped_in_set_up, "scenario", "/tmp"))
+        with pytest.raises(RuntimeError, match="stopped during its set-up"):
+            job.get(timeout=60)

@@ -1540,30 +1540,34 @@ _REMOTE_CLUSTER = (
     "print(c.scheduler_address, flush=True)\nsys.stdin.read()\nc.close()\n")
 
 
-@pytest.mark.parametrize("sig, rc, name, remote", [(signal.SIGTERM, 143, "SIGTERM", False),
-                                                   (signal.SIGINT, 130, "Ctrl-C", False),
-                                                   (signal.SIGTERM, 143, "SIGTERM", True)],
-                         ids=["SIGTERM", "SIGINT", "SIGTERM-scheduler"])
-def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, remote, grid_net,
+@pytest.mark.parametrize("sig, rc, name, remote, group", [
+    (signal.SIGTERM, 143, "SIGTERM", False, False),
+    (signal.SIGINT, 130, "Ctrl-C", False, False),
+    # Ctrl-C typed in a terminal: every process of the group gets it, the workers too
+    (signal.SIGINT, 130, "Ctrl-C", False, True),
+    (signal.SIGTERM, 143, "SIGTERM", True, False)],
+    ids=["SIGTERM", "SIGINT", "SIGINT-group", "SIGTERM-scheduler"])
+def test_sweep_driver_signal_leaves_a_truthful_study_csv(sig, rc, name, remote, group, grid_net,
                                                          tmp_path):
     """One run complete, one running, one never started when the driver is signalled: study.csv
     says complete, interrupted, pending (SIGTERM used to kill the driver with study.csv still
-    saying queued, or not there at all), the running run is stopped (on a scheduler of its own
-    too, whose workers outlive the sweep: it used to run on and end "complete" while study.csv
-    said interrupted) and no process of the sweep is left."""
+    saying queued, or not there at all), the running run is stopped and its folder installed
+    before the driver exits (a worker killed by the terminal's Ctrl-C used to leave it in
+    .sweep/new/; on a scheduler of its own, whose workers outlive the sweep, it used to run on
+    and end "complete" while study.csv said interrupted) and no process of the sweep is left."""
     scheduler: list[str] = []
     if remote:
         cluster = subprocess.Popen([sys.executable, "-c", _REMOTE_CLUSTER], stdin=subprocess.PIPE,
                                    stdout=subprocess.PIPE, text=True)
         scheduler = ["--scheduler", cluster.stdout.readline().strip()]
     try:
-        _signal_a_sweep(sig, rc, name, scheduler, grid_net, tmp_path)
+        _signal_a_sweep(sig, rc, name, scheduler, group, grid_net, tmp_path)
     finally:
         if remote:
             cluster.communicate("", timeout=60)
 
 
-def _signal_a_sweep(sig, rc, name, scheduler, grid_net, tmp_path):
+def _signal_a_sweep(sig, rc, name, scheduler, group, grid_net, tmp_path):
     import csv as csv_module
 
     study = tmp_path / "study.toml"
@@ -1574,7 +1578,8 @@ def _signal_a_sweep(sig, rc, name, scheduler, grid_net, tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "cosim", "sweep", "--config", str(study),
                              "--out", str(out), "--workers", "1", "--no-progress", *scheduler],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=group)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
@@ -1586,7 +1591,10 @@ def _signal_a_sweep(sig, rc, name, scheduler, grid_net, tmp_path):
         else:
             raise AssertionError(f"the sweep never got going: {_summaries_under(out)}")
         children = psutil.Process(proc.pid).children(recursive=True)
-        proc.send_signal(sig)
+        if group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -1603,14 +1611,130 @@ def _signal_a_sweep(sig, rc, name, scheduler, grid_net, tmp_path):
     assert rows["200000.0"]["error"] == f"sweep interrupted ({name})"
     # the run's own folder agrees: it was stopped, not failed, and wrote its end
     run_dir = Path(rows["200000.0"]["run_dir"])
-    deadline = time.monotonic() + 60  # a remote worker installs it after the driver has gone
-    while summary_of(run_dir)["status"] == "running" and time.monotonic() < deadline:
-        time.sleep(0.2)
+    if scheduler:  # a remote worker may install it after the driver has gone
+        deadline = time.monotonic() + 60
+        while not (run_dir / "summary.json").is_file() and time.monotonic() < deadline:
+            time.sleep(0.2)
+    else:  # installed before the driver exits, nothing left half-way in .sweep/new/
+        assert not (out / ".sweep" / "new" / run_dir.name).exists()
     assert summary_of(run_dir)["status"] == "interrupted"
     assert json.loads((out / "study.json").read_text())["counts"] == \
         {"complete": 1, "interrupted": 1, "pending": 1}
     gone, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, alive
+
+
+@pytest.mark.parametrize("sig, rc, group", [(signal.SIGTERM, 143, False),
+                                            (signal.SIGINT, 130, True)],
+                         ids=["SIGTERM", "SIGINT-group"])
+def test_compare_stopped_stops_its_runs_and_says_so(sig, rc, group, grid_net, tmp_path):
+    """`cosim compare` (make cosim's job) signalled while two runs are running: they stop and
+    say interrupted, the command says so and exits 130/143, and no worker is left (SIGTERM
+    used to kill the parent at once and leave its workers running the runs to the end)."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "compare", "--net", str(grid_net),
+                             "--out", str(out), "--duration", "200000", "--fleet", "3",
+                             "--set", "demand.synthetic_uniform=true",
+                             "--set", "background.vehicles_per_hour=0",
+                             "--set", "demand.requests_per_hour=[600]"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=group)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            states = [summary_of(d)["status"] for d in out.glob("*") if (d / "summary.json").is_file()]
+            if states.count("running") == 2:
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        else:
+            raise AssertionError("the comparison never got going")
+        children = psutil.Process(proc.pid).children(recursive=True)
+        if group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == rc, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(
+        f"interrupted ({'SIGTERM' if rc == 143 else 'Ctrl-C'}): the runs stopped keep")
+    states = sorted(summary_of(d)["status"] for d in out.glob("*") if (d / "summary.json").is_file())
+    assert states == ["interrupted", "interrupted"], states
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    assert not alive, alive
+
+
+def test_compare_worker_stopped_in_set_up_reports_it_and_starts_no_more(monkeypatch, tmp_path):
+    """A compare worker whose run was stopped before its folder existed (RunInterrupted, which
+    used to escape as a traceback) says interrupted, and the tasks it was handed after that
+    are not started."""
+    import cosim.experiments.compare as compare_module
+    import cosim.run
+    from cosim.scenario import Scenario
+
+    def stopped(*a, **k):
+        raise cosim.run.RunInterrupted("SIGTERM during set-up")
+
+    monkeypatch.setattr(cosim.run, "run", stopped)
+    monkeypatch.setattr(compare_module, "_STOPPING", False)
+    assert compare_module._run_one(Scenario(), tmp_path) == (None, "interrupted", {})
+    assert compare_module._run_one(Scenario(), tmp_path) == (None, "not started", {})
+
+
+def test_stop_runs_stops_only_its_own_sweep_and_starts_nothing_after(tmp_path):
+    """Two sweeps on one worker with the same run id (the same scenario in two studies): a stop
+    of one SIGTERMs its run only, and a task of the stopped sweep that comes later does not
+    start its run (nor count an attempt)."""
+    from cosim.experiments import sweep_child as sc
+
+    sleep = [sys.executable, "-c", "import time; time.sleep(60)"]
+    a, b = subprocess.Popen(sleep), subprocess.Popen(sleep)
+    try:
+        sc._RUNNING[("sweep-a", str(tmp_path / "a" / "r1"))] = a
+        sc._RUNNING[("sweep-b", str(tmp_path / "b" / "r1"))] = b
+        assert sc.stop_runs("sweep-a") == [str(tmp_path / "a" / "r1")]
+        assert a.wait(timeout=30) == -signal.SIGTERM
+        assert b.poll() is None
+        spec = {"run_id": "r1", "run_dir": str(tmp_path / "a" / "r1"), "scenario_toml": "",
+                "timeout_s": 0, "sweep_token": "sweep-a"}
+        res = sc.execute_run(spec)
+        assert res["status"] == "interrupted" and res["attempts"] == 0
+        assert "before this run started" in res["error"]
+        assert not (tmp_path / "a" / "r1").exists()
+    finally:
+        for proc in (a, b):
+            proc.kill()
+            proc.wait()
+        sc._RUNNING.clear()
+        sc._STOPPED.discard("sweep-a")
+
+
+def test_a_run_stopped_in_its_start_up_is_interrupted_not_failed(tmp_path, monkeypatch):
+    """SIGTERM before the run process has its handler kills it outright (exit -15, nothing
+    written): stopped by its sweep, the run is interrupted (it used to be recorded failed)."""
+    import threading
+
+    from cosim.experiments import sweep_child as sc
+
+    real = subprocess.Popen
+    monkeypatch.setattr(sc.subprocess, "Popen", lambda cmd, **kw: real(
+        [sys.executable, "-c", "import time; time.sleep(60)"], **kw))  # no handler, as at start
+    spec = {"run_id": "r1", "run_dir": str(tmp_path / "r1"), "scenario_toml": "x = 1\n",
+            "timeout_s": 0, "sweep_token": "sweep-c"}
+    timer = threading.Timer(1.0, sc.stop_runs, args=("sweep-c",))
+    timer.start()
+    try:
+        res = sc.execute_run(spec)
+    finally:
+        timer.cancel()
+        sc._STOPPED.discard("sweep-c")
+    assert res["status"] == "interrupted", res
+    assert "start-up" in res["error"] and res["attempts"] == 1
+    assert summary_of(tmp_path / "r1")["status"] == "interrupted"
 
 
 # ------------------------------------------------------------------------ disk cache integrity

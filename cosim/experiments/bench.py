@@ -113,7 +113,19 @@ def _controlled(scenario: Scenario, out: str) -> dict:
 def _in_fresh_process(arm: Callable[[Scenario, str], dict], scenario: Scenario) -> dict:
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp, ctx.Pool(1) as pool:
-        return pool.apply(arm, (scenario, tmp))
+        return pool.apply(in_pool_worker, (arm, scenario, tmp))
+
+
+def in_pool_worker(fn: Callable[..., dict], *args) -> dict:
+    """``fn(*args)`` in a ``multiprocessing.Pool`` worker. A run stopped during set-up raises
+    RunInterrupted, a BaseException: the worker would die of it and ``apply`` wait for ever,
+    so it comes back as an error the caller sees."""
+    from cosim.run import RunInterrupted
+
+    try:
+        return fn(*args)
+    except RunInterrupted as exc:
+        raise RuntimeError(f"the run was stopped during its set-up ({exc})") from None
 
 
 def _scenario_figures(scenario: Scenario) -> dict:

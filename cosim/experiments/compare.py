@@ -6,6 +6,7 @@ same seed and demand. Each run is its own process (libsumo allows one simulation
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import multiprocessing
@@ -30,14 +31,64 @@ def comparison_scenarios(base: Scenario) -> dict[str, Scenario]:
     }
 
 
+#: in a pool worker: the comparison is being stopped, start no further run
+_STOPPING = False
+
+
+def _worker_init() -> None:
+    """A pool worker leaves Ctrl-C to the parent, which stops the runs itself (an idle worker
+    killed by it would break the pool and take the other runs' results with it); the
+    parent's SIGTERM stops the run in progress (run()'s own handler) and every later one."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stop_worker)
+
+
+def _stop_worker(signum, frame) -> None:
+    global _STOPPING
+    _STOPPING = True
+
+
 def _run_one(scenario: Scenario, out: Path):
     import logging
 
-    from cosim.run import run
+    from cosim.run import RunInterrupted, run
 
+    global _STOPPING
+    if _STOPPING:  # a task the pool had handed this worker before the stop
+        return None, NOT_STARTED, {}
     logging.basicConfig(level=logging.WARNING)
-    result = run(scenario, out, progress=False)
+    try:
+        result = run(scenario, out, progress=False)
+    except RunInterrupted:  # stopped before its folder was made: nothing written
+        _STOPPING = True
+        return None, RunStatus.INTERRUPTED, {}
+    if result.status == RunStatus.INTERRUPTED:  # only the parent's stop interrupts a run here
+        _STOPPING = True
     return result.run_dir, result.status, result.summary
+
+
+NOT_STARTED = "not started"
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM stops the comparison as Ctrl-C does (the default would kill this process at
+    once and leave its workers running their runs to the end); yields what stopped it."""
+    import signal
+
+    stopped: dict[str, str] = {}
+
+    def stop(signum, frame):
+        stopped["name"] = signal.Signals(signum).name
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield stopped
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def is_paper_scenario(s: Scenario) -> bool:
@@ -122,20 +173,35 @@ def compare(base: Scenario, out: Path, workers: int = 2) -> int:
         else:
             todo[name] = s
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    interrupted = ""
+    with _sigterm_as_interrupt() as stopped, \
+            ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                initializer=_worker_init) as pool:
         futures = {pool.submit(_run_one, s, out): name for name, s in todo.items()}
-        for fut in as_completed(futures):
-            name = futures[fut]
-            try:
-                results[name] = fut.result()
-            except Exception as exc:  # a crashed worker must not hide the other runs
-                from cosim.run import RunRefused
+        try:
+            for fut in as_completed(futures):
+                name = futures[fut]
+                try:
+                    results[name] = fut.result()
+                except Exception as exc:  # a crashed worker must not hide the other runs
+                    from cosim.run import RunRefused
 
-                kind = "refused" if isinstance(exc, RunRefused) else "crashed"
-                results[name] = (None, f"{kind}: {exc}", {})
-            run_dir, status, _ = results[name]
-            print(f"[{time.perf_counter() - t0:7.0f} s] {name}: {status} {run_dir or ''}",
-                  flush=True)
+                    kind = "refused" if isinstance(exc, RunRefused) else "crashed"
+                    results[name] = (None, f"{kind}: {exc}", {})
+                run_dir, status, _ = results[name]
+                print(f"[{time.perf_counter() - t0:7.0f} s] {name}: {status} {run_dir or ''}",
+                      flush=True)
+        except KeyboardInterrupt:
+            interrupted = stopped.get("name", "Ctrl-C")
+            _stop_workers(pool)
+    if interrupted:  # what each run left, read from its folder
+        for name, s in todo.items():
+            if name not in results:
+                run_dir = Path(out) / s.run_id()
+                status = read_status(run_dir)
+                results[name] = (run_dir if run_dir.exists() else None,
+                                 status if status != RunStatus.MISSING else NOT_STARTED,
+                                 read_summary(run_dir) if status == RunStatus.COMPLETE else {})
     ordered = {n: results[n][2] for n in scenarios if results[n][2]}
     print()
     print(format_table(ordered, show_paper=is_paper_scenario(base)))
@@ -148,6 +214,26 @@ def compare(base: Scenario, out: Path, workers: int = 2) -> int:
     bad = [n for n in scenarios if results[n][1] != RunStatus.COMPLETE]
     if bad:
         print(f"not complete: {', '.join(bad)}", file=sys.stderr)
+    if interrupted:
+        print(f"interrupted ({interrupted}): the runs stopped keep what they wrote; the same "
+              "command again reuses the complete ones and redoes the rest", file=sys.stderr)
+        return 143 if interrupted == "SIGTERM" else 130
     print()
     print(next_steps(out))
     return 1 if bad else 0
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM every worker of the pool: a run stops at its next step boundary and writes what
+    it has (``interrupted``) and a worker starts no further run (:func:`_run_one`); the
+    pool's close then waits for them."""
+    import os
+    import signal
+
+    for proc in multiprocessing.active_children():
+        if proc.pid is not None:
+            try:
+                os.kill(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    pool.shutdown(wait=True, cancel_futures=True)

@@ -156,9 +156,11 @@ def _timed_run(scenario: Scenario, out: str, sample_s: float) -> dict:
 
 def bench_day(scenario: Scenario, sample_s: float = 3600.0) -> dict:
     """:func:`_timed_run` in a fresh process (its own peak memory), in a temporary folder."""
+    from cosim.experiments.bench import in_pool_worker
+
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp, ctx.Pool(1) as pool:
-        out = pool.apply(_timed_run, (scenario, tmp, sample_s))
+        out = pool.apply(in_pool_worker, (_timed_run, scenario, tmp, sample_s))
     out["start_hour"] = scenario.demand.start_hour
     return out
 

@@ -138,6 +138,7 @@ import sys
 import time
 import tomllib
 import traceback
+import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
@@ -238,6 +239,8 @@ class StudyRun:
     records: dict[str, dict] = field(default_factory=dict)
     wall_s: float = 0.0
     executed: int = 0
+    #: names this sweep's tasks on the workers, so that a stop touches only its own runs
+    token: str = field(default_factory=lambda: uuid.uuid4().hex)
 
     def counts(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -554,9 +557,10 @@ def _record(study: Study, p: Point, out: Path) -> dict:
     return rec
 
 
-def _spec(p: Point, out: Path, timeout_s: float) -> dict:
+def _spec(p: Point, out: Path, timeout_s: float, token: str) -> dict:
     return {"run_id": p.run_id, "run_dir": str(out / p.run_id),
-            "scenario_toml": scenario_to_toml(p.scenario), "timeout_s": timeout_s}
+            "scenario_toml": scenario_to_toml(p.scenario), "timeout_s": timeout_s,
+            "sweep_token": token}
 
 
 SCHEDULER_TIMEOUT_S = 30.0  #: how long a sweep waits for ``--scheduler`` to answer
@@ -592,9 +596,20 @@ def open_client(scheduler: str | None = None, workers: int = 2):
                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
     try:
         with Client(cluster) as client:
+            # Ctrl-C in a terminal reaches the whole process group: the driver stops the
+            # runs itself (stop_runs), so a worker must not die of it first (its running
+            # run could then not be kept)
+            client.run(_ignore_sigint)  # (the nannies live in this process)
             yield client
     finally:
         cluster.close()
+
+
+def _ignore_sigint() -> None:
+    """On a worker of the sweep's own cluster (its main thread): SIGINT is the driver's."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _prepare_network(points: list[Point]) -> None:
@@ -718,7 +733,7 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
     def submit(p: Point) -> None:
         n = submissions.get(p.run_id, 0) + 1
         submissions[p.run_id] = n
-        fut = client.submit(execute_run, _spec(p, result.out, study.timeout_s),
+        fut = client.submit(execute_run, _spec(p, result.out, study.timeout_s, result.token),
                             key=f"cosim-run-{p.run_id}-{n}", pure=False)
         live[fut.key] = (fut, p)
 
@@ -772,31 +787,42 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
                 bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in sorted(c.items())))
             write_study_files(result)
     except KeyboardInterrupt:
-        _stop_live_runs(client, live)
+        _mark_interrupted(result)
+        write_study_files(result)  # at once: a supervisor may kill the driver while it waits
+        _stop_live_runs(client, result.token, live)
         client.cancel([f for f, _ in live.values()])
-        for rec in result.records.values():
-            if rec["status"] in ("queued", "retrying"):
-                rec["attempts"] = read_attempts(Path(rec["run_dir"]))
-                rec["status"] = RunStatus.INTERRUPTED if rec["attempts"] else RunStatus.PENDING
-                rec["error"] = f"sweep interrupted ({_STOP_SIGNAL.get('name') or 'Ctrl-C'})"
+        _mark_interrupted(result)
         raise
+
+
+def _mark_interrupted(result: StudyRun) -> None:
+    """Runs queued or retrying when the sweep was stopped: interrupted if started in this
+    sweep (attempts), else pending."""
+    for rec in result.records.values():
+        if rec["status"] in ("queued", "retrying"):
+            rec["attempts"] = read_attempts(Path(rec["run_dir"]))
+            rec["status"] = RunStatus.INTERRUPTED if rec["attempts"] else RunStatus.PENDING
+            rec["error"] = f"sweep interrupted ({_STOP_SIGNAL.get('name') or 'Ctrl-C'})"
 
 
 STOP_WAIT_S = 60.0  #: how long an interrupted sweep waits for its stopped runs to write their end
 
 
-def _stop_live_runs(client, live: dict) -> None:
-    """SIGTERM this sweep's running runs on every worker and wait (at most STOP_WAIT_S) for
-    their tasks to keep what the runs wrote. Closing the cluster alone stops them too, but only
-    once each worker process has been killed (seconds later: a short run could finish first),
-    and a worker of a remote scheduler is not closed at all."""
+def _stop_live_runs(client, token: str, live: dict) -> None:
+    """Stop this sweep's runs on every worker (:func:`stop_runs`: the running ones get SIGTERM,
+    the tasks still to come start none) and wait (at most STOP_WAIT_S) for their tasks to keep
+    what the runs wrote. Closing the cluster alone stops them too, but only once each worker
+    process has been killed (seconds later: a short run could finish first), and a worker of
+    a remote scheduler is not closed at all."""
     from distributed import wait
 
-    run_ids = [p.run_id for _, p in live.values()]
-    if not run_ids:
+    if not live:
         return
     try:
-        client.run(stop_runs, run_ids)
+        answers = client.run(stop_runs, token, on_error="return")
+        for worker, answer in answers.items():
+            if isinstance(answer, BaseException):
+                log.warning("worker %s could not stop its runs: %s", worker, answer)
         wait([f for f, _ in live.values()], timeout=STOP_WAIT_S)
     except Exception as exc:  # noqa: BLE001 - a stop must not fail: the cluster's close follows
         log.warning("stopping the running runs: %s", " ".join(str(exc).split()))

@@ -231,8 +231,12 @@ def execute_run(spec: dict) -> dict:
     run_dir = Path(spec["run_dir"])
     run_id = spec["run_id"]
     meta = sweep_dir(run_dir)
+    if spec.get("sweep_token") in _STOPPED:
+        return _not_started(spec)
     with _run_lock(meta / f"{run_id}.lock") as fd:
         host = os.uname().nodename
+        if spec.get("sweep_token") in _STOPPED:  # stopped while it waited for the lock
+            return _not_started(spec)
         if read_status(run_dir) == RunStatus.COMPLETE:
             return {"run_id": run_id, "status": RunStatus.COMPLETE, "error": "", "skipped": True,
                     "attempts": read_attempts(run_dir), "wall_s": 0.0, "host": host,
@@ -257,21 +261,33 @@ def execute_run(spec: dict) -> dict:
                 os.close(held)
 
 
-#: run id -> the process running it, on this worker (read by :func:`stop_runs`)
-_RUNNING: dict[str, subprocess.Popen] = {}
+#: (sweep token, run folder) -> the process running it, on this worker (see stop_runs)
+_RUNNING: dict[tuple[str, str], subprocess.Popen] = {}
+#: the sweeps (tokens) stopped on this worker: their runs not started yet never start
+_STOPPED: set[str] = set()
 
 
-def stop_runs(run_ids: list[str]) -> list[str]:
-    """SIGTERM the processes of these runs on this worker (an interrupted sweep calls it on
-    every worker through ``client.run``, which does not wait for the busy task thread): each
-    writes what it has and ends as ``interrupted`` within a step. Returns the ids it stopped."""
+def stop_runs(token: str) -> list[str]:
+    """Stop the runs of the sweep ``token`` on this worker: SIGTERM the processes running
+    (each writes what it has and ends ``interrupted`` within a step) and let none of its
+    tasks still to come start one. An interrupted sweep calls it on every worker through
+    ``client.run``, which does not wait for the busy task thread; only that sweep's runs are
+    touched, whatever other sweeps share the workers. Returns the run folders it stopped."""
+    _STOPPED.add(token)
     stopped = []
-    for run_id in run_ids:
-        proc = _RUNNING.get(run_id)
-        if proc is not None and proc.poll() is None:
+    for (owner, run_dir), proc in list(_RUNNING.items()):
+        if owner == token and proc.poll() is None:
             proc.terminate()
-            stopped.append(run_id)
+            stopped.append(run_dir)
     return stopped
+
+
+def _not_started(spec: dict) -> dict:
+    """The result of a task whose sweep was stopped before its run started."""
+    run_dir = Path(spec["run_dir"])
+    return {"run_id": spec["run_id"], "status": RunStatus.INTERRUPTED, "skipped": True,
+            "error": "the sweep was stopped before this run started", "host": os.uname().nodename,
+            "attempts": read_attempts(run_dir), "wall_s": 0.0, "summary": {}}
 
 
 def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
@@ -292,7 +308,10 @@ def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
     with open(work / "sweep.log", "wb") as log:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log,
                                 stderr=subprocess.STDOUT, pass_fds=(fd,))
-        _RUNNING[run_id] = proc
+        key = (str(spec.get("sweep_token", "")), str(run_dir))
+        _RUNNING[key] = proc
+        if key[0] in _STOPPED:  # stopped between the check above and now
+            proc.terminate()
         try:
             rc = proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -308,13 +327,21 @@ def _execute_locked(spec: dict, run_dir: Path, run_id: str, fd: int, host: str,
             proc.wait()
             raise
         finally:
-            _RUNNING.pop(run_id, None)
+            _RUNNING.pop(key, None)
     wall = time.perf_counter() - t0
     cpu = _children_cpu_s() - cpu0  # one task at a time per worker: this run's CPU time
     summary = read_summary(work)
     status = str(summary.get("status", RunStatus.MISSING))
     error = str(summary.get("error") or "")
-    if status not in FINAL:  # the process died without writing its end: record why
+    stopped = timed_out or key[0] in _STOPPED
+    if status not in FINAL and stopped and rc == -signal.SIGTERM:
+        # SIGTERM before the process had its handler (its first ~0.1 s): it was stopped, not
+        # broken; nothing of the run was written
+        error = "stopped during the run process's start-up (no output yet)"
+        status = RunStatus.INTERRUPTED
+        summary = {**summary, "status": status, "error": error}
+        _write_json(work / "summary.json", summary)
+    elif status not in FINAL:  # the process died without writing its end: record why
         tail = _log_tail(work / "sweep.log")
         error = f"run process {_describe_exit(rc)} (summary.json said {status!r})\n{tail}"
         status = RunStatus.FAILED
