@@ -568,8 +568,12 @@ class SumoWorld:
             rows = [self._taxi_row(results(t)) for t in self._taxis]
         except (KeyError, TypeError):  # libsumo answers {} for a vanished taxi, traci None
             missing = next(t for t in self._taxis if not results(t))
-            raise SumoError(f"taxi {missing} vanished from the simulation at "
-                            f"t={self.time_s:.0f} s") from None
+            raise SumoError(
+                f"taxi {missing} vanished from the simulation at t={self.time_s:.0f} s (SUMO "
+                "took it out; seen at heavy load after a jam teleport, which can skip a stop "
+                "or carry the taxi past its route's last edge; SUMO's warnings say why: "
+                "sumo.extra_args = ['--no-warnings', 'false'] writes them to "
+                "sumo_outputs/sumo.log)") from None
         return list(zip(*rows, strict=True)) if rows else [()] * len(self._taxi_vars)
 
     def _columns_now(self) -> list[tuple]:

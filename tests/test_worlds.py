@@ -459,3 +459,25 @@ def test_a_run_past_eight_hours_keeps_its_taxis_in_service(grid_net, tmp_path):
         late = [r for r in csv.DictReader(f) if r["status"] == "completed"
                 and float(r["pickup_time_s"]) > 28800.0]
     assert late
+
+
+def test_a_taxi_sumo_removed_is_named_with_where_to_look(grid_net, tmp_path):
+    """A taxi SUMO takes out of the simulation (a jam teleport past its last stop does, at
+    heavy load) stops the run with its name, the time and how to see SUMO's reason."""
+    import libsumo
+
+    from cosim.world import SumoError
+
+    world = grid_world(grid_net, tmp_path, meso=False)
+    try:
+        world.add_taxi("t", "A1A0", depart_pos="50")
+        world.step()
+        assert world.taxis().in_network[0]
+        libsumo.vehicle.unsubscribe("t")  # as SUMO does when it removes a vehicle itself
+        libsumo.vehicle.remove("t")
+        world.step()
+        with pytest.raises(SumoError, match=r"taxi t vanished from the simulation at t=2 s "
+                                            r"\(SUMO took it out;.*--no-warnings"):
+            world.taxis()
+    finally:
+        world.close()
