@@ -1533,6 +1533,31 @@ def _summaries_under(out: Path) -> dict[str, str]:
     return found
 
 
+def _signal_once(proc, ready, sig, group: bool, never) -> tuple[list, str]:
+    """Wait (at most 120 s) until ``ready()``, then send ``sig`` to ``proc`` (to its whole
+    process group if ``group``: a terminal's Ctrl-C); returns its processes as they were
+    then and its stderr once it has exited. ``never()`` words the failure to get going."""
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if ready():
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        else:
+            raise AssertionError(never())
+        children = psutil.Process(proc.pid).children(recursive=True)
+        if group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return children, err
+
+
 _REMOTE_CLUSTER = (
     "import sys, logging\nfrom distributed import LocalCluster\n"
     "c = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host='127.0.0.1', "
@@ -1580,25 +1605,9 @@ def _signal_a_sweep(sig, rc, name, scheduler, group, grid_net, tmp_path):
                              "--out", str(out), "--workers", "1", "--no-progress", *scheduler],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=group)
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            states = sorted(_summaries_under(out).values())
-            if states == ["complete", "running"]:
-                break
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.2)
-        else:
-            raise AssertionError(f"the sweep never got going: {_summaries_under(out)}")
-        children = psutil.Process(proc.pid).children(recursive=True)
-        if group:
-            os.killpg(proc.pid, sig)
-        else:
-            proc.send_signal(sig)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    children, err = _signal_once(
+        proc, lambda: sorted(_summaries_under(out).values()) == ["complete", "running"], sig,
+        group, lambda: f"the sweep never got going: {_summaries_under(out)}")
     assert proc.returncode == rc, err
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith(f"interrupted{' (SIGTERM)' if rc == 143 else ''}"
@@ -1639,25 +1648,10 @@ def test_compare_stopped_stops_its_runs_and_says_so(sig, rc, group, grid_net, tm
                              "--set", "demand.requests_per_hour=[600]"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=group)
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            states = [summary_of(d)["status"] for d in out.glob("*") if (d / "summary.json").is_file()]
-            if states.count("running") == 2:
-                break
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.2)
-        else:
-            raise AssertionError("the comparison never got going")
-        children = psutil.Process(proc.pid).children(recursive=True)
-        if group:
-            os.killpg(proc.pid, sig)
-        else:
-            proc.send_signal(sig)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    children, err = _signal_once(
+        proc, lambda: [summary_of(d)["status"] for d in out.glob("*")
+                       if (d / "summary.json").is_file()].count("running") == 2, sig, group,
+        lambda: "the comparison never got going")
     assert proc.returncode == rc, err
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith(

@@ -791,7 +791,6 @@ def _execute(client, study: Study, todo: list[Point], result: StudyRun, bar) -> 
         write_study_files(result)  # at once: a supervisor may kill the driver while it waits
         _stop_live_runs(client, result.token, live)
         client.cancel([f for f, _ in live.values()])
-        _mark_interrupted(result)
         raise
 
 
