@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import deque
 from typing import Any
@@ -164,6 +165,9 @@ class Controller:
         taxis whose rider count changed or one of whose riders arrived (only those need their
         riders read: a swap in one step shows in ``arrived``), and the arrived persons."""
         taxis = self.world.taxis()
+        for taxi_id in self.world.removed_taxis():
+            self._taxi_removed(next(k for k, tx in enumerate(self.taxis) if tx.id == taxi_id),
+                               now)
         self.inserted_at_s[taxis.in_network & np.isnan(self.inserted_at_s)] = now
         aboard = self.aboard_counts()
         self.recorder.account_distance(taxis, aboard)
@@ -177,6 +181,24 @@ class Controller:
         snap = StepSnapshot(taxis, self.net, self.start_edges,
                             lambda k: self.world.route(self.taxis[k].id))
         return snap, changed, arrived
+
+    def _taxi_removed(self, k: int, now: float) -> None:
+        """The world took taxi ``k`` out and put it back empty: its riders' and its matched
+        requests' trips end as lost (a waiting one leaves the world; one aboard left with
+        the taxi), and the taxi starts afresh."""
+        taxi = self.taxis[k]
+        lost = taxi.aboard + taxi.to_pick
+        for t in taxi.to_pick:
+            self.world.remove_passenger(self.trips[t].request.id)
+        for t in lost:
+            self.trips[t].status = TripStatus.LOST
+            self.recorder.request(self.trips[t], self.taxis)
+        fresh = TaxiState(taxi.id, group=taxi.group, km_by_occupancy=taxi.km_by_occupancy)
+        for f in dataclasses.fields(TaxiState):
+            setattr(taxi, f.name, getattr(fresh, f.name))
+        self.counters.taxis_put_back += 1
+        log.warning("taxi %s put back at t=%.0f s: %d trips lost with it (%s)", taxi.id, now,
+                    len(lost), ", ".join(self.trips[t].request.id for t in lost) or "none")
 
     def observe(self, now: float) -> StepSnapshot:
         snap, changed, arrived = self.read_world(now)

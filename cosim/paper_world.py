@@ -284,6 +284,10 @@ class PaperWorld:
         self._busy_until = np.append(self._busy_until, 0.0)
         self._moving = np.append(self._moving, self._idle_walk)
 
+    def removed_taxis(self) -> tuple[str, ...]:
+        """None: the paper world removes no taxi."""
+        return ()
+
     def taxis(self) -> TaxiSnapshot:
         return TaxiSnapshot(
             ids=self._ids, road=tuple(self._edge_names[self._edge].tolist()),

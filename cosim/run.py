@@ -115,6 +115,9 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
                if t.direct_m > 0]
     counts = {s.value: sum(1 for t in issued if t.status is s) for s in TripStatus
               if s is not TripStatus.PENDING}
+    if not counts[TripStatus.LOST]:  # as before there were any: summary.json byte for byte
+        del counts[TripStatus.LOST]
+    put_back = controller.counters.taxis_put_back
     plan_ms = np.array(controller.counters.plan_times_ms)
     inserted = controller.inserted_at_s
     completed_wait = [t.pickup_time_s - t.request.time_s for t in done]
@@ -135,7 +138,8 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
     window_end = float("inf") if end is None else end + 1e-9
     in_window = [t for t in done if t.dropoff_time_s <= window_end]
     riding_at_end = sum(1 for t in issued if t.pickup_time_s <= window_end
-                        and not t.dropoff_time_s <= window_end)
+                        and not t.dropoff_time_s <= window_end
+                        and t.status is not TripStatus.LOST)
     # due within the window but after the last step began: never issued, counted here (only
     # when there is one, so that runs without keep their summary.json byte for byte)
     unissued = sum(1 for t in trips[controller.issued:]
@@ -171,6 +175,8 @@ def summarise(trips: list[Trip], controller: Controller, scenario: Scenario) -> 
         "refused_routes": controller.counters.refused_routes,
         "planner_errors": controller.counters.planner_errors,
         "teleports": controller.world.teleports,
+        # SUMO took them out (with their riders: status lost), the world put them back
+        **({"taxis_put_back": put_back} if put_back else {}),
         # SUMO inserts a taxi only when its start lane has room: large fleets wait a little
         "taxis_never_inserted": int(np.isnan(inserted).sum()),
         "last_taxi_inserted_s": float(np.nanmax(inserted)) if np.isfinite(inserted).any()
@@ -185,7 +191,8 @@ def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
     """End-of-run invariants; returns the failed ones (name → what went wrong)."""
     failed: dict[str, str] = {}
     final = {TripStatus.COMPLETED, TripStatus.CANCELLED, TripStatus.WAITING_AT_END,
-             TripStatus.ASSIGNED_AT_END, TripStatus.RIDING_AT_END, TripStatus.ZERO_LENGTH}
+             TripStatus.ASSIGNED_AT_END, TripStatus.RIDING_AT_END, TripStatus.ZERO_LENGTH,
+             TripStatus.LOST}
     issued = controller.trips[:controller.issued]
     open_ = [t.request.id for t in issued if t.status not in final]
     if open_:
@@ -208,7 +215,7 @@ def run_checks(controller: Controller, scenario: Scenario) -> dict[str, str]:
         if over:
             failed[name] = (f"{len(over)} {who} riders rode more than their bound "
                             f"(detour rule {rule}) + {tol:g} m, e.g. {over[0]}")
-    snap = controller.world.taxis()  # raises if a taxi vanished
+    snap = controller.world.taxis()
     bad = [tx for tx in controller.taxis
            if not (np.isfinite(tx.km_by_occupancy).all() and (tx.km_by_occupancy >= 0).all())]
     if bad:

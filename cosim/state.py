@@ -16,7 +16,7 @@ from cosim.matching import PartialStage
 
 
 class TripStatus(StrEnum):
-    """Where a request is in its life; the last five are final states."""
+    """Where a request is in its life; from ``completed`` on, final states."""
 
     PENDING = "pending"  #: not yet issued
     WAITING = "waiting"  #: in the matching pool
@@ -30,6 +30,9 @@ class TripStatus(StrEnum):
     #: its pick-up and drop-off are one point (in SUMO: a ride within one edge, mid-edge to
     #: mid-edge), which SUMO's taxi device cannot serve: never offered to a taxi, not answered
     ZERO_LENGTH = "zero_length"
+    #: aboard or matched when SUMO took its taxi out of the simulation (a jam teleport at
+    #: heavy load): the trip ends there, the taxi is put back empty
+    LOST = "lost"
 
 
 @dataclass
@@ -111,6 +114,7 @@ class StepCounters:
     teleports: int = 0
     max_aboard: int = 0
     refused_routes: int = 0
+    taxis_put_back: int = 0  #: taxis SUMO took out and the world put back
     planner_errors: int = 0
     plan_times_ms: list[float] = field(default_factory=list)
     plan_cpu_ms: list[float] = field(default_factory=list)  #: the same plans' CPU time

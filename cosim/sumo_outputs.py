@@ -211,22 +211,27 @@ def read_edgedata(path: Path) -> dict[tuple[float, str], tuple[float, float]]:
 
 def read_tripinfo_taxis(path: Path) -> dict[str, dict[str, float]]:
     """Per taxi of a tripinfo.xml: routeLength (m) and its taxi device's customers,
-    occupiedDistance (m) and occupiedTime (s)."""
+    occupiedDistance (m) and occupiedTime (s), summed over its ``lives`` (a taxi SUMO took
+    out and the world put back has one tripinfo per life)."""
     out: dict[str, dict[str, float]] = {}
     for trip in ET.parse(path).getroot().iter("tripinfo"):
         taxi = trip.find("taxi")
         if taxi is not None:
-            out[trip.attrib["id"]] = {"route_length_m": float(trip.attrib["routeLength"]),
-                                      **{k: float(taxi.attrib[k]) for k in
-                                      ("customers", "occupiedDistance", "occupiedTime")}}
+            life = {"route_length_m": float(trip.attrib["routeLength"]),
+                    **{k: float(taxi.attrib[k]) for k in
+                       ("customers", "occupiedDistance", "occupiedTime")}, "lives": 1.0}
+            before = out.get(trip.attrib["id"])
+            out[trip.attrib["id"]] = life if before is None else \
+                {k: before[k] + v for k, v in life.items()}
     return out
 
 
 def tripinfo_cross_check(run_dir: Path, tolerance_m: float = 0.5) -> list[str]:
     """SUMO's ``tripinfo.xml`` read back against our records of a finished run: every taxi in
     both, its routeLength = our odometer (``taxi_distance.csv`` km_total) and its
-    occupiedDistance = our one- plus two-aboard distance within ``tolerance_m``, its customers
-    adding up to our completed rides. One line per disagreement (none: they agree)."""
+    occupiedDistance = our one- plus two-aboard distance within ``tolerance_m`` (not compared
+    for a taxi put back: the step in which SUMO took it out is in SUMO's figures only), its
+    customers adding up to our completed rides. One line per disagreement (none: they agree)."""
     import pandas as pd
 
     taxis = read_tripinfo_taxis(run_dir / TRIPINFO)
@@ -235,7 +240,7 @@ def tripinfo_cross_check(run_dir: Path, tolerance_m: float = 0.5) -> list[str]:
     if sorted(taxis) != sorted(ours.index.astype(str)):
         out.append(f"taxis: tripinfo has {len(taxis)}, taxi_distance.csv {len(ours)}")
     for taxi, t in taxis.items():
-        if taxi not in ours.index:
+        if taxi not in ours.index or t["lives"] > 1:
             continue
         row = ours.loc[taxi]
         occupied = 1000 * (row.km_one_aboard + row.km_two_aboard)

@@ -120,6 +120,12 @@ class World(Protocol):
       (a stop on the taxi's own edge less than this far ahead cannot be made: it is behind
       the taxi; 0 where the world has no braking). A taxi's ``group`` (``fleet.groups``) is
       its SUMO line ``taxi:GROUP``; the paper world, which has no dispatcher, ignores it.
+    - **Taxis put back.** A taxi the world took out by itself (SUMO does, at heavy load,
+      after a jam teleport that skips a stop or carries the taxi past its route's end, with
+      its riders) is put back empty at once, under its id, on the edge it was last seen on,
+      as a taxi not yet inserted; its odometer goes on from where it was.
+      ``removed_taxis()`` names the taxis put back since it was last called (once each), so
+      that the controller ends their riders' trips; the paper world removes none.
     - **Passengers.** ``add_passenger`` makes a person wait at a position for a taxi ride to
       another; its reservation id shows in ``new_reservations()`` from the next step on
       (each reservation once). ``remove_passenger`` takes a waiting person out (a cancel).
@@ -171,6 +177,8 @@ class World(Protocol):
                  group: str = "") -> None: ...
 
     def taxis(self) -> TaxiSnapshot: ...
+
+    def removed_taxis(self) -> tuple[str, ...]: ...
 
     def route(self, taxi_id: str) -> tuple[str, ...]: ...
 
@@ -492,7 +500,13 @@ class SumoWorld:
             self._stage = ts.TraCIStage
         self._ts = ts
         self._edge_ids = list(edge_ids)
+        self._edge_set = set(self._edge_ids)
         self._taxis: list[str] = []
+        self._taxi_start: list[tuple[str, str]] = []  # each taxi's (start edge, group)
+        self._odometer_base = np.zeros(0)  # metres driven by a taxi's earlier lives
+        self._rows: list[tuple] = []  # the taxis' variables as last read
+        self._removed: list[str] = []  # taxis put back, not yet told (removed_taxis)
+        self._lives = 0  # taxis put back so far (names their new start routes)
         self.teleports = 0
         try:
             if gui:  # sumo-gui is a child process: it finds PROJ's data through the environment
@@ -553,28 +567,65 @@ class SumoWorld:
                  group: str = "") -> None:
         """Insert an empty taxi on ``edge_id`` now; it cruises by the idle algorithm. A taxi of
         a group has SUMO's line ``taxi:GROUP`` (:func:`taxi_line`)."""
-        route_id = f"start_{taxi_id}"
+        self._insert_taxi(taxi_id, f"start_{taxi_id}", edge_id, depart_pos, group)
+        self._taxis.append(taxi_id)
+        self._taxi_start.append((edge_id, group))
+        self._odometer_base = np.append(self._odometer_base, 0.0)
+
+    def _insert_taxi(self, taxi_id: str, route_id: str, edge_id: str, depart_pos: str,
+                     group: str) -> None:
         self._ts.route.add(route_id, [edge_id])
         self._ts.vehicle.add(taxi_id, route_id, typeID=TAXI_TYPE, depart="now",
                              line=taxi_line(group), departPos=depart_pos, departSpeed="0")
         self._ts.vehicle.subscribe(taxi_id, self._taxi_vars)
-        self._taxis.append(taxi_id)
+
+    def removed_taxis(self) -> tuple[str, ...]:
+        out, self._removed = tuple(self._removed), []
+        return out
 
     def _taxi_columns(self) -> list[tuple]:
         """The subscribed variables of every taxi after the last step: one tuple per
-        variable, in the order of ``self._taxi_vars``."""
+        variable, in the order of ``self._taxi_vars``; a taxi SUMO took out is put back first."""
         results = self._taxi_results  # one taxi at a time: 2-3× cheaper than all at once
         try:
             rows = [self._taxi_row(results(t)) for t in self._taxis]
         except (KeyError, TypeError):  # libsumo answers {} for a vanished taxi, traci None
-            missing = next(t for t in self._taxis if not results(t))
-            raise SumoError(
-                f"taxi {missing} vanished from the simulation at t={self.time_s:.0f} s (SUMO "
-                "took it out; seen at heavy load after a jam teleport, which can skip a stop "
-                "or carry the taxi past its route's last edge; SUMO's warnings say why: "
-                "sumo.extra_args = ['--no-warnings', 'false'] writes them to "
-                "sumo_outputs/sumo.log)") from None
+            for k, t in enumerate(self._taxis):
+                if not results(t):
+                    self._put_back(k)
+            rows = [self._taxi_row(results(t)) for t in self._taxis]
+        self._rows = rows
         return list(zip(*rows, strict=True)) if rows else [()] * len(self._taxi_vars)
+
+    def _put_back(self, k: int) -> None:
+        """Put taxi ``k``, which SUMO took out of the simulation, back: empty, on the edge
+        it was last seen on (its start edge if that was a junction), its odometer going on."""
+        taxi_id = self._taxis[k]
+        end = self._ts.vehicletype.getParameter(TAXI_TYPE, "device.taxi.end")
+        end_s = float(end) if end else TAXI_SERVICE_END_DEFAULT_S
+        if self.time_s >= end_s:
+            raise SumoError(f"taxi {taxi_id} left the simulation at t={self.time_s:.0f} s, "
+                            f"after its service ended (device.taxi.end = {end_s:g} s)")
+        start_edge, group = self._taxi_start[k]
+        edge = start_edge
+        if k < len(self._rows):
+            c = self._ts.constants
+            last = dict(zip(self._taxi_vars, self._rows[k], strict=True))
+            if last[c.VAR_ROAD_ID] in self._edge_set:
+                edge = last[c.VAR_ROAD_ID]
+            if last[c.VAR_ROUTE_INDEX] != c.INVALID_INT_VALUE:
+                self._odometer_base[k] += last[c.VAR_DISTANCE]
+        self._lives += 1
+        log.warning("SUMO took taxi %s out of the simulation at t=%.0f s (its riders with "
+                    "it; a jam teleport at heavy load does: sumo.extra_args = "
+                    "['--no-warnings', 'false'] writes SUMO's reason to sumo_outputs/sumo.log); "
+                    "put back, empty, on edge %s", taxi_id, self.time_s, edge)
+        self._insert_taxi(taxi_id, f"start_{taxi_id}_{self._lives}", edge, "0", group)
+        self._forget(k)
+        self._removed.append(taxi_id)
+
+    def _forget(self, k: int) -> None:
+        """Drop what the world kept of taxi ``k``'s last life (meso: its segment)."""
 
     def _columns_now(self) -> list[tuple]:
         return self._taxi_columns()
@@ -595,7 +646,7 @@ class SumoWorld:
             ids=tuple(self._taxis),
             road=tuple(road),
             lane_pos_m=valid(np.array(lane_pos, dtype=float)),
-            odometer_m=valid(np.array(distance, dtype=float)),
+            odometer_m=valid(np.array(distance, dtype=float)) + self._odometer_base,
             persons=valid(np.array(persons, dtype=int)),
             route_index=valid(route_index),
             # SUMO checks the gap only against stops on the vehicle's current (normal) edge; on a
@@ -803,6 +854,11 @@ class SumoMesoWorld(SumoWorld):
         self._seg_start = np.append(self._seg_start, np.nan)
         self._seg_len = np.append(self._seg_len, np.nan)
         self._last_edge = np.append(self._last_edge, -1)
+
+    def _forget(self, k: int) -> None:
+        self._held.pop(self._taxis[k], None)
+        self._seg_id[k] = None  # entered anew at the next step: no segment yet
+        self._last_edge[k] = -1  # the odometer counts nothing from the old life's edge
 
     def step(self) -> None:
         super().step()

@@ -461,23 +461,89 @@ def test_a_run_past_eight_hours_keeps_its_taxis_in_service(grid_net, tmp_path):
     assert late
 
 
-def test_a_taxi_sumo_removed_is_named_with_where_to_look(grid_net, tmp_path):
-    """A taxi SUMO takes out of the simulation (a jam teleport past its last stop does, at
-    heavy load) stops the run with its name, the time and how to see SUMO's reason."""
+def _take_out(taxi_id):
+    """Take a taxi out of the simulation as SUMO does by itself (its subscription goes too)."""
     import libsumo
 
+    libsumo.vehicle.unsubscribe(taxi_id)
+    libsumo.vehicle.remove(taxi_id)
+
+
+@pytest.mark.parametrize("meso", [False, True], ids=["sumo", "sumo-meso"])
+def test_a_taxi_sumo_removed_is_put_back_with_its_odometer_going_on(grid_net, tmp_path, meso):
+    """A taxi SUMO takes out (at heavy load, a jam teleport past its last stop does) is put back
+    at once, under its id, on the edge it was last on, empty; it is named once by
+    removed_taxis(), reads as not inserted until SUMO inserts it and its odometer never goes
+    back; a taxi that leaves after its service ended is an error naming it."""
     from cosim.world import SumoError
 
-    world = grid_world(grid_net, tmp_path, meso=False)
+    world = grid_world(grid_net, tmp_path, meso=meso)
     try:
         world.add_taxi("t", "A1A0", depart_pos="50")
-        world.step()
-        assert world.taxis().in_network[0]
-        libsumo.vehicle.unsubscribe("t")  # as SUMO does when it removes a vehicle itself
-        libsumo.vehicle.remove("t")
-        world.step()
-        with pytest.raises(SumoError, match=r"taxi t vanished from the simulation at t=2 s "
-                                            r"\(SUMO took it out;.*--no-warnings"):
+        for _ in range(20):  # read every step, as the controller does (meso's odometer)
+            world.step()
+            before = world.taxis()
+        assert before.in_network[0] and before.odometer_m[0] > 50.0
+        edge = before.road[0]
+        _take_out("t")
+        world.step()  # SUMO takes a vehicle out within a step
+        gone = world.taxis()
+        assert world.removed_taxis() == ("t",) and world.removed_taxis() == ()
+        assert not gone.in_network[0] and gone.persons[0] == 0
+        assert gone.odometer_m[0] >= before.odometer_m[0]
+        odometers = [gone.odometer_m[0]]
+        for _ in range(20):
+            world.step()
+            odometers.append(world.taxis().odometer_m[0])
+        now = world.taxis()
+        assert now.in_network[0] and world.route("t")[0] == edge
+        assert np.all(np.diff(odometers) >= 0) and odometers[-1] > odometers[0] + 20.0
+        assert world.removed_taxis() == ()
+        world._ts.vehicletype.setParameter("taxi", "device.taxi.end", "10")
+        _take_out("t")
+        with pytest.raises(SumoError, match=r"taxi t left the simulation at t=42 s, after its "
+                                            r"service ended \(device.taxi.end = 10 s\)"):
+            world.step()  # meso reads its taxis in the step
             world.taxis()
     finally:
         world.close()
+
+
+@pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
+def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_net, tmp_path,
+                                                                          world):
+    """The contract run's taxi (A aboard, B pooled on the way, not yet picked up) is taken out
+    as SUMO does: A and B end ``lost`` (B leaves the world), the taxi is put back empty and
+    serves D, a later request, and the run passes every end-of-run check (distances by
+    occupancy add up to the odometer across both lives)."""
+    from cosim.run import summarise
+
+    sc = load_scenario(None, [f"world={world}", "demand.synthetic_uniform=true", "fleet.size=1",
+                              "background.vehicles_per_hour=0", "record_interval_s=30",
+                              "policy=shortest", "matching.max_pool_s=30"])
+    net = load_network(grid_net)
+    reqs = [request(net, "A", 1, "A0B0", "E0E1"), request(net, "B", 30, "C0D0", "D0E0"),
+            request(net, "D", 200, "B2C2", "C2C3")]
+    ctl = start(net, tmp_path, sc, reqs, ["A1A0"], net_path=grid_net)
+    t = trips(ctl)
+    while not (t["A"].status is TripStatus.RIDING and t["B"].status is TripStatus.ASSIGNED):
+        ctl.step()
+        assert ctl.world.time_s < 200
+    km_before = ctl.taxis[0].km_by_occupancy.sum()
+    _take_out("taxi0")
+    ctl.world.step()  # SUMO takes a vehicle out within a step
+    step_until(ctl, 600)
+    assert t["A"].status is TripStatus.LOST and t["B"].status is TripStatus.LOST
+    assert "B" not in ctl.world._ts.person.getIDList()
+    assert t["D"].status is TripStatus.COMPLETED and t["D"].taxi == 0
+    assert ctl.counters.taxis_put_back == 1
+    assert ctl.taxis[0].km_by_occupancy.sum() > km_before
+    ctl.finish()
+    assert run_checks(ctl, sc) == {}
+    s = summarise(ctl.trips, ctl, sc)
+    assert s["taxis_put_back"] == 1 and s["status_counts"]["lost"] == 2
+    assert s["riding_at_end"] == 0 and s["completed"] == 1
+    close_run(ctl, tmp_path / "run", "complete", {})
+    with open(tmp_path / "run" / "requests.csv", newline="") as f:
+        assert {r["request_id"]: r["status"] for r in csv.DictReader(f)} == {
+            "A": "lost", "B": "lost", "D": "completed"}

@@ -151,7 +151,10 @@ def _timed_run(scenario: Scenario, out: str, sample_s: float) -> dict:
             "loop_wall_s": summary.get("wall_time_s"), "cpu_s": _cpu_s() - c0,
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "requests": summary.get("requests"), "answer_rate_pct": summary.get("answer_rate_pct"),
-            "plan_ms_p95": summary.get("plan_ms_p95"), "samples": rows}
+            "plan_ms_p95": summary.get("plan_ms_p95"),
+            "failed_checks": summary.get("failed_checks"), "teleports": summary.get("teleports"),
+            "taxis_put_back": summary.get("taxis_put_back", 0),
+            "lost": summary.get("status_counts", {}).get("lost", 0), "samples": rows}
 
 
 def bench_day(scenario: Scenario, sample_s: float = 3600.0) -> dict:
@@ -180,7 +183,9 @@ def bench_table(r: dict) -> str:
                      f"{s['rss_mb']:7.0f}")
     lines.append(f"status {r['status']}: set-up {r['setup_s']:.1f} s, loop {r['loop_wall_s']:.1f} s "
                  f"wall, CPU {r['cpu_s']:.1f} s, peak {r['peak_mb']:.0f} MB, "
-                 f"{r['requests']} requests, plan p95 {r['plan_ms_p95']} ms")
+                 f"{r['requests']} requests, plan p95 {r['plan_ms_p95']} ms"
+                 + (f", {r['taxis_put_back']} taxis put back ({r['lost']} trips lost)"
+                    if r.get("taxis_put_back") else ""))
     return "\n".join(lines)
 
 
