@@ -154,13 +154,15 @@ class World(Protocol):
       (drop-off) edge a rider waits (alights), as a fraction of the edge's length.
     """
 
-    teleports: int
     uniform_speed_mps: float | None
     #: a replaced route keeps the edges already driven in front (SUMO), so the route index goes
     #: on counting from them; False: a new route starts at index 0 (the paper world)
     keeps_driven_edges: bool
     pickup_fraction: float
     dropoff_fraction: float
+
+    @property
+    def teleports(self) -> int: ...
 
     @property
     def time_s(self) -> float: ...
@@ -507,7 +509,7 @@ class SumoWorld:
         self._rows: list[tuple] = []  # the taxis' variables as last read
         self._removed: list[str] = []  # taxis put back, not yet told (removed_taxis)
         self._lives = 0  # taxis put back so far (names their new start routes)
-        self.teleports = 0
+        self._teleports = 0
         try:
             if gui:  # sumo-gui is a child process: it finds PROJ's data through the environment
                 with _proj_environment():
@@ -554,7 +556,17 @@ class SumoWorld:
             self.step_wall_s += time.perf_counter() - t0
             self.step_cpu_s += time.process_time() - c0
             self.steps += 1
-        self.teleports += self._ts.simulation.getStartingTeleportNumber()
+
+    @property
+    def teleports(self) -> int:
+        """Vehicles SUMO teleported so far, of every kind. Read from SUMO's statistics, which
+        count meso's teleports too (``getStartingTeleportNumber`` misses every one of them);
+        after the simulation closed, the last count read."""
+        try:
+            self._teleports = int(self._ts.simulation.getParameter("", "stats.teleports.total"))
+        except Exception:  # closed
+            pass
+        return self._teleports
 
     def close(self) -> None:
         try:

@@ -547,3 +547,39 @@ def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_n
     with open(tmp_path / "run" / "requests.csv", newline="") as f:
         assert {r["request_id"]: r["status"] for r in csv.DictReader(f)} == {
             "A": "lost", "B": "lost", "D": "completed"}
+
+
+@pytest.mark.parametrize("meso", [False, True], ids=["sumo", "sumo-meso"])
+def test_teleports_are_counted_in_both_sumo_worlds(grid_net, tmp_path, meso):
+    """Four crossing flows far above the grid's capacity with a 5-s teleport time: the world
+    counts SUMO's teleports as SUMO's statistics output does, in meso too (libsumo's
+    getStartingTeleportNumber counts none of meso's)."""
+    import libsumo
+
+    from cosim.world import SumoWorld
+
+    flows = "".join(
+        f'<flow id="f{i}" begin="0" end="300" vehsPerHour="3600" from="{a}" to="{b}" '
+        f'departLane="best"/>' for i, (a, b) in enumerate(
+            [("A2B2", "D2E2"), ("E2D2", "B2A2"), ("C0C1", "C3C4"), ("C4C3", "C1C0")]))
+    routes = tmp_path / "flows.rou.xml"
+    routes.write_text(f"<routes>{flows}</routes>")
+    add = tmp_path / "taxi.add.xml"
+    add.write_text(taxi_additional_xml(2, 0.0, 0.0))
+    stats = tmp_path / "stats.xml"
+    cmd = sumo_command(grid_net, [add], [routes], 1, 1.0, "randomCircling",
+                       ["--time-to-teleport", "5", "--statistic-output", str(stats)])
+    world = SumoMesoWorld(cmd + MESO_OPTIONS, list(load_network(grid_net).edge_ids)) if meso \
+        else SumoWorld(cmd, list(load_network(grid_net).edge_ids))
+    starting = 0
+    try:
+        for _ in range(300):
+            world.step()
+            starting += libsumo.simulation.getStartingTeleportNumber()
+        counted = world.teleports
+    finally:
+        world.close()
+    assert world.teleports == counted  # the last count, once closed
+    total = int(ET.parse(stats).getroot().find("teleports").attrib["total"])
+    assert counted == total > 10
+    assert starting == (0 if meso else total)
