@@ -288,8 +288,9 @@ class RoutePlanner:
             # the search's budget table, which only searches of many nodes reach
             origin, dest, fleet = planned
             g = self._prepare(origin, dest, rates, fleet, net.edge_length_m / 10.0, 10.0).graph
-            if g is not None:
-                bnb.budget_table(g, np.zeros(g.n_arcs), g.budget_m)
+            if g is not None and bnb.budget_table(g, np.zeros(g.n_arcs), g.budget_m)[0].size:
+                bnb.priced_budget_table(g, np.zeros(g.n_segments), np.zeros(g.n_arcs),
+                                        g.budget_m, 0.0, steps=1)
 
     # -- public API -----------------------------------------------------------------------------
     def plan(self, origin_edge, dest_edge, rates, fleet: FleetSnapshot, edge_time_s,

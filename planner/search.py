@@ -39,6 +39,17 @@ with ⌊δ/Δ⌋ = 0 stay in their bin; they form no cycle (else the table is sk
 per bin over the segments in their topological order fills it. The search takes the smaller
 bound; it only prunes more, so it returns the same route.
 
+A third, for the same trips: the budget table with **junction prices**, a Lagrangian
+relaxation of "each junction at most once" (the simplicity the walks of U ignore). For prices
+π_v ≥ 0, let U_π(j, t) be the best Σ (g_a − π(head_a)) over the same walks (π(s): the sum of
+π over the junctions of segment s). The rest of a simple route from t enters each junction
+not yet visited at most once, so it collects at most U_π(j, t) + Σ_{v not visited} π_v. The
+prices come from ``PRICE_STEPS`` projected subgradient steps on the root's bound (Polyak's
+step towards the best route found so far; a junction the relaxed walk enters twice gets
+dearer, one it never enters cheaper), the table of the lowest root bound is kept beside the
+unpriced one, and the search prunes with the smaller of the two. On the 50,000-edge grid it
+closes most of the gap walks round a block leave (``docs/design.md``).
+
 Optimality is exact up to a relative tolerance of 1e-12 on the objective.
 """
 
@@ -66,6 +77,11 @@ BUDGET_TABLE_AFTER_NODES = 20_480
 #: a bigger trip gets wider bins)
 BUDGET_TABLE_BIN_M = 25.0
 BUDGET_TABLE_MAX_ENTRIES = 4_000_000  # 32 MB
+#: projected subgradient steps on the junction prices of the budget table (module docstring)
+PRICE_STEPS = 10
+#: the priced bound is widened by this share of its magnitude: the float error of sums along
+#: walks of up to a million arcs is below 1e-10 of it
+_PRICE_RTOL = 1e-9
 #: metres added to a slack before binning it: float error of the lengths summed along a route
 _SLACK_MARGIN_M = 1e-3
 
@@ -277,14 +293,29 @@ def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
     # the budget table, its bin (0: not made yet, −1: none, arcs of less than a bin's slack
     # close a cycle) and the margin its slacks take
     table, bin_m, margin = np.zeros((0, 0)), 0.0, 0.0
+    # the priced table (none yet), each segment's price, all prices, the prices of the route's
+    # junctions by depth, and the priced bound's widening
+    priced, price, price_all, pricing = np.zeros((0, 0)), np.zeros(n), 0.0, True
+    price_used, price_margin = np.zeros(n + 1), 0.0
     while True:
         if bin_m == 0.0 and counts[1] >= table_after_nodes:
             table, bin_m, margin = budget_table(g, gain, budget)
             bin_m = bin_m if table.size else -1.0
+        if bin_m > 0.0 and pricing and np.isfinite(best_value[0]):
+            # the prices step towards a route found: made at the first clock check after one
+            pricing = False
+            priced, price, price_all = priced_budget_table(g, weight, gain, budget,
+                                                           float(best_value[0]))
+            if priced.size:
+                finite = priced[np.isfinite(priced)]
+                price_margin = _PRICE_RTOL * (1.0 + price_all + float(
+                    np.abs(finite).max(initial=0.0)))
+                price_used[:counts[0] + 1] = np.cumsum(price[path[:counts[0] + 1]])
         status = _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr,
                       line_mu, line_v, table, bin_m, margin, g.sink, budget,
                       -1 if node_limit is None else node_limit, path, child, used, value,
-                      visited, best, counts, best_value)
+                      visited, best, counts, best_value, priced, price, price_all, price_used,
+                      price_margin)
         if status != _CLOCK_CHECK or time.perf_counter() > deadline:
             break
     route = tuple(best[:counts[2]].tolist()) if counts[2] else None
@@ -299,12 +330,14 @@ _DONE, _NODE_LIMIT, _CLOCK_CHECK = 0, 1, 2
 @njit(cache=True)
 def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr, line_mu,
          line_v, table, bin_m, margin, sink, budget, node_limit, path, child, used, value, visited,
-         best, counts, best_value) -> int:
+         best, counts, best_value, priced, price, price_all, price_used, price_margin) -> int:
     """The depth-first search of :func:`search`, resumed from and saved into its state:
     per depth the segment, its next child, length and weight so far; the junctions on the
     route; the best route. Children of segment s are ``kid_ptr[s]:kid_ptr[s + 1]``. The budget
     table ``table[j, t]`` (bins of ``bin_m`` metres, slacks widened by ``margin``) bounds too
-    when ``bin_m > 0``."""
+    when ``bin_m > 0``, and the priced table when it has rows: ``priced[j, t]`` plus the prices
+    of the junctions not yet visited (``price_all`` less ``price_used`` by depth and t's own
+    ``price``), widened by ``price_margin``."""
     depth, nodes, best_len = counts[0], counts[1], counts[2]
     found, threshold = best_value[0], best_value[1]
     status = _DONE
@@ -343,6 +376,9 @@ def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr
                     table.shape[0] - 1)
             if new_value + table[j, t] <= threshold:
                 continue
+            if priced.shape[0] and new_value + priced[j, t] + (
+                    price_all - price_used[depth] - price[t]) + price_margin <= threshold:
+                continue
         nodes += 1
         if nodes == node_limit:
             status = _NODE_LIMIT
@@ -350,6 +386,7 @@ def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr
         depth += 1
         path[depth], child[depth] = t, kid_ptr[t]
         used[depth], value[depth] = new_used, new_value
+        price_used[depth] = price_used[depth - 1] + price[t]
         visited[jun[jun_ptr[t]:jun_ptr[t + 1]]] = True
         if nodes % NODES_PER_CLOCK_CHECK == 0:
             status = _CLOCK_CHECK
@@ -359,13 +396,24 @@ def _dfs(kid_ptr, kid, kid_length, kid_to_sink, kid_gain, jun_ptr, jun, line_ptr
     return status
 
 
-def budget_table(g: TripGraph, gain: np.ndarray,
-                 budget: float) -> tuple[np.ndarray, float, float]:
-    """U[j, t], the best gain of a walk from segment t to the sink (ending there) whose arcs'
-    binned slack ⌊δ_a/Δ⌋ sums to at most j; the bin Δ and the margin m, in metres: a route
-    entered at t with e metres of slack is bounded by U[⌊(e + m)/Δ⌋, t] (module docstring). An
-    empty table if arcs of less than a bin's slack close a cycle. ``gain``: per arc, the head's
-    weight and the arc's own."""
+@dataclass(frozen=True)
+class _TableInputs:
+    """What a budget table is filled from: the segments children first, the arcs by tail
+    (``ptr``, their heads, binned slacks and gains), the bin and margin (m), the bins."""
+
+    order: np.ndarray
+    ptr: np.ndarray
+    head: np.ndarray
+    bins: np.ndarray
+    gain: np.ndarray
+    bin_m: float
+    margin: float
+    n_bins: int
+
+
+def _table_inputs(g: TripGraph, gain: np.ndarray, budget: float) -> _TableInputs:
+    """The inputs of :func:`budget_table`; ``order`` is empty where arcs of less than a bin's
+    slack close a cycle (no table then)."""
     n = g.n_segments
     slack_used = g.arc_length + g.to_sink_m[g.arc_head] - g.to_sink_m[g.arc_tail]
     # δ ≥ 0 up to float error; a negative δ taken as 0 costs a route at most its |δ|
@@ -376,15 +424,70 @@ def budget_table(g: TripGraph, gain: np.ndarray,
     n_bins = int(max(slack, 0.0) / bin_m) + 1
     order, placed = _children_first(n, g.arc_tail, g.arc_head, bins == 0)
     if placed < n:
-        return np.zeros((0, 0)), bin_m, margin
+        order = order[:0]
     by_tail = np.argsort(g.arc_tail, kind="stable")
     ptr = np.searchsorted(g.arc_tail[by_tail], np.arange(n + 1))
-    return (_fill_budget_table(order, ptr, g.arc_head[by_tail], bins[by_tail], gain[by_tail],
-                               g.sink, n, n_bins), bin_m, margin)
+    return _TableInputs(order, ptr, g.arc_head[by_tail], bins[by_tail], gain[by_tail], bin_m,
+                        margin, n_bins)
+
+
+def budget_table(g: TripGraph, gain: np.ndarray,
+                 budget: float) -> tuple[np.ndarray, float, float]:
+    """U[j, t], the best gain of a walk from segment t to the sink (ending there) whose arcs'
+    binned slack ⌊δ_a/Δ⌋ sums to at most j; the bin Δ and the margin m, in metres: a route
+    entered at t with e metres of slack is bounded by U[⌊(e + m)/Δ⌋, t] (module docstring). An
+    empty table if arcs of less than a bin's slack close a cycle. ``gain``: per arc, the head's
+    weight and the arc's own."""
+    x = _table_inputs(g, gain, budget)
+    if not len(x.order):
+        return np.zeros((0, 0)), x.bin_m, x.margin
+    return (_fill_budget_table(x.order, x.ptr, x.head, x.bins, x.gain, np.zeros(g.n_segments),
+                               g.sink, g.n_segments, x.n_bins), x.bin_m, x.margin)
+
+
+def priced_budget_table(g: TripGraph, weight: np.ndarray, gain: np.ndarray, budget: float,
+                        lower: float,
+                        steps: int | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The budget table with junction prices (module docstring): U_π[j, t], the price of
+    entering each segment (the π of its junctions) and Σ π, for the prices of the lowest
+    bound at the source found in ``steps`` subgradient steps towards ``lower`` (the value of
+    a route found; the same bins as :func:`budget_table`, which must have a table; ``steps``
+    defaults to ``PRICE_STEPS``)."""
+    steps = PRICE_STEPS if steps is None else steps
+    x = _table_inputs(g, gain, budget)
+    assert len(x.order), "no budget table for this trip"
+    n = g.n_segments
+    jun = np.unique(g.jun, return_inverse=True)[1].astype(np.int64)
+    seg_of = np.repeat(np.arange(n), np.diff(g.jun_ptr))  # the segment of each jun entry
+    at_source = jun[g.jun_ptr[g.source]:g.jun_ptr[g.source + 1]]
+    pi = np.zeros(int(jun.max(initial=-1)) + 1)
+    best: tuple[float, np.ndarray, np.ndarray, float] = (np.inf, np.zeros((0, 0)), np.zeros(n),
+                                                         0.0)
+    step = 1.0
+    for _ in range(steps):
+        price = np.bincount(seg_of, weights=pi[jun], minlength=n)
+        table = _fill_budget_table(x.order, x.ptr, x.head, x.bins, x.gain, price, g.sink, n,
+                                   x.n_bins)
+        bound = float(weight[g.source] + table[-1, g.source] + pi.sum() - price[g.source])
+        if bound < best[0]:
+            best = (bound, table, price, float(pi.sum()))
+        else:
+            step *= 0.5
+        entered = _walk_visits(table, x.ptr, x.head, x.bins, x.gain, price, g.source,
+                               x.n_bins - 1, g.sink, n)
+        visits = np.bincount(jun, weights=entered[seg_of], minlength=len(pi))
+        slope = 1.0 - visits  # ∂ bound / ∂ π_v; the source's junctions are not in the rest
+        slope[at_source] = -visits[at_source]
+        slope[(pi <= 0.0) & (slope > 0.0)] = 0.0  # projected: π stays ≥ 0
+        norm = float(slope @ slope)
+        if norm == 0.0 or not np.isfinite(bound) or bound <= lower:
+            break
+        pi = np.maximum(pi - step * (bound - lower) / norm * slope, 0.0)
+    return best[1], best[2], best[3]
 
 
 @njit(cache=True)
-def _fill_budget_table(order, ptr, head, bins, gain, sink, n, n_bins):
+def _fill_budget_table(order, ptr, head, bins, gain, price, sink, n, n_bins):
     table = np.full((n_bins, n), -np.inf)
     for j in range(n_bins):
         table[j, sink] = 0.0
@@ -394,11 +497,33 @@ def _fill_budget_table(order, ptr, head, bins, gain, sink, n, n_bins):
             top = -np.inf
             for k in range(ptr[t], ptr[t + 1]):
                 if bins[k] <= j:
-                    v = gain[k] + table[j - bins[k], head[k]]
+                    v = (gain[k] - price[head[k]]) + table[j - bins[k], head[k]]
                     if v > top:
                         top = v
             table[j, t] = top
     return table
+
+
+@njit(cache=True)
+def _walk_visits(table, ptr, head, bins, gain, price, source, j, sink, n):
+    """How often a best walk of ``table`` from ``source`` with ``j`` bins enters each
+    segment (the first arc that attains each step's value; none if the sink is out of reach)."""
+    visits = np.zeros(n)
+    t = source
+    if not np.isfinite(table[j, t]):
+        return visits
+    while t != sink:
+        nxt = -1
+        for k in range(ptr[t], ptr[t + 1]):
+            if bins[k] <= j and (gain[k] - price[head[k]]) + table[j - bins[k], head[k]] \
+                    == table[j, t]:
+                nxt, j = head[k], j - bins[k]
+                break
+        if nxt < 0:
+            break
+        visits[nxt] += 1.0
+        t = nxt
+    return visits
 
 
 @njit(cache=True)

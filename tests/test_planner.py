@@ -483,6 +483,29 @@ def test_budget_table_built_mid_search_prunes_and_keeps_the_route():
         assert after <= tabled.nodes < plain.nodes
 
 
+def test_junction_prices_prune_more_and_keep_the_route(monkeypatch):
+    """The budget table with junction prices (made once a route is found) on the 8×8 grid:
+    the same route and value as the search without any table, in fewer nodes than with the
+    unpriced table alone (no price steps)."""
+    net = grid_network(8)
+    planner_ = RoutePlanner(net, PlannerParams(backend="bnb", alpha=1.6))
+    trip = planner_._prepare(0, net.n_edges - 1, *grid_inputs(net))
+    probs = planner_._probabilities(trip)
+    weight = np.zeros(net.n_edges)
+    weight[probs.edges] = probs.weight
+    g, seg_w = trip.graph, trip.graph.segment_sums(weight)
+    plain = planner.search.search(g, seg_w, 600.0, table_after_nodes=10**9)
+    for after in (0, 2048):
+        priced = planner.search.search(g, seg_w, 600.0, table_after_nodes=after)
+        monkeypatch.setattr(planner.search, "PRICE_STEPS", 0)
+        unpriced = planner.search.search(g, seg_w, 600.0, table_after_nodes=after)
+        monkeypatch.undo()
+        assert priced.proven_optimal and unpriced.proven_optimal
+        assert priced.segments == unpriced.segments == plain.segments
+        assert priced.value == unpriced.value == plain.value
+        assert priced.nodes < unpriced.nodes
+
+
 def test_near_and_inside_equals_every_pair_compared():
     """The route-by-route scan with its box skip and early stop gives the (point, route)
     answers of comparing every point with every sample, d² ≤ reach² and √d² ≤ radius."""

@@ -22,7 +22,7 @@ from planner.graph import (
     walk_distances,
 )
 from planner.ilp import BackendMissing, LicenceRefused, build_path_model, split_solution
-from planner.search import budget_table, search
+from planner.search import budget_table, priced_budget_table, search
 from sumo_net.network import Network
 
 BACKENDS = ["auto", "bnb", "gurobi", "highs"]
@@ -348,6 +348,56 @@ def test_budget_table_bounds_every_route_from_every_point():
                     tight += rest >= table[j, t] - 1e-9 * (1 + abs(table[j, t]))
                     points += 1
     assert graphs >= 50 and points >= 1000 and tight >= 100, (graphs, points, tight)
+
+
+def test_priced_budget_table_bounds_every_route_from_every_point():
+    """With the junction prices the subgradient steps find (towards a random share of the
+    best route's value), U_π[⌊(e + m)/Δ⌋, t] + the prices of the junctions not yet visited ≥
+    what the rest of any route collects, at every segment t of every route within the budget,
+    and at the source the priced bound is no looser than the unpriced table's; on random
+    trips, random weights and in half the cases a price per metre. Non-vacuous: prices are
+    set on many trips and lower the source's bound on some."""
+    graphs = priced = lowered = points = 0
+    for seed in range(150):
+        rng = np.random.default_rng(40_000 + seed)
+        g = random_trip_graph(rng, float(rng.choice([1.3, 2.0, 3.0])))
+        if g is None:
+            continue
+        weight = rng.exponential(1.0, g.n_segments) * (rng.random(g.n_segments) < 0.7)
+        gain = weight[g.arc_head]
+        if rng.random() < 0.5:
+            gain = gain - float(rng.uniform(0, 0.01)) * g.arc_length
+        budget = g.budget_m * (1 + BUDGET_RTOL)
+        plain, bin_m, margin = budget_table(g, gain, budget)
+        if not plain.size:
+            continue
+        arc_of = {(int(t), int(h)): a for a, (t, h) in enumerate(zip(g.arc_tail, g.arc_head,
+                                                                     strict=True))}
+        routes = _segment_routes(g, budget)
+        values = [float(weight[g.source] + sum(gain[arc_of[(a, b)]] for a, b in
+                                                zip(path, path[1:], strict=False)))
+                  for path, _ in routes]
+        lower = max(values) * float(rng.uniform(0.5, 1.0))
+        table, price, price_all = priced_budget_table(g, weight, gain, budget, lower)
+        graphs += 1
+        priced += price_all > 0
+        root = weight[g.source] + table[-1, g.source] + price_all - price[g.source]
+        assert root <= weight[g.source] + plain[-1, g.source] + 1e-9
+        assert max(values) <= root + 1e-9 * (1 + abs(root))
+        lowered += root < weight[g.source] + plain[-1, g.source] - 1e-9
+        for path, _ in routes:
+            arcs = [arc_of[(a, b)] for a, b in zip(path, path[1:], strict=False)]
+            used = float(g.seg_length[g.source])
+            for i, t in enumerate(path[1:]):
+                used += float(g.arc_length[arcs[i]])
+                slack = budget - used - float(g.to_sink_m[t])
+                j = min(int((slack + margin) / bin_m), table.shape[0] - 1)
+                rest = float(gain[arcs[i + 1:]].sum())
+                bound = table[j, t] + price_all - float(price[path[:i + 2]].sum())
+                assert rest <= bound + 1e-9 * (1 + abs(bound))
+                points += 1
+    assert graphs >= 50 and priced >= 20 and lowered >= 5 and points >= 1000, (
+        graphs, priced, lowered, points)
 
 
 def test_budget_table_margin_gives_back_a_bin_a_negative_slack_took():

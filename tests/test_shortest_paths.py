@@ -126,7 +126,7 @@ from planner import PlannerParams, RoutePlanner
 aware = sys.argv[2] == "aware"
 kernels = [S.bellman_ford, S._dfs, N.shortest_distances, N.settled_first_walk,
            G._follow_chains, P._near_and_inside, P._count_within, P._sample_polylines,
-           P._inside_by_segments, S._fill_budget_table, S._children_first,
+           P._inside_by_segments, S._fill_budget_table, S._children_first, S._walk_visits,
            P._aware_terms if aware else P._attraction_rows]
 before = [len(k.signatures) for k in kernels]
 RoutePlanner(load_network(sys.argv[1]), PlannerParams(budget_aware=aware))
@@ -145,5 +145,5 @@ def test_constructing_a_planner_compiles_every_kernel_a_plan_uses(grid_net, mode
     out = subprocess.run([sys.executable, "-c", WARM_UP_CHECK, str(grid_net), mode],
                          capture_output=True, text=True, check=True, timeout=600).stdout
     before, after = json.loads(out.strip().splitlines()[-1])
-    assert before == [0] * 12
+    assert before == [0] * 13
     assert all(n >= 1 for n in after), after
