@@ -197,8 +197,8 @@ class Controller:
         for f in dataclasses.fields(TaxiState):
             setattr(taxi, f.name, getattr(fresh, f.name))
         self.counters.taxis_put_back += 1
-        log.warning("taxi %s put back at t=%.0f s: %d trips lost with it (%s)", taxi.id, now,
-                    len(lost), ", ".join(self.trips[t].request.id for t in lost) or "none")
+        log.warning("taxi %s put back at t=%.0f s; trips lost with it: %s", taxi.id, now,
+                    ", ".join(self.trips[t].request.id for t in lost) or "none")
 
     def observe(self, now: float) -> StepSnapshot:
         snap, changed, arrived = self.read_world(now)

@@ -46,9 +46,11 @@ relaxation of "each junction at most once" (the simplicity the walks of U ignore
 not yet visited at most once, so it collects at most U_π(j, t) + Σ_{v not visited} π_v. The
 prices come from ``PRICE_STEPS`` projected subgradient steps on the root's bound (Polyak's
 step towards the best route found so far; a junction the relaxed walk enters twice gets
-dearer, one it never enters cheaper), the table of the lowest root bound is kept beside the
-unpriced one, and the search prunes with the smaller of the two. On the 50,000-edge grid it
-closes most of the gap walks round a block leave (``docs/design.md``).
+dearer, one it never enters cheaper; on bins ``PRICE_BIN_FACTOR`` times as wide, which is
+cheaper, as any prices give a valid bound); the prices of the lowest root bound fill a table
+of the search's own bins, kept beside the unpriced one, and the search prunes with the
+smaller of the two. On the 50,000-edge grid it proves most of the trips the unpriced bounds
+leave (``docs/design.md``).
 
 Optimality is exact up to a relative tolerance of 1e-12 on the objective.
 """
@@ -79,6 +81,9 @@ BUDGET_TABLE_BIN_M = 25.0
 BUDGET_TABLE_MAX_ENTRIES = 4_000_000  # 32 MB
 #: projected subgradient steps on the junction prices of the budget table (module docstring)
 PRICE_STEPS = 10
+#: the steps fill tables of bins this many times as wide (cheaper; any prices give a valid
+#: bound), then one table of the search's own bins is filled with the prices found
+PRICE_BIN_FACTOR = 3.0
 #: the priced bound is widened by this share of its magnitude: the float error of sums along
 #: walks of up to a million arcs is below 1e-10 of it
 _PRICE_RTOL = 1e-9
@@ -411,15 +416,16 @@ class _TableInputs:
     n_bins: int
 
 
-def _table_inputs(g: TripGraph, gain: np.ndarray, budget: float) -> _TableInputs:
-    """The inputs of :func:`budget_table`; ``order`` is empty where arcs of less than a bin's
-    slack close a cycle (no table then)."""
+def _table_inputs(g: TripGraph, gain: np.ndarray, budget: float,
+                  bin_factor: float = 1.0) -> _TableInputs:
+    """The inputs of :func:`budget_table` (with bins ``bin_factor`` times as wide); ``order``
+    is empty where arcs of less than a bin's slack close a cycle (no table then)."""
     n = g.n_segments
     slack_used = g.arc_length + g.to_sink_m[g.arc_head] - g.to_sink_m[g.arc_tail]
     # δ ≥ 0 up to float error; a negative δ taken as 0 costs a route at most its |δ|
     margin = _SLACK_MARGIN_M - n * min(float(slack_used.min(initial=0.0)), 0.0)
     slack = budget - g.seg_length[g.source] - g.to_sink_m[g.source] + margin
-    bin_m = max(BUDGET_TABLE_BIN_M, slack * n / BUDGET_TABLE_MAX_ENTRIES)
+    bin_m = max(BUDGET_TABLE_BIN_M, slack * n / BUDGET_TABLE_MAX_ENTRIES) * bin_factor
     bins = np.floor(np.maximum(slack_used, 0.0) / bin_m).astype(np.int64)
     n_bins = int(max(slack, 0.0) / bin_m) + 1
     order, placed = _children_first(n, g.arc_tail, g.arc_head, bins == 0)
@@ -451,11 +457,16 @@ def priced_budget_table(g: TripGraph, weight: np.ndarray, gain: np.ndarray, budg
     """The budget table with junction prices (module docstring): U_π[j, t], the price of
     entering each segment (the π of its junctions) and Σ π, for the prices of the lowest
     bound at the source found in ``steps`` subgradient steps towards ``lower`` (the value of
-    a route found; the same bins as :func:`budget_table`, which must have a table; ``steps``
-    defaults to ``PRICE_STEPS``)."""
+    a route found; the steps on bins ``PRICE_BIN_FACTOR`` times as wide where those leave no
+    cycle in a bin, the table returned on the bins of :func:`budget_table`, which must have a
+    table; ``steps`` defaults to ``PRICE_STEPS``)."""
     steps = PRICE_STEPS if steps is None else steps
     x = _table_inputs(g, gain, budget)
     assert len(x.order), "no budget table for this trip"
+    fine = x
+    if PRICE_BIN_FACTOR > 1.0:
+        coarse = _table_inputs(g, gain, budget, PRICE_BIN_FACTOR)
+        x = coarse if len(coarse.order) else x
     n = g.n_segments
     jun = np.unique(g.jun, return_inverse=True)[1].astype(np.int64)
     seg_of = np.repeat(np.arange(n), np.diff(g.jun_ptr))  # the segment of each jun entry
@@ -483,6 +494,10 @@ def priced_budget_table(g: TripGraph, weight: np.ndarray, gain: np.ndarray, budg
         if norm == 0.0 or not np.isfinite(bound) or bound <= lower:
             break
         pi = np.maximum(pi - step * (bound - lower) / norm * slope, 0.0)
+    if x is not fine and best[1].size:
+        table = _fill_budget_table(fine.order, fine.ptr, fine.head, fine.bins, fine.gain,
+                                   best[2], g.sink, n, fine.n_bins)
+        return table, best[2], best[3]
     return best[1], best[2], best[3]
 
 

@@ -354,9 +354,9 @@ def test_priced_budget_table_bounds_every_route_from_every_point():
     """With the junction prices the subgradient steps find (towards a random share of the
     best route's value), U_π[⌊(e + m)/Δ⌋, t] + the prices of the junctions not yet visited ≥
     what the rest of any route collects, at every segment t of every route within the budget,
-    and at the source the priced bound is no looser than the unpriced table's; on random
-    trips, random weights and in half the cases a price per metre. Non-vacuous: prices are
-    set on many trips and lower the source's bound on some."""
+    and at the source; on random trips, random weights and in half the cases a price per metre.
+    Non-vacuous: prices are set on many trips and lower the source's bound below the unpriced
+    table's on some."""
     graphs = priced = lowered = points = 0
     for seed in range(150):
         rng = np.random.default_rng(40_000 + seed)
@@ -382,7 +382,6 @@ def test_priced_budget_table_bounds_every_route_from_every_point():
         graphs += 1
         priced += price_all > 0
         root = weight[g.source] + table[-1, g.source] + price_all - price[g.source]
-        assert root <= weight[g.source] + plain[-1, g.source] + 1e-9
         assert max(values) <= root + 1e-9 * (1 + abs(root))
         lowered += root < weight[g.source] + plain[-1, g.source] - 1e-9
         for path, _ in routes:
