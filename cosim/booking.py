@@ -3,12 +3,18 @@ actions (:mod:`cosim.actions`). Plain functions over the step's snapshot; no wor
 
 from __future__ import annotations
 
+import dataclasses
+import logging
+from collections.abc import Callable
+
 from cosim.actions import Action, AddPassenger, Dispatch, SetRoute
 from cosim.eta import PickupRoutes
-from cosim.matching import Pool
+from cosim.matching import Pool, Waiting
 from cosim.observe import StepSnapshot
 from cosim.state import TaxiState, Trip, TripStatus
 from sumo_net.shortest import RoadGraph
+
+log = logging.getLogger(__name__)
 
 
 def book_empty(taxi: TaxiState, k: int, trip: Trip, t: int, now: float, snap: StepSnapshot,
@@ -76,6 +82,15 @@ def issue_request(trip: Trip, pickup_fraction: float, dropoff_fraction: float,
                         to_edge=str(ids[d]), to_pos_m=trip.arrival_pos_m)
 
 
+def waiting_of(trip: Trip, t: int) -> Waiting:
+    """The matcher's view of request ``t`` in the pool."""
+    r = trip.request
+    return Waiting(trip=t, request_time_s=r.time_s, booked=bool(trip.reservation),
+                   shares=r.shares, origin_edge=r.origin_edge, pickup_pos_m=trip.depart_pos_m,
+                   destination_edge=r.destination_edge, dropoff_pos_m=trip.arrival_pos_m,
+                   direct_m=trip.direct_m, group=r.group)
+
+
 def board(taxi: TaxiState, trip: Trip, t: int, trips: list[Trip], now: float,
           odometer_m: float) -> bool:
     """Request ``t`` is aboard the taxi that fetched it; whether it is the taxi's first rider."""
@@ -103,3 +118,24 @@ def alight(taxi: TaxiState, trip: Trip, t: int, now: float, odometer_m: float) -
     if taxi.is_empty:
         taxi.pooled = False
         taxi.planned_route = []
+
+
+def lose_taxis(removed: tuple[str, ...], taxis: list[TaxiState], trips: list[Trip],
+               record: Callable[[Trip], None], now: float) -> int:
+    """The world took the taxis ``removed`` out and put them back empty: the trips of their
+    riders and of the requests matched to them end ``lost`` (each given to ``record``), and
+    the taxis start afresh; how many. A rider still waiting for such a taxi stays in SUMO,
+    waiting: its reservation names the taxi SUMO deleted, and removing the person then
+    crashes SUMO 1.28 (a stale pointer; seen under glibc's MALLOC_PERTURB_,
+    tests/test_worlds.py)."""
+    for taxi in (tx for tx in taxis if tx.id in removed) if removed else ():
+        lost = taxi.aboard + taxi.to_pick
+        for t in lost:
+            trips[t].status = TripStatus.LOST
+            record(trips[t])
+        fresh = TaxiState(taxi.id, group=taxi.group, km_by_occupancy=taxi.km_by_occupancy)
+        for f in dataclasses.fields(TaxiState):
+            setattr(taxi, f.name, getattr(fresh, f.name))
+        log.warning("taxi %s put back at t=%.0f s; trips lost with it: %s", taxi.id, now,
+                    ", ".join(trips[t].request.id for t in lost) or "none")
+    return len(removed)

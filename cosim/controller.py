@@ -18,7 +18,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections import deque
 from typing import Any
@@ -26,7 +25,15 @@ from typing import Any
 import numpy as np
 
 from cosim.actions import Action, RemovePassenger, SetRoute, apply_actions
-from cosim.booking import alight, board, book_empty, book_pool, issue_request
+from cosim.booking import (
+    alight,
+    board,
+    book_empty,
+    book_pool,
+    issue_request,
+    lose_taxis,
+    waiting_of,
+)
 from cosim.demand.source import Request
 from cosim.eta import EtaFactor, PickupRoutes
 from cosim.kinds import MatchOrder, PartialRadius, PartialSearch
@@ -165,9 +172,7 @@ class Controller:
         taxis whose rider count changed or one of whose riders arrived (only those need their
         riders read: a swap in one step shows in ``arrived``), and the arrived persons."""
         taxis = self.world.taxis()
-        for taxi_id in self.world.removed_taxis():
-            self._taxi_removed(next(k for k, tx in enumerate(self.taxis) if tx.id == taxi_id),
-                               now)
+        self._book_removed_taxis(now)
         self.inserted_at_s[taxis.in_network & np.isnan(self.inserted_at_s)] = now
         aboard = self.aboard_counts()
         self.recorder.account_distance(taxis, aboard)
@@ -182,23 +187,10 @@ class Controller:
                             lambda k: self.world.route(self.taxis[k].id))
         return snap, changed, arrived
 
-    def _taxi_removed(self, k: int, now: float) -> None:
-        """The world took taxi ``k`` out and put it back empty: its riders' and its matched
-        requests' trips end as lost (a waiting one leaves the world; one aboard left with
-        the taxi), and the taxi starts afresh."""
-        taxi = self.taxis[k]
-        lost = taxi.aboard + taxi.to_pick
-        for t in taxi.to_pick:
-            self.world.remove_passenger(self.trips[t].request.id)
-        for t in lost:
-            self.trips[t].status = TripStatus.LOST
-            self.recorder.request(self.trips[t], self.taxis)
-        fresh = TaxiState(taxi.id, group=taxi.group, km_by_occupancy=taxi.km_by_occupancy)
-        for f in dataclasses.fields(TaxiState):
-            setattr(taxi, f.name, getattr(fresh, f.name))
-        self.counters.taxis_put_back += 1
-        log.warning("taxi %s put back at t=%.0f s; trips lost with it: %s", taxi.id, now,
-                    ", ".join(self.trips[t].request.id for t in lost) or "none")
+    def _book_removed_taxis(self, now: float) -> None:
+        self.counters.taxis_put_back += lose_taxis(
+            self.world.removed_taxis(), self.taxis, self.trips,
+            lambda trip: self.recorder.request(trip, self.taxis), now)
 
     def observe(self, now: float) -> StepSnapshot:
         snap, changed, arrived = self.read_world(now)
@@ -303,15 +295,7 @@ class Controller:
         return actions
 
     def _waiting(self, t: int) -> Waiting:
-        w = self._booked_waiting.get(t)
-        if w is not None:
-            return w
-        trip = self.trips[t]
-        r = trip.request
-        w = Waiting(trip=t, request_time_s=r.time_s, booked=bool(trip.reservation),
-                    shares=r.shares, origin_edge=r.origin_edge, pickup_pos_m=trip.depart_pos_m,
-                    destination_edge=r.destination_edge, dropoff_pos_m=trip.arrival_pos_m,
-                    direct_m=trip.direct_m, group=r.group)
+        w = self._booked_waiting.get(t) or waiting_of(self.trips[t], t)
         if w.booked:  # nothing of a booked request in the pool changes any more
             self._booked_waiting[t] = w
         return w
@@ -387,7 +371,9 @@ class Controller:
     def finish(self) -> None:
         """Book the last step's distance; write the requests still open with their end state."""
         try:
-            self.recorder.account_distance(self.world.taxis(), self.aboard_counts())
+            taxis = self.world.taxis()
+            self._book_removed_taxis(self.world.time_s)  # taken out in the last step
+            self.recorder.account_distance(taxis, self.aboard_counts())
         except Exception as exc:  # the world may be the reason the run stopped
             log.warning("could not read the final taxi state: %s", exc)
         ends = {TripStatus.WAITING: TripStatus.WAITING_AT_END,

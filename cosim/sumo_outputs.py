@@ -229,9 +229,10 @@ def read_tripinfo_taxis(path: Path) -> dict[str, dict[str, float]]:
 def tripinfo_cross_check(run_dir: Path, tolerance_m: float = 0.5) -> list[str]:
     """SUMO's ``tripinfo.xml`` read back against our records of a finished run: every taxi in
     both, its routeLength = our odometer (``taxi_distance.csv`` km_total) and its
-    occupiedDistance = our one- plus two-aboard distance within ``tolerance_m`` (not compared
-    for a taxi put back: the step in which SUMO took it out is in SUMO's figures only), its
-    customers adding up to our completed rides. One line per disagreement (none: they agree)."""
+    occupiedDistance = our one- plus two-aboard distance within ``tolerance_m`` (neither is
+    compared for a taxi put back: the step in which SUMO took it out is in SUMO's figures
+    only), its customers adding up to our completed rides. One line per disagreement (none:
+    they agree)."""
     import pandas as pd
 
     taxis = read_tripinfo_taxis(run_dir / TRIPINFO)

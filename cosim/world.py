@@ -569,6 +569,7 @@ class SumoWorld:
         return self._teleports
 
     def close(self) -> None:
+        _ = self.teleports  # the count at the end, kept for the summary read after the close
         try:
             self._ts.close()
         except Exception:  # already closed

@@ -311,6 +311,8 @@ def search(g: TripGraph, weight: np.ndarray, time_limit_s: float,
             pricing = False
             priced, price, price_all = priced_budget_table(g, weight, gain, budget,
                                                            float(best_value[0]))
+            if price_all == 0.0:  # no price set: the same table as the unpriced one
+                priced = np.zeros((0, 0))
             if priced.size:
                 finite = priced[np.isfinite(priced)]
                 price_margin = _PRICE_RTOL * (1.0 + price_all + float(

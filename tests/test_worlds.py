@@ -513,9 +513,9 @@ def test_a_taxi_sumo_removed_is_put_back_with_its_odometer_going_on(grid_net, tm
 def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_net, tmp_path,
                                                                           world):
     """The contract run's taxi (A aboard, B pooled on the way, not yet picked up) is taken out
-    as SUMO does: A and B end ``lost`` (B leaves the world), the taxi is put back empty and
-    serves D, a later request, and the run passes every end-of-run check (distances by
-    occupancy add up to the odometer across both lives)."""
+    as SUMO does: A and B end ``lost`` (B is left waiting in SUMO: removing it crashes SUMO),
+    the taxi is put back empty and serves D, a later request, and the run passes every
+    end-of-run check (distances by occupancy add up to the odometer across both lives)."""
     from cosim.run import summarise
 
     sc = load_scenario(None, [f"world={world}", "demand.synthetic_uniform=true", "fleet.size=1",
@@ -534,7 +534,7 @@ def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_n
     ctl.world.step()  # SUMO takes a vehicle out within a step
     step_until(ctl, 600)
     assert t["A"].status is TripStatus.LOST and t["B"].status is TripStatus.LOST
-    assert "B" not in ctl.world._ts.person.getIDList()
+    assert "B" in ctl.world._ts.person.getIDList()
     assert t["D"].status is TripStatus.COMPLETED and t["D"].taxi == 0
     assert ctl.counters.taxis_put_back == 1
     assert ctl.taxis[0].km_by_occupancy.sum() > km_before
@@ -547,6 +547,46 @@ def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_n
     with open(tmp_path / "run" / "requests.csv", newline="") as f:
         assert {r["request_id"]: r["status"] for r in csv.DictReader(f)} == {
             "A": "lost", "B": "lost", "D": "completed"}
+
+
+def test_taxis_taken_out_survive_with_freed_memory_poisoned():
+    """glibc's MALLOC_PERTURB_ fills freed memory, so that a stale pointer in SUMO crashes at
+    once rather than now and then (removing a rider whose reservation names the taxi SUMO
+    deleted did, once in a whole test run): the put-back tests pass under it."""
+    import os
+    from pathlib import Path
+
+    here = Path(__file__)
+    tests = [f"{here}::{name}" for name in (
+        "test_a_taxi_sumo_removed_is_put_back_with_its_odometer_going_on",
+        "test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost",
+        "test_a_taxi_sumo_removes_in_the_last_step_ends_its_riders_trips_lost")]
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          *tests], cwd=here.parent.parent, capture_output=True, text=True,
+                         env={**os.environ, "MALLOC_PERTURB_": "165"}, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "5 passed" in out.stdout
+
+
+def test_a_taxi_sumo_removes_in_the_last_step_ends_its_riders_trips_lost(grid_net, tmp_path):
+    """Taken out in the run's last step, the taxi is seen gone only by the end-of-run read:
+    its rider's trip still ends lost (not riding_at_end) and the checks pass."""
+    sc = load_scenario(None, ["demand.synthetic_uniform=true", "fleet.size=1",
+                              "background.vehicles_per_hour=0", "record_interval_s=30",
+                              "policy=shortest"])
+    net = load_network(grid_net)
+    ctl = start(net, tmp_path, sc, [request(net, "A", 1, "A0B0", "E0E1")], ["A1A0"],
+                net_path=grid_net)
+    t = trips(ctl)
+    while t["A"].status is not TripStatus.RIDING:
+        ctl.step()
+        assert ctl.world.time_s < 200
+    _take_out("taxi0")
+    ctl.world.step()
+    ctl.finish()
+    assert t["A"].status is TripStatus.LOST and ctl.counters.taxis_put_back == 1
+    assert run_checks(ctl, sc) == {}
+    close_run(ctl, tmp_path / "run", "complete", {})
 
 
 @pytest.mark.parametrize("meso", [False, True], ids=["sumo", "sumo-meso"])
@@ -576,10 +616,9 @@ def test_teleports_are_counted_in_both_sumo_worlds(grid_net, tmp_path, meso):
         for _ in range(300):
             world.step()
             starting += libsumo.simulation.getStartingTeleportNumber()
-        counted = world.teleports
     finally:
         world.close()
-    assert world.teleports == counted  # the last count, once closed
+    counted = world.teleports  # read after the close, as the summary is: the count at the end
     total = int(ET.parse(stats).getroot().find("teleports").attrib["total"])
     assert counted == total > 10
     assert starting == (0 if meso else total)
