@@ -128,7 +128,9 @@ def lose_taxis(removed: tuple[str, ...], taxis: list[TaxiState], trips: list[Tri
     waiting: its reservation names the taxi SUMO deleted, and removing the person then
     crashes SUMO 1.28 (a stale pointer; seen under glibc's MALLOC_PERTURB_,
     tests/test_worlds.py)."""
-    for taxi in (tx for tx in taxis if tx.id in removed) if removed else ():
+    if not removed:  # every step but a rare one: no scan of the fleet
+        return 0
+    for taxi in (tx for tx in taxis if tx.id in removed):
         lost = taxi.aboard + taxi.to_pick
         for t in lost:
             trips[t].status = TripStatus.LOST

@@ -464,16 +464,21 @@ def test_partial_route_counts_match_point_to_polyline_distances():
         assert counts.tolist() == expected.tolist()
 
 
-def test_budget_table_built_mid_search_prunes_and_keeps_the_route():
-    """On an 8×8 grid (about 10,800 nodes without the table) the budget table, built at the
-    first node or at a clock check part-way, gives the same route and value in fewer nodes."""
-    net = grid_network(8)
-    planner_ = RoutePlanner(net, PlannerParams(backend="bnb", alpha=1.6))
+def _grid_trip(n: int, alpha: float):
+    """The trip graph and segment weights of the corner-to-corner trip on an n × n grid."""
+    net = grid_network(n)
+    planner_ = RoutePlanner(net, PlannerParams(backend="bnb", alpha=alpha))
     trip = planner_._prepare(0, net.n_edges - 1, *grid_inputs(net))
     probs = planner_._probabilities(trip)
     weight = np.zeros(net.n_edges)
     weight[probs.edges] = probs.weight
-    g, seg_w = trip.graph, trip.graph.segment_sums(weight)
+    return trip.graph, trip.graph.segment_sums(weight)
+
+
+def test_budget_table_built_mid_search_prunes_and_keeps_the_route():
+    """On an 8×8 grid (about 10,800 nodes without the table) the budget table, built at the
+    first node or at a clock check part-way, gives the same route and value in fewer nodes."""
+    g, seg_w = _grid_trip(8, 1.6)
     plain = planner.search.search(g, seg_w, 600.0, table_after_nodes=10**9)
     assert plain.proven_optimal and plain.nodes > 5000
     for after in (0, 512, 2048):
@@ -487,13 +492,7 @@ def test_junction_prices_prune_more_and_keep_the_route(monkeypatch):
     """The budget table with junction prices (made once a route is found) on the 8×8 grid:
     the same route and value as the search without any table, in fewer nodes than with the
     unpriced table alone (no price steps)."""
-    net = grid_network(8)
-    planner_ = RoutePlanner(net, PlannerParams(backend="bnb", alpha=1.6))
-    trip = planner_._prepare(0, net.n_edges - 1, *grid_inputs(net))
-    probs = planner_._probabilities(trip)
-    weight = np.zeros(net.n_edges)
-    weight[probs.edges] = probs.weight
-    g, seg_w = trip.graph, trip.graph.segment_sums(weight)
+    g, seg_w = _grid_trip(8, 1.6)
     plain = planner.search.search(g, seg_w, 600.0, table_after_nodes=10**9)
     for after in (0, 2048):
         priced = planner.search.search(g, seg_w, 600.0, table_after_nodes=after)

@@ -305,6 +305,39 @@ def _segment_routes(g, budget):
     return routes
 
 
+def _weighted_random_trip(rng: np.random.Generator, alphas):
+    """A random trip graph (budget α × its shortest route, α drawn from ``alphas``) with
+    random segment weights and, in half the cases, a price per metre on the arcs: (g,
+    weight, gain per arc, budget), or None (no trip graph)."""
+    g = random_trip_graph(rng, float(rng.choice(alphas)))
+    if g is None:
+        return None
+    weight = rng.exponential(1.0, g.n_segments) * (rng.random(g.n_segments) < 0.7)
+    gain = weight[g.arc_head]
+    if rng.random() < 0.5:
+        gain = gain - float(rng.uniform(0, 0.01)) * g.arc_length
+    return g, weight, gain, g.budget_m * (1 + BUDGET_RTOL)
+
+
+def _arc_index(g) -> dict[tuple[int, int], int]:
+    """(tail, head) segments → the arc between them."""
+    return {(int(t), int(h)): a for a, (t, h) in enumerate(zip(g.arc_tail, g.arc_head,
+                                                            strict=True))}
+
+
+def _route_points(g, gain, routes):
+    """Every point of every route: (route, i, t, slack, rest) for the route's (i + 1)-th
+    segment t, the metres of budget slack left on entering it and the gain of the rest."""
+    arc_of = _arc_index(g)
+    budget = g.budget_m * (1 + BUDGET_RTOL)
+    for path, _ in routes:
+        arcs = [arc_of[(a, b)] for a, b in zip(path, path[1:], strict=False)]
+        used = float(g.seg_length[g.source])
+        for i, t in enumerate(path[1:]):
+            used += float(g.arc_length[arcs[i]])
+            yield path, i, t, budget - used - float(g.to_sink_m[t]), float(gain[arcs[i + 1:]].sum())
+
+
 def test_budget_table_bounds_every_route_from_every_point():
     """U[⌊(e + m)/Δ⌋, t] ≥ what the rest of any route collects, at every segment t of every
     route within the budget (e: the slack left there), on random trips with bins of 25 m and
@@ -313,16 +346,10 @@ def test_budget_table_bounds_every_route_from_every_point():
     graphs = points = tight = 0
     for seed in range(150):
         rng = np.random.default_rng(20_000 + seed)
-        g = random_trip_graph(rng, float(rng.choice([1.0, 1.3, 2.0, 3.0])))
-        if g is None:
+        trip = _weighted_random_trip(rng, [1.0, 1.3, 2.0, 3.0])
+        if trip is None:
             continue
-        weight = rng.exponential(1.0, g.n_segments) * (rng.random(g.n_segments) < 0.7)
-        gain = weight[g.arc_head]
-        if rng.random() < 0.5:
-            gain = gain - float(rng.uniform(0, 0.01)) * g.arc_length
-        budget = g.budget_m * (1 + BUDGET_RTOL)
-        arc_of = {(int(t), int(h)): a for a, (t, h) in enumerate(zip(g.arc_tail, g.arc_head,
-                                                                     strict=True))}
+        g, _, gain, budget = trip
         # bins of 25 m, of 1–400 m, and widened to keep the table within 10 entries
         for bin_m, most in ((25.0, None), (float(rng.uniform(1, 400)), None), (25.0, 10)):
             saved = bnb.BUDGET_TABLE_BIN_M, bnb.BUDGET_TABLE_MAX_ENTRIES
@@ -336,17 +363,11 @@ def test_budget_table_bounds_every_route_from_every_point():
                 continue
             assert used_bin >= bin_m and (used_bin == bin_m or table.size <= 10 + g.n_segments)
             graphs += 1
-            for path, _ in _segment_routes(g, budget):
-                arcs = [arc_of[(a, b)] for a, b in zip(path, path[1:], strict=False)]
-                used = float(g.seg_length[g.source])
-                for i, t in enumerate(path[1:]):
-                    used += float(g.arc_length[arcs[i]])
-                    slack = budget - used - float(g.to_sink_m[t])
-                    j = min(int((slack + margin) / used_bin), table.shape[0] - 1)
-                    rest = float(gain[arcs[i + 1:]].sum())
-                    assert rest <= table[j, t] + 1e-9 * (1 + abs(table[j, t]))
-                    tight += rest >= table[j, t] - 1e-9 * (1 + abs(table[j, t]))
-                    points += 1
+            for _, _, t, slack, rest in _route_points(g, gain, _segment_routes(g, budget)):
+                j = min(int((slack + margin) / used_bin), table.shape[0] - 1)
+                assert rest <= table[j, t] + 1e-9 * (1 + abs(table[j, t]))
+                tight += rest >= table[j, t] - 1e-9 * (1 + abs(table[j, t]))
+                points += 1
     assert graphs >= 50 and points >= 1000 and tight >= 100, (graphs, points, tight)
 
 
@@ -360,20 +381,15 @@ def test_priced_budget_table_bounds_every_route_from_every_point():
     graphs = priced = lowered = points = 0
     for seed in range(150):
         rng = np.random.default_rng(40_000 + seed)
-        g = random_trip_graph(rng, float(rng.choice([1.3, 2.0, 3.0])))
-        if g is None:
+        trip = _weighted_random_trip(rng, [1.3, 2.0, 3.0])
+        if trip is None:
             continue
-        weight = rng.exponential(1.0, g.n_segments) * (rng.random(g.n_segments) < 0.7)
-        gain = weight[g.arc_head]
-        if rng.random() < 0.5:
-            gain = gain - float(rng.uniform(0, 0.01)) * g.arc_length
-        budget = g.budget_m * (1 + BUDGET_RTOL)
+        g, weight, gain, budget = trip
         plain, bin_m, margin = budget_table(g, gain, budget)
         if not plain.size:
             continue
-        arc_of = {(int(t), int(h)): a for a, (t, h) in enumerate(zip(g.arc_tail, g.arc_head,
-                                                                     strict=True))}
         routes = _segment_routes(g, budget)
+        arc_of = _arc_index(g)
         values = [float(weight[g.source] + sum(gain[arc_of[(a, b)]] for a, b in
                                                 zip(path, path[1:], strict=False)))
                   for path, _ in routes]
@@ -384,17 +400,11 @@ def test_priced_budget_table_bounds_every_route_from_every_point():
         root = weight[g.source] + table[-1, g.source] + price_all - price[g.source]
         assert max(values) <= root + 1e-9 * (1 + abs(root))
         lowered += root < weight[g.source] + plain[-1, g.source] - 1e-9
-        for path, _ in routes:
-            arcs = [arc_of[(a, b)] for a, b in zip(path, path[1:], strict=False)]
-            used = float(g.seg_length[g.source])
-            for i, t in enumerate(path[1:]):
-                used += float(g.arc_length[arcs[i]])
-                slack = budget - used - float(g.to_sink_m[t])
-                j = min(int((slack + margin) / bin_m), table.shape[0] - 1)
-                rest = float(gain[arcs[i + 1:]].sum())
-                bound = table[j, t] + price_all - float(price[path[:i + 2]].sum())
-                assert rest <= bound + 1e-9 * (1 + abs(bound))
-                points += 1
+        for path, i, t, slack, rest in _route_points(g, gain, routes):
+            j = min(int((slack + margin) / bin_m), table.shape[0] - 1)
+            bound = table[j, t] + price_all - float(price[path[:i + 2]].sum())
+            assert rest <= bound + 1e-9 * (1 + abs(bound))
+            points += 1
     assert graphs >= 50 and priced >= 20 and lowered >= 5 and points >= 1000, (
         graphs, priced, lowered, points)
 
