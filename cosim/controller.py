@@ -48,7 +48,7 @@ from cosim.matching import (
     Waiting,
     match,
 )
-from cosim.observe import StepSnapshot
+from cosim.observe import StepSnapshot, junction_links_by_index
 from cosim.planning import PlannerInputs, PlanView, RouteAsk, RoutePlan, decide_route
 from cosim.policy import RoutingPolicy
 from cosim.recorder import Recorder
@@ -115,6 +115,7 @@ class Controller:
         self.routes = PickupRoutes(graph, self.tt)
         self.eta = EtaFactor(scenario.matching.eta_learning_pickups)
         self.start_edges = np.zeros(0, dtype=int)
+        self.junction_links = junction_links_by_index(net, world.junction_links)
         self.inserted_at_s = np.zeros(0)  # when the world inserted each taxi (NaN: not yet)
         self._booked_waiting: dict[int, Waiting] = {}  # matching's view of booked requests
         self._just_picked: list[int] = []
@@ -183,7 +184,7 @@ class Controller:
             t = self.by_person.get(person)
             if t is not None and self.trips[t].taxi >= 0:
                 changed.add(self.trips[t].taxi)
-        snap = StepSnapshot(taxis, self.net, self.start_edges,
+        snap = StepSnapshot(taxis, self.net, self.start_edges, self.junction_links,
                             lambda k: self.world.route(self.taxis[k].id))
         return snap, changed, arrived
 

@@ -10,7 +10,7 @@ passed in as values.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -21,15 +21,27 @@ from cosim.world import TaxiSnapshot
 from sumo_net.network import Network
 
 
+def junction_links_by_index(net: Network, links: Mapping[str, tuple[str, str]]
+                            ) -> dict[str, tuple[int, int]]:
+    """The world's ``junction_links`` by edge index (links between edges of ``net`` only)."""
+    index = net.edge_index
+    return {j: (index[a], index[b]) for j, (a, b) in links.items()
+            if a in index and b in index}
+
+
 class StepSnapshot:
-    """The fleet at the start of a step (module docstring). ``route_of(k)`` reads taxi k's
-    route from the world (only taxis on a junction need it, and only once)."""
+    """The fleet at the start of a step (module docstring). ``junction_links``: each junction
+    edge → the indices of the edges before and after it (the world's, by index);
+    ``route_of(k)`` reads taxi k's route from the world (a taxi with no road, teleporting,
+    needs it; and a policy asked to replan)."""
 
     def __init__(self, snap: TaxiSnapshot, net: Network, start_edges: np.ndarray,
+                 junction_links: Mapping[str, tuple[int, int]],
                  route_of: Callable[[int], Sequence[str]]):
         self.taxis = snap
         self.net = net
         self._start_edges = start_edges
+        self._links = junction_links
         self._route_of = route_of
         self._where: tuple[np.ndarray, np.ndarray, dict[int, list[int]]] | None = None
         self._parts: tuple[list[int], list[tuple[int, int]],
@@ -48,10 +60,15 @@ class StepSnapshot:
             edges[outside] = self._start_edges[outside]
             pos[outside] = 0.0
             for k in np.flatnonzero(edges < 0).tolist():  # on a junction: the edge it enters
-                route = self._route_of(k)
+                pos[k] = 0.0
+                link = self._links.get(snap.road[k])
+                if link is not None:
+                    prefixes[k] = [link[0]]
+                    edges[k] = link[1]
+                    continue
+                route = self._route_of(k)  # no road (a teleport): its route says
                 ri = int(snap.route_index[k])
                 edges[k] = index[route[min(ri + 1, len(route) - 1)]]
-                pos[k] = 0.0
                 if ri + 1 < len(route):
                     prefixes[k] = [index[route[ri]]]
             self._where = (edges, pos, prefixes)

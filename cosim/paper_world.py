@@ -185,6 +185,7 @@ class PaperWorld:
     pickup_fraction = 0.0  # at the origin junction, the start of the pick-up edge
     keeps_driven_edges = False  # a new route starts anew at index 0
     dropoff_fraction = 1.0  # at the destination junction, the end of the drop-off edge
+    junction_links: dict[str, tuple[str, str]] = {}  # a taxi is always on a link
 
     def __init__(self, net: Network, graph: RoadGraph, scenario: Scenario,
                  rng: np.random.Generator):
@@ -293,9 +294,9 @@ class PaperWorld:
             ids=self._ids, road=tuple(self._edge_names[self._edge].tolist()),
             lane_pos_m=self._pos.copy(), odometer_m=self._odo.copy(),
             persons=self._aboard.copy(), route_index=self._ri.copy(),
-            brake_gap_m=np.zeros(len(self._ids)), xy=self._xy())
+            brake_gap_m=np.zeros(len(self._ids)))
 
-    def _xy(self) -> np.ndarray:
+    def positions_xy(self) -> np.ndarray:
         """(n, 2) network x/y of each taxi: its position along its link, junction to junction."""
         e = self._edge
         f = np.clip(self._pos / self._xy_length[e], 0.0, 1.0)[:, None]

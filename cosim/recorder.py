@@ -69,7 +69,7 @@ class Recorder:
             self.write_interval(now, world, taxis, trips, waiting, issued, eta_factor)
         positions = self.logs.get("positions")  # a PositionLog when record_positions_s > 0
         if isinstance(positions, PositionLog) and positions.due(now):
-            positions.record(now, world.taxis(), taxis)
+            positions.record(now, world.taxis(), world.positions_xy(), taxis)
 
     def write_interval(self, now: float, world: World, taxis: list[TaxiState],
                        trips: list[Trip], waiting: int, issued: int, eta_factor: float) -> None:

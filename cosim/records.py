@@ -186,14 +186,14 @@ class PositionLog(CsvLog):
     def due(self, now: float) -> bool:
         return now + 1e-9 >= self._next_s
 
-    def record(self, now: float, snap, taxis) -> None:
-        """One row per taxi of ``snap`` (a TaxiSnapshot) with ``taxis`` (the controller's
-        TaxiStates, same order)."""
+    def record(self, now: float, snap, xy, taxis) -> None:
+        """One row per taxi of ``snap`` (a TaxiSnapshot) at ``xy`` (the world's
+        ``positions_xy()``) with ``taxis`` (the controller's TaxiStates, same order)."""
         self._next_s += self.interval_s
         self.write_lists([
             (now, tx.id, round(x, 2), round(y, 2), road, len(tx.aboard),
              TAXI_STATES[bool(tx.to_pick) + 2 * bool(tx.aboard)])
-            for tx, (x, y), road in zip(taxis, snap.xy.tolist(), snap.road, strict=True)])
+            for tx, (x, y), road in zip(taxis, xy.tolist(), snap.road, strict=True)])
 
 
 def _fmt(v):

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import logging
 import operator
 import time
@@ -84,7 +85,6 @@ class TaxiSnapshot:
     persons: np.ndarray  #: riders aboard
     route_index: np.ndarray  #: index of the current edge in the taxi's route
     brake_gap_m: np.ndarray  #: metres the taxi needs to stop: a stop on its edge nearer is behind it
-    xy: np.ndarray | None = None  #: (n, 2) network x/y (m) of each taxi's front
     #: inserted (departed) in SUMO; left out (empty): all of them
     in_network: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
@@ -118,7 +118,10 @@ class World(Protocol):
       the edge the taxi enters), position on it, odometer (metres driven since insertion,
       never decreasing), riders aboard, index of its edge in ``route(taxi)`` and brake gap
       (a stop on the taxi's own edge less than this far ahead cannot be made: it is behind
-      the taxi; 0 where the world has no braking). A taxi's ``group`` (``fleet.groups``) is
+      the taxi; 0 where the world has no braking). ``junction_links`` maps each junction
+      edge to the edges before and after it (empty where there are none), so the edge a
+      taxi on a junction enters is known without reading its route; ``positions_xy()``
+      reads every taxi's x/y when asked (positions.csv). A taxi's ``group`` (``fleet.groups``) is
       its SUMO line ``taxi:GROUP``; the paper world, which has no dispatcher, ignores it.
     - **Taxis put back.** A taxi the world took out by itself (SUMO does, at heavy load,
       after a jam teleport that skips a stop or carries the taxi past its route's end, with
@@ -162,6 +165,9 @@ class World(Protocol):
     dropoff_fraction: float
 
     @property
+    def junction_links(self) -> dict[str, tuple[str, str]]: ...
+
+    @property
     def teleports(self) -> int: ...
 
     @property
@@ -181,6 +187,8 @@ class World(Protocol):
     def taxis(self) -> TaxiSnapshot: ...
 
     def removed_taxis(self) -> tuple[str, ...]: ...
+
+    def positions_xy(self) -> np.ndarray: ...
 
     def route(self, taxi_id: str) -> tuple[str, ...]: ...
 
@@ -522,8 +530,7 @@ class SumoWorld:
             raise SumoError(f"SUMO did not start: {exc}") from exc
         c = ts.constants
         self._taxi_vars = [c.VAR_ROAD_ID, c.VAR_LANEPOSITION, c.VAR_DISTANCE,
-                           c.VAR_PERSON_NUMBER, c.VAR_ROUTE_INDEX, c.VAR_SPEED,
-                           c.VAR_POSITION]
+                           c.VAR_PERSON_NUMBER, c.VAR_ROUTE_INDEX, c.VAR_SPEED]
         self._taxi_decel = float(ts.vehicletype.getDecel(TAXI_TYPE))
         self._step_s = float(ts.simulation.getDeltaT())
         self._taxi_row = operator.itemgetter(*self._taxi_vars)
@@ -646,7 +653,7 @@ class SumoWorld:
     def taxis(self) -> TaxiSnapshot:
         """Positions, odometers and occupancy of every taxi after the last step."""
         c = self._ts.constants
-        road, lane_pos, distance, persons, ri, speed, xy = self._columns_now()[:7]
+        road, lane_pos, distance, persons, ri, speed = self._columns_now()[:6]
         route_index = np.array(ri, dtype=int)
         # before insertion SUMO answers INVALID_INT/INVALID_DOUBLE (about -1.07e9); a teleporting
         # taxi has departed (valid route index and odometer) but no road
@@ -667,9 +674,32 @@ class SumoWorld:
             brake_gap_m=np.where([r.startswith(":") for r in road], 0.0,
                                  brake_gap_m(valid(np.array(speed, dtype=float)),
                                              self._taxi_decel, self._step_s)),
-            xy=np.array(xy, dtype=float).reshape(-1, 2),
             in_network=inserted,
         )
+
+    def positions_xy(self) -> np.ndarray:
+        """(n, 2) network x/y (m) of every taxi's front, read now (only positions.csv needs
+        them, so they are not read with every step's variables)."""
+        get = self._ts.vehicle.getPosition
+        return np.array([get(t) for t in self._taxis], dtype=float).reshape(-1, 2)
+
+    @functools.cached_property
+    def junction_links(self) -> dict[str, tuple[str, str]]:
+        """Each junction (internal) edge → the edges before and after it. SUMO builds one
+        internal edge per pair, so a taxi on one is between these two edges of its route."""
+        lane = self._ts.lane
+        links: dict[str, tuple[str, str]] = {}
+        for lane_id in lane.getIDList():
+            if lane_id.startswith(":"):
+                continue
+            before = lane.getEdgeID(lane_id)
+            for link in lane.getLinks(lane_id):
+                after, via = lane.getEdgeID(link[0]), link[4]
+                while via:  # a turn with an internal stop line has two internal lanes
+                    links[lane.getEdgeID(via)] = (before, after)
+                    nxt = lane.getLinks(via)
+                    via = nxt[0][4] if nxt else ""
+        return links
 
     def route(self, taxi_id: str) -> tuple[str, ...]:
         return tuple(self._ts.vehicle.getRoute(taxi_id))

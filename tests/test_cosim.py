@@ -146,7 +146,8 @@ def _snapshot(road, pos, speed_mps=0.0, odometer_m=0.0, persons=0):
 
 def view(ctl, snap):
     """The controller's step snapshot of a world snapshot."""
-    return StepSnapshot(snap, ctl.net, ctl.start_edges, lambda k: ctl.world.route(ctl.taxis[k].id))
+    return StepSnapshot(snap, ctl.net, ctl.start_edges, ctl.junction_links,
+                        lambda k: ctl.world.route(ctl.taxis[k].id))
 
 
 def etas(ctl, t, snap, taxis):

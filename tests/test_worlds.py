@@ -622,3 +622,36 @@ def test_teleports_are_counted_in_both_sumo_worlds(grid_net, tmp_path, meso):
     total = int(ET.parse(stats).getroot().find("teleports").attrib["total"])
     assert counted == total > 10
     assert starting == (0 if meso else total)
+
+
+@pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
+def test_a_taxi_on_a_junction_is_between_the_edges_its_junction_links(shenzhen_build, tmp_path,
+                                                                      world, monkeypatch):
+    """Where a taxi on a junction is going comes from the world's ``junction_links`` and not
+    from its route: on the real network (left turns with an internal stop line have two
+    junction edges), at every step of a run, every taxi on a junction is between edges
+    ``route[i]`` and ``route[i + 1]`` of its route (i: its route index) as the links say."""
+    from cosim.observe import StepSnapshot
+    from sumo_net.build import NET_FILE
+
+    seen: list[tuple] = []
+    real_where = StepSnapshot.where
+
+    def checked_where(self):
+        index = self.net.edge_index
+        for k, road in enumerate(self.taxis.road):
+            if road.startswith(":"):
+                route, i = self._route_of(k), int(self.taxis.route_index[k])
+                seen.append((road, self._links.get(road),
+                             (index[route[i]], index[route[i + 1]])))
+        return real_where(self)
+
+    monkeypatch.setattr(StepSnapshot, "where", checked_where)
+    sc = load_scenario(None, [f"net={shenzhen_build / NET_FILE}", f"world={world}",
+                              "policy=proposed", "duration_s=300", "fleet.size=40",
+                              "demand.requests_per_hour=[2400]",
+                              "background.vehicles_per_hour=600", "seed=4"])
+    assert run(sc, tmp_path, run_dir=tmp_path / "r").status == "complete"
+    assert len(seen) > 200
+    assert [s for s in seen if s[1] != s[2]] == []
+    assert len({road for road, _, _ in seen}) > 50
