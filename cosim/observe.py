@@ -32,8 +32,8 @@ def junction_links_by_index(net: Network, links: Mapping[str, tuple[str, str]]
 class StepSnapshot:
     """The fleet at the start of a step (module docstring). ``junction_links``: each junction
     edge → the indices of the edges before and after it (the world's, by index);
-    ``route_of(k)`` reads taxi k's route from the world (a taxi with no road, teleporting,
-    needs it; and a policy asked to replan)."""
+    ``route_of(k)`` reads taxi k's route from the world (for a taxi with no road, teleporting,
+    or on a junction edge not in the links; and for a policy asked to replan)."""
 
     def __init__(self, snap: TaxiSnapshot, net: Network, start_edges: np.ndarray,
                  junction_links: Mapping[str, tuple[int, int]],
@@ -66,7 +66,7 @@ class StepSnapshot:
                     prefixes[k] = [link[0]]
                     edges[k] = link[1]
                     continue
-                route = self._route_of(k)  # no road (a teleport): its route says
+                route = self._route_of(k)  # no road (a teleport), or not linked: its route says
                 ri = int(snap.route_index[k])
                 edges[k] = index[route[min(ri + 1, len(route) - 1)]]
                 if ri + 1 < len(route):

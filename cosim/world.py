@@ -188,7 +188,10 @@ class World(Protocol):
 
     def removed_taxis(self) -> tuple[str, ...]: ...
 
-    def positions_xy(self) -> np.ndarray: ...
+    def positions_xy(self) -> np.ndarray:
+        """(n, 2) network x/y (m) of every taxi, read now; after ``taxis()`` in the same step
+        (which puts back a taxi SUMO took out)."""
+        ...
 
     def route(self, taxi_id: str) -> tuple[str, ...]: ...
 
@@ -685,8 +688,9 @@ class SumoWorld:
 
     @functools.cached_property
     def junction_links(self) -> dict[str, tuple[str, str]]:
-        """Each junction (internal) edge → the edges before and after it. SUMO builds one
-        internal edge per pair, so a taxi on one is between these two edges of its route."""
+        """Each junction (internal) edge → the edges before and after it. A junction edge
+        lies between exactly one pair of edges (a pair may have two: a left turn with an
+        internal stop line), so a taxi on one is between these two edges of its route."""
         lane = self._ts.lane
         links: dict[str, tuple[str, str]] = {}
         for lane_id in lane.getIDList():

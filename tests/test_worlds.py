@@ -639,7 +639,7 @@ def test_a_taxi_on_a_junction_is_between_the_edges_its_junction_links(shenzhen_b
 
     def checked_where(self):
         index = self.net.edge_index
-        for k, road in enumerate(self.taxis.road):
+        for k, road in enumerate(self.taxis.road if self._where is None else ()):
             if road.startswith(":"):
                 route, i = self._route_of(k), int(self.taxis.route_index[k])
                 seen.append((road, self._links.get(road),
