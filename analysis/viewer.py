@@ -13,8 +13,9 @@ shows the shortest walk from its origin to its destination edge.
 
 A request's state at time t comes from its recorded times: waiting from ``request_time_s``,
 assigned from ``match_time_s``, riding from ``pickup_time_s``, completed from
-``dropoff_time_s``; a cancelled request turns cancelled at ``request_time_s + max_pool_s`` (the
-controller's rule; the moment itself is not recorded).
+``dropoff_time_s``; a cancelled, zero-length or lost request (its taxi taken out by SUMO) ends at
+``end_time_s`` (older runs lack it: a cancelled one then ends at ``request_time_s +
+max_pool_s``, the controller's rule) and is drawn as cancelled.
 """
 
 from __future__ import annotations
@@ -138,9 +139,12 @@ def requests_data(run: Run, net: Network) -> dict:
     shortest = shortest_walks(net, pairs)
     max_pool = float(run.scenario.get("matching", {}).get("max_pool_s", float("nan")))
     status = req.status.astype(str)
-    # a cancelled request leaves the pool after T_m; a zero_length one was never in it
-    cancel_s = np.where(status == "cancelled", req.request_time_s + max_pool,
-                        np.where(status == "zero_length", req.request_time_s, np.nan))
+    if "end_time_s" in req.columns:  # when each request ended unserved (runs since 2026-12-25)
+        cancel_s = np.where(np.isin(status, ["cancelled", "zero_length", "lost"]),
+                            req.end_time_s, np.nan)
+    else:  # a cancelled request leaves the pool after T_m; a zero_length one was never in it
+        cancel_s = np.where(status == "cancelled", req.request_time_s + max_pool,
+                            np.where(status == "zero_length", req.request_time_s, np.nan))
 
     def plan_col(col: str) -> list:
         return _nums([plans[col].get(r, np.nan) if col in plans.columns else np.nan

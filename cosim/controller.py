@@ -191,7 +191,7 @@ class Controller:
     def _book_removed_taxis(self, now: float) -> None:
         self.counters.taxis_put_back += lose_taxis(
             self.world.removed_taxis(), self.taxis, self.trips,
-            lambda trip: self.recorder.request(trip, self.taxis), now)
+            lambda trip: self.recorder.request(trip, self.taxis, now), now)
 
     def observe(self, now: float) -> StepSnapshot:
         snap, changed, arrived = self.read_world(now)
@@ -227,7 +227,7 @@ class Controller:
 
     def dropped_off(self, k: int, t: int, now: float, odometer: float) -> None:
         alight(self.taxis[k], self.trips[t], t, now, odometer)
-        self.recorder.request(self.trips[t], self.taxis)
+        self.recorder.request(self.trips[t], self.taxis, now)
 
     # 2. decide: requests, matching, routes -------------------------------------------------
     def inject(self, now: float) -> list[Action]:
@@ -242,7 +242,7 @@ class Controller:
             add = issue_request(trips[t], self.world.pickup_fraction,
                                 self.world.dropoff_fraction, self.graph, self.s.matching.alpha)
             if add is None:
-                self.recorder.request(trips[t], self.taxis)
+                self.recorder.request(trips[t], self.taxis, now)
                 continue
             actions.append(add)
             self.by_person[add.person] = t
@@ -273,7 +273,7 @@ class Controller:
                 gone.add(d.trip)
                 trip.status = TripStatus.CANCELLED
                 actions.append(RemovePassenger(trip.request.id))
-                self.recorder.request(trip, self.taxis)
+                self.recorder.request(trip, self.taxis, now)
             elif isinstance(d, AssignEmpty):
                 gone.add(d.trip)
                 trip.predicted_pickup_s = now + d.eta_s * self.eta.value
@@ -383,4 +383,4 @@ class Controller:
         for trip in self.trips[:self.issued]:
             if trip.status in ends:
                 trip.status = ends[trip.status]
-                self.recorder.request(trip, self.taxis)
+                self.recorder.request(trip, self.taxis, self.world.time_s)

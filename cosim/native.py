@@ -153,7 +153,7 @@ class NativeDispatchController(Controller):
                 trip.status = TripStatus.CANCELLED
                 if self.held.pop(t, None) is None:
                     gone.append(RemovePassenger(trip.request.id))
-                self.recorder.request(trip, self.taxis)
+                self.recorder.request(trip, self.taxis, now)
             else:
                 keep.append(t)
         self.pool = type(self.pool)(keep)

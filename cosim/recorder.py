@@ -100,8 +100,9 @@ class Recorder:
         self._interval_nv = np.zeros(self.net.n_edges)
         self._interval_samples = 0
 
-    def request(self, trip: Trip, taxis: list[TaxiState]) -> None:
-        """The request's row of requests.csv (written once it has its final state)."""
+    def request(self, trip: Trip, taxis: list[TaxiState], now: float) -> None:
+        """The request's row of requests.csv, written at ``now``, the time it took its final
+        state."""
         r = trip.request
         ride = trip.odometer_dropoff_m - trip.odometer_pickup_m
         p = trip.partial
@@ -116,6 +117,7 @@ class Recorder:
             taxi=taxis[trip.taxi].id if trip.taxi >= 0 else "",
             match_time_s=trip.match_time_s, predicted_pickup_s=trip.predicted_pickup_s,
             pickup_time_s=trip.pickup_time_s, dropoff_time_s=trip.dropoff_time_s,
+            end_time_s=now,
             wait_s=trip.pickup_time_s - r.time_s, shared=trip.shared,
             ride_distance_m=ride, predicted_ride_m=trip.predicted_ride_m,
             direct_distance_m=trip.direct_m, ride_bound_m=trip.ride_bound_m,

@@ -29,6 +29,8 @@ class RequestRow:
     predicted_pickup_s: float
     pickup_time_s: float
     dropoff_time_s: float
+    #: when it took its final status: dropped off, cancelled, lost, or the run's end
+    end_time_s: float
     wait_s: float
     shared: bool
     ride_distance_m: float

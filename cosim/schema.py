@@ -38,8 +38,8 @@ COLUMNS = {
 #: Columns that hold numbers (empty = not applicable); reading a record refuses anything else.
 NUMERIC_COLUMNS = {
     "requests.csv": ["request_time_s", "match_time_s", "predicted_pickup_s", "pickup_time_s",
-                     "dropoff_time_s", "wait_s", "ride_distance_m", "predicted_ride_m",
-                     "direct_distance_m", "detour_ratio"],
+                     "dropoff_time_s", "end_time_s", "wait_s", "ride_distance_m",
+                     "predicted_ride_m", "direct_distance_m", "detour_ratio"],
     "plans.csv": ["time_s", "plan_time_ms", "plan_cpu_ms", "probabilities_ms", "solve_ms", "J",
                   "J_shortest", "objective", "length_m", "shortest_length_m"],
     "network.csv": ["time_s", "accumulation_veh", "space_mean_speed_mps", "planner_speed_mps",

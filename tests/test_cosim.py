@@ -6,6 +6,7 @@ A1 200 m north); edge "A0B0" runs from A0 to B0.
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 from collections import deque
@@ -78,8 +79,11 @@ def test_no_taxi_within_wait_cancels_after_max_pool(grid, tmp_path):
     assert r0.status is TripStatus.CANCELLED and r0.taxi == -1
     ctl.finish()
     close_run(ctl, tmp_path / "run", "complete", {})
-    rows = (tmp_path / "run" / "requests.csv").read_text().splitlines()
-    assert len(rows) == 2 and ",cancelled," in rows[1]
+    rows = list(csv.DictReader(open(tmp_path / "run" / "requests.csv", newline="")))
+    assert len(rows) == 1 and rows[0]["status"] == "cancelled"
+    # issued at the first step at or after t = 2 (the steps are 1 s), cancelled once it has
+    # waited T_m = 60 s: the step at t = 62
+    assert float(rows[0]["end_time_s"]) == 62.0
 
 
 def test_pooling_within_alpha_shorter_dropoff_order_and_cancel(grid, tmp_path):

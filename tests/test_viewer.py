@@ -149,6 +149,31 @@ def test_page_data_by_hand(fake, tmp_path):
         assert needle not in text, needle
 
 
+def test_page_ends_unserved_requests_at_their_recorded_end_time(fake, tmp_path):
+    """A run with ``end_time_s`` (since 2026-12-25): a cancelled request ends then, not at
+    request_time_s + T_m, and a lost one (its taxi taken out by SUMO) ends then too."""
+    world, runs = fake
+    run = tmp_path / runs[0].name
+    shutil.copytree(runs[0], run)
+    req = pd.read_csv(run / "requests.csv")
+    cancelled = req.status == "cancelled"
+    lost = req.index[req.status == "completed"][0]
+    req["end_time_s"] = np.where(cancelled, req.request_time_s + 45.0, req.dropoff_time_s)
+    req.loc[lost, ["status", "end_time_s", "dropoff_time_s"]] = ["lost", 777.0, np.nan]
+    req.to_csv(run / "requests.csv", index=False)
+    R = page_data(build_view([run], tmp_path / "view.html", world.network_dir))["runs"][0][
+        "requests"]
+    by_id = dict(zip(R["id"], range(len(R["id"])), strict=True))
+    assert cancelled.any()
+    for k in req.index[cancelled]:
+        i = by_id[str(req.request_id[k])]
+        assert R["cancel"][i] == pytest.approx(req.request_time_s[k] + 45.0, abs=0.1)
+    i = by_id[str(req.request_id[lost])]
+    assert R["status"][i] == "lost" and R["cancel"][i] == 777.0 and R["dropoff"][i] is None
+    served = [by_id[str(r)] for r in req.request_id[req.status == "completed"]]
+    assert served and all(R["cancel"][i] is None for i in served)
+
+
 def test_view_command_and_errors(fake, tmp_path, capsys):
     world, runs = fake
     out = tmp_path / "v.html"

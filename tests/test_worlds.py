@@ -532,6 +532,7 @@ def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_n
     km_before = ctl.taxis[0].km_by_occupancy.sum()
     _take_out("taxi0")
     ctl.world.step()  # SUMO takes a vehicle out within a step
+    lost_at_s = ctl.world.time_s  # the controller sees it gone at its next step
     step_until(ctl, 600)
     assert t["A"].status is TripStatus.LOST and t["B"].status is TripStatus.LOST
     assert "B" in ctl.world._ts.person.getIDList()
@@ -545,8 +546,11 @@ def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_n
     assert s["riding_at_end"] == 0 and s["completed"] == 1
     close_run(ctl, tmp_path / "run", "complete", {})
     with open(tmp_path / "run" / "requests.csv", newline="") as f:
-        assert {r["request_id"]: r["status"] for r in csv.DictReader(f)} == {
-            "A": "lost", "B": "lost", "D": "completed"}
+        rows = {r["request_id"]: r for r in csv.DictReader(f)}
+    assert {k: r["status"] for k, r in rows.items()} == {
+        "A": "lost", "B": "lost", "D": "completed"}
+    assert float(rows["A"]["end_time_s"]) == float(rows["B"]["end_time_s"]) == lost_at_s
+    assert float(rows["D"]["end_time_s"]) == float(rows["D"]["dropoff_time_s"]) > lost_at_s
 
 
 def test_taxis_taken_out_survive_with_freed_memory_poisoned():

@@ -10,7 +10,7 @@
                          completed: "#009E73", cancelled: "#000000"};
   const FINAL_PHASE = {completed: "completed", cancelled: "cancelled", waiting_at_end: "waiting",
                        assigned_at_end: "assigned", riding_at_end: "riding",
-                       zero_length: "cancelled"};
+                       zero_length: "cancelled", lost: "cancelled"};
   const ROUTE_COLOURS = {planned: "#E69F00", shortest: "#0072B2"};
   const CURVE_COLOURS = {taxis_empty: OCC_COLOURS[0], taxis_one_aboard: OCC_COLOURS[1],
                          taxis_two_aboard: OCC_COLOURS[2], space_mean_speed_mps: "#000000",
@@ -71,11 +71,11 @@
   function requestPhase(R, i, t) {
     if (state.final) return FINAL_PHASE[R.status[i]] || "waiting";
     if (R.t[i] === null || t < R.t[i]) return null;
+    if (R.cancel[i] !== null && t >= R.cancel[i]) return "cancelled";  // ended unserved (or lost)
     if (R.pickup[i] !== null && t >= R.pickup[i]) {
       return R.dropoff[i] !== null && t >= R.dropoff[i] ? "completed" : "riding";
     }
     if (R.match[i] !== null && t >= R.match[i]) return "assigned";
-    if (R.cancel[i] !== null && t >= R.cancel[i]) return "cancelled";
     return "waiting";
   }
   function finishedAt(R, i, phase) {
