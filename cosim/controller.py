@@ -118,6 +118,7 @@ class Controller:
         self.junction_links = junction_links_by_index(net, world.junction_links)
         self.inserted_at_s = np.zeros(0)  # when the world inserted each taxi (NaN: not yet)
         self._booked_waiting: dict[int, Waiting] = {}  # matching's view of booked requests
+        self._route_arrays: dict[int, tuple[list[int], np.ndarray]] = {}  # StepSnapshot's
         self._just_picked: list[int] = []
         factor = scenario.planner.budget_factor
         assert factor is not None  # the scenario resolves it to matching.alpha
@@ -185,7 +186,7 @@ class Controller:
             if t is not None and self.trips[t].taxi >= 0:
                 changed.add(self.trips[t].taxi)
         snap = StepSnapshot(taxis, self.net, self.start_edges, self.junction_links,
-                            lambda k: self.world.route(self.taxis[k].id))
+                            lambda k: self.world.route(self.taxis[k].id), self._route_arrays)
         return snap, changed, arrived
 
     def _book_removed_taxis(self, now: float) -> None:

@@ -37,12 +37,16 @@ class StepSnapshot:
 
     def __init__(self, snap: TaxiSnapshot, net: Network, start_edges: np.ndarray,
                  junction_links: Mapping[str, tuple[int, int]],
-                 route_of: Callable[[int], Sequence[str]]):
+                 route_of: Callable[[int], Sequence[str]],
+                 route_arrays: dict[int, tuple[list[int], np.ndarray]] | None = None):
         self.taxis = snap
         self.net = net
         self._start_edges = start_edges
         self._links = junction_links
         self._route_of = route_of
+        # taxi k → (its planned route, as an array): kept by the caller across steps, so a
+        # route is converted once, not every step (a new plan is a new list)
+        self._route_arrays = {} if route_arrays is None else route_arrays
         self._where: tuple[np.ndarray, np.ndarray, dict[int, list[int]]] | None = None
         self._parts: tuple[list[int], list[tuple[int, int]],
                            list[tuple[int, np.ndarray | None]]] | None = None
@@ -177,8 +181,18 @@ class StepSnapshot:
                 elif taxi.is_dropping_last:
                     drops.append((k, trips[taxi.aboard[0]].request.destination_edge))
                 elif taxi.is_partial:
-                    route = taxi.planned_route
-                    idx = min(max(route_index[k] - taxi.planned_route_start, 0), len(route) - 1)
-                    partial.append((k, np.asarray(route[idx:], dtype=int) if route else None))
+                    partial.append((k, self._rest_of_plan(k, taxi, route_index[k])))
             self._parts = (empty, drops, partial)
         return self._parts
+
+    def _rest_of_plan(self, k: int, taxi: TaxiState, route_index: int) -> np.ndarray | None:
+        """Taxi k's planned route from its route index on (None: no plan), a view of the
+        route's array, converted once per plan (a new plan is a new list)."""
+        route = taxi.planned_route
+        if not route:
+            return None
+        cached = self._route_arrays.get(k)
+        if cached is None or cached[0] is not route:
+            cached = self._route_arrays[k] = (route, np.asarray(route, dtype=int))
+        idx = min(max(route_index - taxi.planned_route_start, 0), len(route) - 1)
+        return cached[1][idx:]

@@ -588,6 +588,41 @@ def test_partial_stage_diagnostics_on_a_scripted_run(grid, tmp_path):
                                                          rel=1e-5)
 
 
+def test_partial_routes_come_from_the_plan_of_the_step_not_an_older_one(grid):
+    """The snapshot converts a partial taxi's planned route once and keeps the array across
+    steps (``route_arrays``); a new plan (a new list, even with the same edges or length) is
+    converted again, and each step cuts it at the taxi's route index."""
+    from cosim.state import TaxiState, Trip
+    from cosim.world import TaxiSnapshot
+
+    net = grid[1]
+
+    def edges(*ids):
+        return [net.edge(e) for e in ids]
+
+    trip = Trip(request(net, "A", 0, "A0B0", "E0E1"))
+    taxi = TaxiState("taxi0", aboard=[0], planned_route=edges("A0B0", "B0C0", "C0D0"))
+    arrays: dict = {}
+
+    def partial_route(route_index):
+        snap = TaxiSnapshot(ids=("taxi0",), road=("B0C0",), lane_pos_m=np.zeros(1),
+                            odometer_m=np.zeros(1), persons=np.ones(1, int),
+                            route_index=np.array([route_index]), brake_gap_m=np.zeros(1),
+                            in_network=np.ones(1, bool))
+        s = StepSnapshot(snap, net, np.zeros(1, int), {}, lambda k: [], arrays)
+        (route,) = s.planner_fleet(-1, [taxi], [trip], 1.0, {}, True).partial_routes
+        return route.tolist()
+
+    assert partial_route(1) == edges("B0C0", "C0D0")
+    first = arrays[0][1]
+    assert partial_route(2) == edges("C0D0") and arrays[0][1] is first  # converted once
+    taxi.planned_route = edges("B0C0", "C0D0", "D0E0")  # a new plan, as long as the old one
+    taxi.planned_route_start = 1
+    assert partial_route(1) == edges("B0C0", "C0D0", "D0E0")
+    taxi.planned_route = list(taxi.planned_route)  # a new list with the same edges
+    assert partial_route(2) == edges("C0D0", "D0E0") and arrays[0][1] is not first
+
+
 def test_other_taxis_see_a_partial_taxis_remaining_planned_route(grid, tmp_path):
     """n(i) counts partial taxis along the rest of their planned routes. SUMO keeps the edges
     already driven in front of a replaced route, so the remaining route is cut at SUMO's route
