@@ -680,6 +680,12 @@ class SumoWorld:
             in_network=inserted,
         )
 
+    def past_stops(self) -> int:
+        """How many stops SUMO keeps of its taxis' pasts (two a served rider, about 2 KB each:
+        a SUMO vehicle keeps every stop it has made, for ``getStops(id, -n)``)."""
+        get = self._ts.vehicle.getStops
+        return sum(len(get(t, -2**30)) for t in self._taxis)
+
     def positions_xy(self) -> np.ndarray:
         """(n, 2) network x/y (m) of every taxi's front, read now (only positions.csv needs
         them, so they are not read with every step's variables)."""

@@ -12,7 +12,7 @@ import scipy.sparse as sp
 
 from cosim.demand import DemandModel
 from cosim.demand import Scenario as DemandScenario
-from cosim.experiments.day import DAY_SCENARIO, bench_day, day_profile, default_profile
+from cosim.experiments.day import DAY_SCENARIO, bench_day, bench_table, day_profile, default_profile
 from cosim.scenario import load_scenario
 
 H = 3600.0
@@ -113,6 +113,11 @@ def test_bench_runs_a_small_case_and_samples_every_interval(grid_net):
     assert sum(x["issued"] for x in r["samples"]) == r["requests"]
     assert all(x["wall_s"] >= x["sumo_s"] >= 0 and x["rss_mb"] > 0 for x in r["samples"])
     assert r["peak_mb"] >= max(x["rss_mb"] for x in r["samples"]) * 0.99
+    assert all(0 < x["heap_mb"] < x["rss_mb"] for x in r["samples"])
+    # SUMO keeps two stops (pick-up and drop-off) of every rider a taxi has served
+    served = r["completed"]
+    assert served > 0 and r["samples"][-1]["past_stops"] >= 2 * served
+    assert "past stops" in bench_table(r)
 
 
 @pytest.mark.shenzhen

@@ -6,8 +6,8 @@ of it costs.
 ``--set`` options that run hours H to H + N of it from ``scenarios/shenzhen_day.toml``.
 ``python -m cosim.experiments.day bench [--start H] [--hours N] [--world W] [--set ...]`` runs
 that slice (default: the whole day) in a fresh process and prints, per simulated hour of day,
-wall and CPU time, SUMO's own part, requests issued and resident memory, then set-up, loop wall
-time and peak memory.
+wall and CPU time, SUMO's own part, requests issued, resident memory, the C heap in use and the
+stops SUMO keeps of its taxis' pasts, then set-up, loop wall time and peak memory.
 
 Both profiles follow the pickup times of the trip records (``taxi-price.csv``, the same
 filtered records that shape every scenario's slots), hour by hour:
@@ -113,6 +113,25 @@ def _rss_mb() -> float:
     return pages * resource.getpagesize() / 2**20
 
 
+def _heap_mb() -> float | None:
+    """Bytes in use in the C heap (glibc's ``mallinfo2``), in MB: SUMO's objects and numpy's
+    small arrays, without what malloc holds freed (which resident memory counts) and without
+    Python's own object arenas; None where the C library is not glibc 2.33+."""
+    import ctypes
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in (
+            "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+            "fordblks", "keepcost")]
+
+    try:
+        mallinfo2 = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return None
+    mallinfo2.restype = MallInfo2
+    return mallinfo2().uordblks / 2**20
+
+
 def _cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -127,9 +146,11 @@ def _timed_run(scenario: Scenario, out: str, sample_s: float) -> dict:
     step = run_module._step
 
     def sample(controller) -> dict:
+        past_stops = getattr(controller.world, "past_stops", None)
         return {"sim_s": controller.world.time_s, "wall_s": time.perf_counter(),
                 "cpu_s": _cpu_s(), "sumo_s": getattr(controller.world, "step_wall_s", 0.0) or 0.0,
-                "issued": controller.issued, "rss_mb": _rss_mb()}
+                "issued": controller.issued, "rss_mb": _rss_mb(), "heap_mb": _heap_mb(),
+                "past_stops": past_stops() if past_stops else None}
 
     def sampled(controller, screenshot):
         if not samples:
@@ -146,7 +167,8 @@ def _timed_run(scenario: Scenario, out: str, sample_s: float) -> dict:
         run_module._step = step
     rows = [{"sim_s": s["sim_s"],
              **{k: s[k] - p[k] for k in ("wall_s", "cpu_s", "sumo_s", "issued")},
-             "rss_mb": s["rss_mb"]} for p, s in zip(samples, samples[1:], strict=False)]
+             **{k: s[k] for k in ("rss_mb", "heap_mb", "past_stops")}}
+            for p, s in zip(samples, samples[1:], strict=False)]
     return {"status": summary.get("status"), "setup_s": summary.get("setup_time_s"),
             "loop_wall_s": summary.get("wall_time_s"), "cpu_s": _cpu_s() - c0,
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -154,7 +176,8 @@ def _timed_run(scenario: Scenario, out: str, sample_s: float) -> dict:
             "plan_ms_p95": summary.get("plan_ms_p95"),
             "failed_checks": summary.get("failed_checks"), "teleports": summary.get("teleports"),
             "taxis_put_back": summary.get("taxis_put_back", 0),
-            "lost": summary.get("status_counts", {}).get("lost", 0), "samples": rows}
+            "lost": summary.get("status_counts", {}).get("lost", 0),
+            "completed": summary.get("completed"), "samples": rows}
 
 
 def bench_day(scenario: Scenario, sample_s: float = 3600.0) -> dict:
@@ -170,9 +193,10 @@ def bench_day(scenario: Scenario, sample_s: float = 3600.0) -> dict:
 
 def bench_table(r: dict) -> str:
     """One line per sample: clock time, wall and CPU seconds, SUMO's and the controller's part,
-    requests issued, resident memory; then the totals."""
+    requests issued, resident memory, the C heap in use and the stops SUMO keeps of its taxis'
+    pasts (``-``: not known); then the totals."""
     lines = [f"{'hour':>5}  {'wall s':>7}  {'cpu s':>7}  {'sumo s':>7}  {'ctrl s':>7}  "
-             f"{'requests':>8}  {'rss MB':>7}"]
+             f"{'requests':>8}  {'rss MB':>7}  {'heap MB':>7}  {'past stops':>10}"]
     start = r["start_hour"] * 3600.0
     prev = 0.0
     for s in r["samples"]:
@@ -180,7 +204,10 @@ def bench_table(r: dict) -> str:
         prev = s["sim_s"]
         lines.append(f"{t // 60:02d}:{t % 60:02d}  {s['wall_s']:7.1f}  {s['cpu_s']:7.1f}  "
                      f"{s['sumo_s']:7.1f}  {s['wall_s'] - s['sumo_s']:7.1f}  {s['issued']:8d}  "
-                     f"{s['rss_mb']:7.0f}")
+                     f"{s['rss_mb']:7.0f}  "
+                     + (f"{s['heap_mb']:7.0f}" if s.get("heap_mb") is not None else f"{'-':>7}")
+                     + "  " + (f"{s['past_stops']:10d}" if s.get("past_stops") is not None
+                               else f"{'-':>10}"))
     lines.append(f"status {r['status']}: set-up {r['setup_s']:.1f} s, loop {r['loop_wall_s']:.1f} s "
                  f"wall, CPU {r['cpu_s']:.1f} s, peak {r['peak_mb']:.0f} MB, "
                  f"{r['requests']} requests, plan p95 {r['plan_ms_p95']} ms"
