@@ -509,6 +509,18 @@ def test_a_taxi_sumo_removed_is_put_back_with_its_odometer_going_on(grid_net, tm
         world.close()
 
 
+def one_taxi_run(grid_net, tmp_path, world, policy, requests, *sets):
+    """A run of one taxi starting on A1A0 of the 5×5 grid, no background, for ``requests``
+    ((id, time, origin edge, destination edge)): its scenario, controller and trips by id."""
+    sc = load_scenario(None, [f"world={world}", "demand.synthetic_uniform=true", "fleet.size=1",
+                              "background.vehicles_per_hour=0", "record_interval_s=30",
+                              f"policy={policy}", *sets])
+    net = load_network(grid_net)
+    ctl = start(net, tmp_path, sc, [request(net, *r) for r in requests], ["A1A0"],
+                net_path=grid_net)
+    return sc, ctl, trips(ctl)
+
+
 @pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
 def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_net, tmp_path,
                                                                           world):
@@ -518,14 +530,9 @@ def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_n
     end-of-run check (distances by occupancy add up to the odometer across both lives)."""
     from cosim.run import summarise
 
-    sc = load_scenario(None, [f"world={world}", "demand.synthetic_uniform=true", "fleet.size=1",
-                              "background.vehicles_per_hour=0", "record_interval_s=30",
-                              "policy=shortest", "matching.max_pool_s=30"])
-    net = load_network(grid_net)
-    reqs = [request(net, "A", 1, "A0B0", "E0E1"), request(net, "B", 30, "C0D0", "D0E0"),
-            request(net, "D", 200, "B2C2", "C2C3")]
-    ctl = start(net, tmp_path, sc, reqs, ["A1A0"], net_path=grid_net)
-    t = trips(ctl)
+    sc, ctl, t = one_taxi_run(grid_net, tmp_path, world, "shortest",
+                              [("A", 1, "A0B0", "E0E1"), ("B", 30, "C0D0", "D0E0"),
+                               ("D", 200, "B2C2", "C2C3")], "matching.max_pool_s=30")
     while not (t["A"].status is TripStatus.RIDING and t["B"].status is TripStatus.ASSIGNED):
         ctl.step()
         assert ctl.world.time_s < 200
@@ -551,6 +558,27 @@ def test_a_run_survives_a_taxi_sumo_removes_and_its_riders_trips_end_lost(grid_n
         "A": "lost", "B": "lost", "D": "completed"}
     assert float(rows["A"]["end_time_s"]) == float(rows["B"]["end_time_s"]) == lost_at_s
     assert float(rows["D"]["end_time_s"]) == float(rows["D"]["dropoff_time_s"]) > lost_at_s
+
+
+@pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
+def test_micro_keeps_every_past_stop_of_a_taxi_and_meso_drops_them(grid_net, tmp_path, world):
+    """What docs/design.md says of memory ("Why micro's memory grows"): one taxi serves three
+    riders one after the other, far apart. Micro keeps all six stops (a replaced route keeps
+    the edges driven, and a past stop goes only when its edge leaves the route); meso starts a
+    replaced route anew, so the stops of earlier riders go with their edges."""
+    _, ctl, t = one_taxi_run(grid_net, tmp_path, world, "noshare",
+                             [("A", 1, "A0B0", "E0E1"), ("B", 250, "E3E4", "D4C4"),
+                              ("C", 500, "A4A3", "A2A1")])
+    while not all(trip.status is TripStatus.COMPLETED for trip in t.values()):
+        ctl.step()
+        assert ctl.world.time_s < 1500
+    past = ctl.world.past_stops()
+    if world == "sumo":
+        assert past == 6
+    else:
+        assert 2 <= past < 6
+    ctl.finish()
+    close_run(ctl, tmp_path / "run", "complete", {})
 
 
 def test_taxis_taken_out_survive_with_freed_memory_poisoned():
