@@ -514,6 +514,7 @@ class SumoWorld:
         self._ts = ts
         self._edge_ids = list(edge_ids)
         self._edge_set = set(self._edge_ids)
+        self._edge_index = {e: k for k, e in enumerate(self._edge_ids)}
         self._taxis: list[str] = []
         self._taxi_start: list[tuple[str, str]] = []  # each taxi's (start edge, group)
         self._odometer_base = np.zeros(0)  # metres driven by a taxi's earlier lives
@@ -546,6 +547,7 @@ class SumoWorld:
                                    ts.edge.getLastStepMeanSpeed)
         self._taxi_results = getattr(native, "vehicle_getSubscriptionResults",
                                      ts.vehicle.getSubscriptionResults)
+        self._vehicle_road = getattr(native, "vehicle_getRoadID", ts.vehicle.getRoadID)
         self.step_wall_s = 0.0  #: wall time spent inside SUMO's steps
         self.step_cpu_s = 0.0  #: CPU time of this process spent inside them
         self.steps = 0  #: steps taken
@@ -802,9 +804,16 @@ class SumoWorld:
 
     # -- traffic ---------------------------------------------------------------------------
     def sample_edges(self) -> EdgeSample:
-        """Vehicle count and mean speed on every edge in the last step."""
-        ids = self._edge_ids
-        n = np.fromiter(map(self._edge_count, ids), dtype=float, count=len(ids))
+        """Vehicle count and mean speed on every edge in the last step. An edge counts the
+        vehicles on its lanes (meso: in its segments), each of which is on that road, so only
+        the edges some vehicle is on are asked (a few hundred of Shenzhen's 4,026); the others
+        count 0."""
+        ids, index = self._edge_ids, self._edge_index
+        n = np.zeros(len(ids))
+        for road in set(map(self._vehicle_road, self._ts.vehicle.getIDList())):
+            k = index.get(road)
+            if k is not None:
+                n[k] = self._edge_count(road)
         v = np.zeros(len(ids))
         busy = np.flatnonzero(n > 0)
         v[busy] = np.fromiter(map(self._edge_speed, (ids[k] for k in busy)), dtype=float,

@@ -657,6 +657,37 @@ def test_teleports_are_counted_in_both_sumo_worlds(grid_net, tmp_path, meso):
 
 
 @pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
+def test_edge_samples_are_every_edges_count_and_speed(shenzhen_build, tmp_path, world,
+                                                     monkeypatch):
+    """The world asks only the edges some vehicle is on: on the real network with background
+    traffic, every sample of a run equals asking SUMO for every edge's count and mean speed
+    (brute force), in micro and meso."""
+    from cosim.world import SumoWorld
+    from sumo_net.build import NET_FILE
+
+    compared: list[int] = []
+    real_sample = SumoWorld.sample_edges
+
+    def checked_sample(self):
+        got = real_sample(self)
+        ts = self._ts
+        n = np.array([ts.edge.getLastStepVehicleNumber(e) for e in self._edge_ids], float)
+        v = np.array([ts.edge.getLastStepMeanSpeed(e) if c > 0 else 0.0
+                      for e, c in zip(self._edge_ids, n, strict=True)])
+        assert np.array_equal(got.vehicles, n) and np.array_equal(got.mean_speed_mps, v)
+        compared.append(int((n > 0).sum()))
+        return got
+
+    monkeypatch.setattr(SumoWorld, "sample_edges", checked_sample)
+    sc = load_scenario(None, [f"net={shenzhen_build / NET_FILE}", f"world={world}",
+                              "policy=proposed", "duration_s=300", "fleet.size=40",
+                              "demand.requests_per_hour=[2400]",
+                              "background.vehicles_per_hour=1500", "seed=4"])
+    assert run(sc, tmp_path, run_dir=tmp_path / "r").status == "complete"
+    assert len(compared) >= 25 and max(compared) > 60  # samples with many busy edges
+
+
+@pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
 def test_a_taxi_on_a_junction_is_between_the_edges_its_junction_links(shenzhen_build, tmp_path,
                                                                       world, monkeypatch):
     """Where a taxi on a junction is going comes from the world's ``junction_links`` and not
