@@ -372,9 +372,11 @@ class Controller:
 
     def finish(self) -> None:
         """Book the last step's distance; write the requests still open with their end state."""
+        end_s = float("nan")  # unknown if the world cannot be read
         try:
+            end_s = self.world.time_s
             taxis = self.world.taxis()
-            self._book_removed_taxis(self.world.time_s)  # taken out in the last step
+            self._book_removed_taxis(end_s)  # taken out in the last step
             self.recorder.account_distance(taxis, self.aboard_counts())
         except Exception as exc:  # the world may be the reason the run stopped
             log.warning("could not read the final taxi state: %s", exc)
@@ -384,4 +386,4 @@ class Controller:
         for trip in self.trips[:self.issued]:
             if trip.status in ends:
                 trip.status = ends[trip.status]
-                self.recorder.request(trip, self.taxis, self.world.time_s)
+                self.recorder.request(trip, self.taxis, end_s)

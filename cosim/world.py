@@ -685,8 +685,13 @@ class SumoWorld:
     def past_stops(self) -> int:
         """How many stops SUMO keeps of its taxis' pasts (two a served rider, about 2 KB each:
         a SUMO vehicle keeps every stop it has made, for ``getStops(id, -n)``)."""
-        get = self._ts.vehicle.getStops
-        return sum(len(get(t, -2**30)) for t in self._taxis)
+        get, n = self._ts.vehicle.getStops, 0
+        for t in self._taxis:
+            try:
+                n += len(get(t, -2**30))
+            except self._ts.TraCIException:  # taken out by SUMO in the last step, not yet put back
+                pass
+        return n
 
     def positions_xy(self) -> np.ndarray:
         """(n, 2) network x/y (m) of every taxi's front, read now (only positions.csv needs
@@ -806,14 +811,18 @@ class SumoWorld:
     def sample_edges(self) -> EdgeSample:
         """Vehicle count and mean speed on every edge in the last step. An edge counts the
         vehicles on its lanes (meso: in its segments), each of which is on that road, so only
-        the edges some vehicle is on are asked (a few hundred of Shenzhen's 4,026); the others
-        count 0."""
+        the edges some vehicle is on are asked (in the default scenario a few hundred of
+        Shenzhen's 4,026; every edge when vehicles outnumber edges); the others count 0."""
         ids, index = self._edge_ids, self._edge_index
-        n = np.zeros(len(ids))
-        for road in set(map(self._vehicle_road, self._ts.vehicle.getIDList())):
-            k = index.get(road)
-            if k is not None:
-                n[k] = self._edge_count(road)
+        vehicles = self._ts.vehicle.getIDList()
+        if len(vehicles) < len(ids):
+            n = np.zeros(len(ids))
+            for road in set(map(self._vehicle_road, vehicles)):
+                k = index.get(road)
+                if k is not None:
+                    n[k] = self._edge_count(road)
+        else:  # more vehicles than edges: asking every edge is fewer calls
+            n = np.fromiter(map(self._edge_count, ids), dtype=float, count=len(ids))
         v = np.zeros(len(ids))
         busy = np.flatnonzero(n > 0)
         v[busy] = np.fromiter(map(self._edge_speed, (ids[k] for k in busy)), dtype=float,

@@ -618,9 +618,10 @@ def test_partial_routes_come_from_the_plan_of_the_step_not_an_older_one(grid):
     assert partial_route(2) == edges("C0D0") and arrays[0][1] is first  # converted once
     taxi.planned_route = edges("B0C0", "C0D0", "D0E0")  # a new plan, as long as the old one
     taxi.planned_route_start = 1
-    assert partial_route(1) == edges("B0C0", "C0D0", "D0E0")
+    assert partial_route(1) == edges("B0C0", "C0D0", "D0E0") and arrays[0][1] is not first
+    second = arrays[0][1]
     taxi.planned_route = list(taxi.planned_route)  # a new list with the same edges
-    assert partial_route(2) == edges("C0D0", "D0E0") and arrays[0][1] is not first
+    assert partial_route(2) == edges("C0D0", "D0E0") and arrays[0][1] is not second
 
 
 def test_other_taxis_see_a_partial_taxis_remaining_planned_route(grid, tmp_path):

@@ -487,6 +487,7 @@ def test_a_taxi_sumo_removed_is_put_back_with_its_odometer_going_on(grid_net, tm
         edge = before.road[0]
         _take_out("t")
         world.step()  # SUMO takes a vehicle out within a step
+        assert world.past_stops() == 0  # the day bench's sample: a taxi gone counts none
         gone = world.taxis()
         assert world.removed_taxis() == ("t",) and world.removed_taxis() == ()
         assert not gone.in_network[0] and gone.persons[0] == 0

@@ -6,8 +6,8 @@ of it costs.
 ``--set`` options that run hours H to H + N of it from ``scenarios/shenzhen_day.toml``.
 ``python -m cosim.experiments.day bench [--start H] [--hours N] [--world W] [--set ...]`` runs
 that slice (default: the whole day) in a fresh process and prints, per simulated hour of day,
-wall and CPU time, SUMO's own part, requests issued, resident memory, the C heap in use and the
-stops SUMO keeps of its taxis' pasts, then set-up, loop wall time and peak memory.
+wall and CPU time, SUMO's own part, requests issued, resident memory, malloc's heap in use and
+the stops SUMO keeps of its taxis' pasts, then set-up, loop wall time and peak memory.
 
 Both profiles follow the pickup times of the trip records (``taxi-price.csv``, the same
 filtered records that shape every scenario's slots), hour by hour:
@@ -114,9 +114,10 @@ def _rss_mb() -> float:
 
 
 def _heap_mb() -> float | None:
-    """Bytes in use in the C heap (glibc's ``mallinfo2``), in MB: SUMO's objects and numpy's
-    small arrays, without what malloc holds freed (which resident memory counts) and without
-    Python's own object arenas; None where the C library is not glibc 2.33+."""
+    """MB in use in malloc's heap (glibc's ``mallinfo2().uordblks``): SUMO's objects and
+    numpy's small arrays; not what malloc holds freed (which resident memory counts), not the
+    large blocks malloc maps on their own (``hblkhd``) and not Python's own object arenas;
+    None where the C library is not glibc 2.33+."""
     import ctypes
 
     class MallInfo2(ctypes.Structure):
@@ -145,12 +146,19 @@ def _timed_run(scenario: Scenario, out: str, sample_s: float) -> dict:
     samples: list[dict] = []  # the first one: before the first step
     step = run_module._step
 
+    own = {"wall_s": 0.0, "cpu_s": 0.0}  # the samples' own cost, kept out of the intervals
+
     def sample(controller) -> dict:
+        wall, cpu = time.perf_counter(), _cpu_s()
         past_stops = getattr(controller.world, "past_stops", None)
-        return {"sim_s": controller.world.time_s, "wall_s": time.perf_counter(),
-                "cpu_s": _cpu_s(), "sumo_s": getattr(controller.world, "step_wall_s", 0.0) or 0.0,
-                "issued": controller.issued, "rss_mb": _rss_mb(), "heap_mb": _heap_mb(),
-                "past_stops": past_stops() if past_stops else None}
+        row = {"sim_s": controller.world.time_s, "wall_s": wall - own["wall_s"],
+               "cpu_s": cpu - own["cpu_s"],
+               "sumo_s": getattr(controller.world, "step_wall_s", 0.0) or 0.0,
+               "issued": controller.issued, "rss_mb": _rss_mb(), "heap_mb": _heap_mb(),
+               "past_stops": past_stops() if past_stops else None}
+        own["wall_s"] += time.perf_counter() - wall
+        own["cpu_s"] += _cpu_s() - cpu
+        return row
 
     def sampled(controller, screenshot):
         if not samples:
@@ -193,8 +201,8 @@ def bench_day(scenario: Scenario, sample_s: float = 3600.0) -> dict:
 
 def bench_table(r: dict) -> str:
     """One line per sample: clock time, wall and CPU seconds, SUMO's and the controller's part,
-    requests issued, resident memory, the C heap in use and the stops SUMO keeps of its taxis'
-    pasts (``-``: not known); then the totals."""
+    requests issued, resident memory, malloc's heap in use (:func:`_heap_mb`) and the stops
+    SUMO keeps of its taxis' pasts (``-``: not known); then the totals."""
     lines = [f"{'hour':>5}  {'wall s':>7}  {'cpu s':>7}  {'sumo s':>7}  {'ctrl s':>7}  "
              f"{'requests':>8}  {'rss MB':>7}  {'heap MB':>7}  {'past stops':>10}"]
     start = r["start_hour"] * 3600.0
