@@ -60,6 +60,12 @@ from sumo_net.shortest import RoadGraph
 log = logging.getLogger(__name__)
 
 
+#: the state a request still open when the run ends is recorded in
+AT_END = {TripStatus.WAITING: TripStatus.WAITING_AT_END,
+          TripStatus.ASSIGNED: TripStatus.ASSIGNED_AT_END,
+          TripStatus.RIDING: TripStatus.RIDING_AT_END}
+
+
 def match_settings(scenario, policy: RoutingPolicy) -> dict[str, Any]:
     """The keyword settings of :class:`~cosim.matching.MatchParams` but the step's clock: the
     scenario's matching rule, with the policy's pooling and match order."""
@@ -380,10 +386,7 @@ class Controller:
             self.recorder.account_distance(taxis, self.aboard_counts())
         except Exception as exc:  # the world may be the reason the run stopped
             log.warning("could not read the final taxi state: %s", exc)
-        ends = {TripStatus.WAITING: TripStatus.WAITING_AT_END,
-                TripStatus.ASSIGNED: TripStatus.ASSIGNED_AT_END,
-                TripStatus.RIDING: TripStatus.RIDING_AT_END}
         for trip in self.trips[:self.issued]:
-            if trip.status in ends:
-                trip.status = ends[trip.status]
+            if trip.status in AT_END:
+                trip.status = AT_END[trip.status]
                 self.recorder.request(trip, self.taxis, end_s)
