@@ -513,7 +513,6 @@ class SumoWorld:
             self._stage = ts.TraCIStage
         self._ts = ts
         self._edge_ids = list(edge_ids)
-        self._edge_set = set(self._edge_ids)
         self._edge_index = {e: k for k, e in enumerate(self._edge_ids)}
         self._taxis: list[str] = []
         self._taxi_start: list[tuple[str, str]] = []  # each taxi's (start edge, group)
@@ -636,7 +635,7 @@ class SumoWorld:
         if k < len(self._rows):
             c = self._ts.constants
             last = dict(zip(self._taxi_vars, self._rows[k], strict=True))
-            if last[c.VAR_ROAD_ID] in self._edge_set:
+            if last[c.VAR_ROAD_ID] in self._edge_index:
                 edge = last[c.VAR_ROAD_ID]
             if last[c.VAR_ROUTE_INDEX] != c.INVALID_INT_VALUE:
                 self._odometer_base[k] += last[c.VAR_DISTANCE]

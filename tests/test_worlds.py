@@ -657,6 +657,17 @@ def test_teleports_are_counted_in_both_sumo_worlds(grid_net, tmp_path, meso):
     assert starting == (0 if meso else total)
 
 
+def shenzhen_run(shenzhen_build, tmp_path, world, background_veh_h):
+    """300 s of 40 proposed taxis × 2,400 requests/h on the real network (seed 4): its status."""
+    from sumo_net.build import NET_FILE
+
+    sc = load_scenario(None, [f"net={shenzhen_build / NET_FILE}", f"world={world}",
+                              "policy=proposed", "duration_s=300", "fleet.size=40",
+                              "demand.requests_per_hour=[2400]",
+                              f"background.vehicles_per_hour={background_veh_h}", "seed=4"])
+    return run(sc, tmp_path, run_dir=tmp_path / "r").status
+
+
 @pytest.mark.parametrize("world", ["sumo", "sumo-meso"])
 def test_edge_samples_are_every_edges_count_and_speed(shenzhen_build, tmp_path, world,
                                                      monkeypatch):
@@ -664,7 +675,6 @@ def test_edge_samples_are_every_edges_count_and_speed(shenzhen_build, tmp_path, 
     traffic, every sample of a run equals asking SUMO for every edge's count and mean speed
     (brute force), in micro and meso."""
     from cosim.world import SumoWorld
-    from sumo_net.build import NET_FILE
 
     compared: list[int] = []
     real_sample = SumoWorld.sample_edges
@@ -680,11 +690,7 @@ def test_edge_samples_are_every_edges_count_and_speed(shenzhen_build, tmp_path, 
         return got
 
     monkeypatch.setattr(SumoWorld, "sample_edges", checked_sample)
-    sc = load_scenario(None, [f"net={shenzhen_build / NET_FILE}", f"world={world}",
-                              "policy=proposed", "duration_s=300", "fleet.size=40",
-                              "demand.requests_per_hour=[2400]",
-                              "background.vehicles_per_hour=1500", "seed=4"])
-    assert run(sc, tmp_path, run_dir=tmp_path / "r").status == "complete"
+    assert shenzhen_run(shenzhen_build, tmp_path, world, background_veh_h=1500) == "complete"
     assert len(compared) >= 25 and max(compared) > 60  # samples with many busy edges
 
 
@@ -696,7 +702,6 @@ def test_a_taxi_on_a_junction_is_between_the_edges_its_junction_links(shenzhen_b
     junction edges), at every step of a run, every taxi on a junction is between edges
     ``route[i]`` and ``route[i + 1]`` of its route (i: its route index) as the links say."""
     from cosim.observe import StepSnapshot
-    from sumo_net.build import NET_FILE
 
     seen: list[tuple] = []
     real_where = StepSnapshot.where
@@ -711,11 +716,7 @@ def test_a_taxi_on_a_junction_is_between_the_edges_its_junction_links(shenzhen_b
         return real_where(self)
 
     monkeypatch.setattr(StepSnapshot, "where", checked_where)
-    sc = load_scenario(None, [f"net={shenzhen_build / NET_FILE}", f"world={world}",
-                              "policy=proposed", "duration_s=300", "fleet.size=40",
-                              "demand.requests_per_hour=[2400]",
-                              "background.vehicles_per_hour=600", "seed=4"])
-    assert run(sc, tmp_path, run_dir=tmp_path / "r").status == "complete"
+    assert shenzhen_run(shenzhen_build, tmp_path, world, background_veh_h=600) == "complete"
     assert len(seen) > 200
     assert [s for s in seen if s[1] != s[2]] == []
     assert len({road for road, _, _ in seen}) > 50
